@@ -10,40 +10,20 @@ on the same codes) next to the compiler's bound.
 """
 
 import argparse
-import math
 import time
 from itertools import product
 
 import numpy as np
 
-from jointguard.hdl.qformat import CURRENT_A, VELOCITY_CPS
 from jointguard.host_tools.bitexact import BitExactObserver, ProgramFloatObserver
 from jointguard.host_tools.compiler import compile_observer
 from jointguard.host_tools.engine_sim import simulate_engine
+from jointguard.host_tools.streams import smooth_motion_codes
 from jointguard.sim.dynamics import Dynamics
 from jointguard.sim.robot import example_robot_data_dir, load_robot, robot_from_urdf
 
 CLOCK_HZ = 50e6
 PERIOD_S = 1e-3
-
-
-def _motion(robot, dyn, steps, seed):
-    rng = np.random.default_rng(seed)
-    n = robot.n_dof
-    cpr = np.array([j.counts_per_joint_rev for j in robot.joints])
-    lim = robot.position_limits()
-    centre = lim.mean(axis=1)
-    span = 0.3 * (lim[:, 1] - lim[:, 0]) / 2 * rng.choice((-1.0, 1.0), n)
-    w = 2 * math.pi * rng.uniform(0.2, 0.6, n)
-    kt = robot.torque_per_amp()
-    for k in range(steps):
-        t = k * PERIOD_S
-        q = centre + span * (1 - np.cos(w * t))
-        qd = span * w * np.sin(w * t)
-        qdd = span * w * w * np.cos(w * t)
-        current = dyn.inverse_dynamics(q, qd, qdd) / kt
-        yield ([CURRENT_A.to_int(x) for x in current], [int(x) for x in np.round(q * cpr / (2 * math.pi))],
-               [VELOCITY_CPS.to_int(x) for x in qd * cpr / (2 * math.pi)])
 
 
 def main() -> None:
@@ -60,7 +40,7 @@ def main() -> None:
                 continue
             program = compile_observer(robot, PERIOD_S, integration=integration, friction_kind=kind,
                                        rest_friction=rest, dynamics=dyn)
-            stream = list(_motion(robot, dyn, args.updates, seed=1))
+            stream = smooth_motion_codes(robot, dyn, args.updates, PERIOD_S, seed=1)
             model = BitExactObserver(program)
             start = time.perf_counter()
             for codes in stream:

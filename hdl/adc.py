@@ -29,12 +29,13 @@ Schedule and latency
 The update period is ``P = clock_hz / update_hz`` clocks; ``update`` is high for one cycle at its
 end.  ``R = sample_hz / update_hz`` (1, 2, 4, 8 or 16) conversions are made per period, evenly
 spaced ``Ts = P / R`` clocks apart, the last one starting ``lead_cycles`` before the tick: long
-enough for the frame, the per-joint correction (one shared multiplier, one joint per clock) and
-``min_lead_cycles`` (the quadrature velocity pipeline, which is captured on ``acquire``).  At the
-clock edge that ends the ``update`` cycle the outputs take the new values and ``valid`` is high
-for the following cycle.  Latency: the current presented at tick ``k`` is the mean of the ``R``
-conversions of period ``k``, sampled at CS falling edges ``lead_cycles + j * Ts`` clocks
-(``j = 0 .. R - 1``) before the tick; the mean's age is ``lead_cycles + (R - 1) * Ts / 2`` clocks.
+enough for the frame, the per-joint correction (one shared multiplier, one joint per clock,
+three register stages) and ``min_lead_cycles`` (the quadrature velocity pipeline, captured on
+``acquire``).  At the clock edge that ends the ``update`` cycle the outputs take the new
+values and ``valid`` is high for the following cycle.  Latency: the current presented at tick
+``k`` is the mean of the ``R`` conversions of period ``k``, sampled at CS falling edges
+``lead_cycles + j * Ts`` clocks (``j = 0 .. R - 1``) before the tick; the mean's age is
+``lead_cycles + (R - 1) * Ts / 2`` clocks.
 
 Correction (bit-exact, see :func:`adc_current`)
 -----------------------------------------------
@@ -275,8 +276,8 @@ class Ad7476Sampler(wiring.Component):
                 f"({frame / clock * 1e6:.3g} us at SCLK {clock / (2 * divider) / 1e6:g} MHz), more than the "
                 f"{sample_period} clocks between conversions; at most {clock / frame:.6g} S/s")
         min_lead = _whole(min_lead_cycles, "min_lead_cycles", minimum=0)
-        # frame done + correction pipeline (n joints through 2 stages) + one cycle to the tick
-        lead = max(cs_low + n_joints + 3, min_lead) + 1
+        # frame done + correction pipeline (n joints through 3 stages) + one cycle to the tick
+        lead = max(cs_low + n_joints + 4, min_lead) + 1
         last = period - 1 - lead
         first = last - (ratio - 1) * sample_period
         if first < 0:
@@ -434,6 +435,8 @@ class Ad7476Sampler(wiring.Component):
         gain_r = Signal(GAIN_Q.shape())
         stage_b = Signal()
         stage_b_index = Signal(range(n))
+        stage_c = Signal()
+        stage_c_index = Signal(range(n))
         pending = [Signal(CURRENT_A.shape(), name=f"pending_current{j}") for j in range(n)]
         means = [Signal(ADC_CODE.shape(), name=f"mean_code{j}") for j in range(n)]
         for j in range(n):
@@ -441,7 +444,7 @@ class Ad7476Sampler(wiring.Component):
         mean_array = Array(means)
 
         with m.If(self.update):
-            m.d.sync += [seq_busy.eq(0), stage_b.eq(0), seq_done.eq(0)]
+            m.d.sync += [seq_busy.eq(0), stage_b.eq(0), stage_c.eq(0), seq_done.eq(0)]
         with m.Else():
             with m.If(seq_start):
                 m.d.sync += [seq_busy.eq(1), seq_index.eq(0)]
@@ -457,19 +460,19 @@ class Ad7476Sampler(wiring.Component):
                     m.d.sync += seq_busy.eq(0)
             with m.Else():
                 m.d.sync += stage_b.eq(0)
+            # stage b: the product, registered (the multiplier alone in its clock)
             product = Signal(signed(diff.shape().width + GAIN_Q.width))
+            m.d.sync += [product.eq(diff * gain_r), stage_c.eq(stage_b), stage_c_index.eq(stage_b_index)]
+            # stage c: round, saturate, hold for the tick
             rounded = Signal(signed(product.shape().width - _PRODUCT_SHIFT + 1))
-            m.d.comb += [
-                product.eq(diff * gain_r),
-                rounded.eq((product + (1 << (_PRODUCT_SHIFT - 1))) >> _PRODUCT_SHIFT),
-            ]
+            m.d.comb += rounded.eq((product + (1 << (_PRODUCT_SHIFT - 1))) >> _PRODUCT_SHIFT)
             saturated_current = Mux(rounded > CURRENT_A.max_int, CURRENT_A.max_int,
                                     Mux(rounded < CURRENT_A.min_int, CURRENT_A.min_int, rounded))
-            with m.If(stage_b):
+            with m.If(stage_c):
                 for j in range(n):
-                    with m.If(stage_b_index == j):
+                    with m.If(stage_c_index == j):
                         m.d.sync += pending[j].eq(saturated_current)
-                with m.If(stage_b_index == n - 1):
+                with m.If(stage_c_index == n - 1):
                     m.d.sync += seq_done.eq(1)
 
         # ------------------------------------------------------------------ presentation at the tick

@@ -52,7 +52,9 @@ the first to the last change since the previous capture (0 if only one).  Captur
 least every ``capture_period_cycles`` (time stamps are compared modulo ``2**stamp_bits``, more
 than ``velocity_timeout_cycles + 2 * capture_period_cycles``).  The result appears
 :attr:`QuadratureDecoder.velocity_latency_cycles` clocks after ``capture`` (a shift-add
-multiplier and a restoring divider, one bit per clock), with a ``velocity_valid`` strobe.
+multiplier and a restoring divider, one bit per clock, after two set-up stages: the capture
+registers the differences and the timeout test, the next clock selects and scales them), with a
+``velocity_valid`` strobe.
 
 Bound: both edge time stamps are quantized to the clock in the same way (the synchronizer and
 filter delay is constant and cancels), so the measured ``dt`` differs from the true interval by
@@ -200,7 +202,7 @@ class QuadratureDecoder(wiring.Component):
         self._stamp_bits = _bits(self.velocity_timeout_cycles + 2 * self.capture_period_cycles) + 1
         self._quotient_bits = VELOCITY_CPS.width - 1
         self.velocity_latency_cycles = self.velocity_latency_for(self.capture_period_cycles)
-        assert self.velocity_latency_cycles == self._dn_bits + self._quotient_bits + 3
+        assert self.velocity_latency_cycles == self._dn_bits + self._quotient_bits + 4
         shape = signed(self.position_width)
         super().__init__({
             "encoder": In(EncoderSignature),
@@ -220,8 +222,9 @@ class QuadratureDecoder(wiring.Component):
     @staticmethod
     def velocity_latency_for(capture_period_cycles: int) -> int:
         """Clocks from ``capture`` to the new ``velocity``: one per bit of the count difference
-        (shift-add multiply) and of the quotient (restoring division), plus 3."""
-        return _bits(int(capture_period_cycles) + 1) + (VELOCITY_CPS.width - 1) + 3
+        (shift-add multiply) and of the quotient (restoring division), plus 4 (the capture's two
+        set-up stages, the division's set-up and the result)."""
+        return _bits(int(capture_period_cycles) + 1) + (VELOCITY_CPS.width - 1) + 4
 
     @staticmethod
     def latency_cycles(filter_length: int) -> int:
@@ -342,10 +345,35 @@ class QuadratureDecoder(wiring.Component):
         quotient = Signal(q_bits)
         overflow = Signal()
         steps = Signal(range(max(dn_bits, q_bits) + 1))
-        IDLE, MULTIPLY, DIVIDE_INIT, DIVIDE, FINISH = range(5)
-        job = Signal(range(5))
+        IDLE, SETUP, MULTIPLY, DIVIDE_INIT, DIVIDE, FINISH = range(6)
+        job = Signal(range(6))
+        # what the capture saw, registered (the set-up is split over two clocks for timing)
+        cap_edges = Signal()
+        cap_stale = Signal()
+        cap_timed_out = Signal()
+        cap_elapsed = Signal(dt_bits)
+        cap_dn_first = Signal(signed(width))
+        cap_dn_ref = Signal(signed(width))
+        cap_dt_first = Signal(dt_bits)
+        cap_dt_ref = Signal(dt_bits)
         m.d.sync += self.velocity_valid.eq(0)
         with m.Switch(job):
+            with m.Case(SETUP):
+                stale_now = cap_stale | cap_timed_out
+                with m.If(cap_edges):
+                    dn = Mux(stale_now, cap_dn_first, cap_dn_ref)
+                    dn_abs = Mux(dn < 0, -dn, dn)
+                    m.d.sync += [
+                        mode.eq(Mux(dn == 0, ZERO, MEASURE)),
+                        negative.eq(dn < 0),
+                        multiplier.eq(Mux(dn_abs > (1 << dn_bits) - 1, (1 << dn_bits) - 1, dn_abs)),
+                        divisor.eq(Mux(stale_now, cap_dt_first, cap_dt_ref)),
+                        stale.eq(0),
+                    ]
+                with m.Else():
+                    m.d.sync += [mode.eq(Mux(stale_now, ZERO, BOUND)), negative.eq(0), multiplier.eq(1),
+                                 divisor.eq(cap_elapsed), stale.eq(stale_now)]
+                m.d.sync += job.eq(MULTIPLY)
             with m.Case(MULTIPLY):
                 m.d.sync += [
                     product.eq((product << 1) + Mux(multiplier[-1], scale, 0)),
@@ -387,21 +415,15 @@ class QuadratureDecoder(wiring.Component):
         with m.If(self.capture):
             # evaluated only here, at the capture: the free-running `now` feeds no other logic
             elapsed = modular(now - t_ref, self._stamp_bits)
-            stale_now = stale | (elapsed > timeout)
-            dn = modular(count - Mux(stale_now, first_count, ref_count), width).as_signed()
-            dn_abs = Mux(dn < 0, -dn, dn)
-            m.d.sync += [self.captured_position.eq(count), product.eq(0), steps.eq(dn_bits),
-                         job.eq(MULTIPLY)]
+            m.d.sync += [
+                cap_edges.eq(edges_seen), cap_stale.eq(stale), cap_elapsed.eq(elapsed),
+                cap_timed_out.eq(elapsed > timeout),
+                cap_dn_first.eq(modular(count - first_count, width)),
+                cap_dn_ref.eq(modular(count - ref_count, width)),
+                cap_dt_first.eq(modular(t_last - t_first, self._stamp_bits)),
+                cap_dt_ref.eq(modular(t_last - t_ref, self._stamp_bits)),
+                self.captured_position.eq(count), product.eq(0), steps.eq(dn_bits), job.eq(SETUP),
+            ]
             with m.If(edges_seen):
-                m.d.sync += [
-                    mode.eq(Mux(dn == 0, ZERO, MEASURE)),
-                    negative.eq(dn < 0),
-                    multiplier.eq(Mux(dn_abs > (1 << dn_bits) - 1, (1 << dn_bits) - 1, dn_abs)),
-                    divisor.eq(modular(t_last - Mux(stale_now, t_first, t_ref), self._stamp_bits)),
-                    t_ref.eq(t_last),
-                    stale.eq(0),
-                ]
-            with m.Else():
-                m.d.sync += [mode.eq(Mux(stale_now, ZERO, BOUND)), negative.eq(0), multiplier.eq(1),
-                             divisor.eq(elapsed), stale.eq(stale_now)]
+                m.d.sync += t_ref.eq(t_last)
         return m

@@ -321,10 +321,13 @@ class ObserverProgram:
 
     def cycles_per_update(self, cycles_per_instruction: int = 3) -> int:
         """Engine clock cycles of one update, ``update`` to ``done`` (``hdl.observer_engine``
-        timing: 3 per instruction, a SINCOS ``cordic.cycles + 2`` more, 2 to start and finish;
-        what the engine's ``cycles`` output reports)."""
+        timing: 3 per instruction, a MUL 1 more (the product's sum), a SINCOS ``cordic.cycles + 3``
+        more, 3 to start (the first instruction's operand read) and finish; what the engine's
+        ``cycles`` output reports)."""
+        n_mul = sum(1 for ins in self.instructions if ins.op == Opcode.MUL)
         n_sincos = sum(1 for ins in self.instructions if ins.op == Opcode.SINCOS)
-        return cycles_per_instruction * len(self.instructions) + n_sincos * (self.cordic.cycles + 2) + 2
+        return (cycles_per_instruction * len(self.instructions) + n_mul + n_sincos * (self.cordic.cycles + 3)
+                + 3)
 
     # ----------------------------------------------------------------- parameters
     def param(self, name: str, joint: int) -> ParamSpec:

@@ -1,4 +1,5 @@
-"""Pieces shared by the cocotb testbenches (``tests/cocotb_engine.py``, ``tests/cocotb_pipeline.py``).
+"""Pieces shared by the cocotb testbenches (``tests/cocotb_engine.py``, ``tests/cocotb_control.py``,
+``tests/cocotb_pipeline.py``).
 
 Owns port access that does not depend on a port's declared signedness, the clock, and the
 control strobes between updates (flag clears, observer register writes) read from a stimulus
@@ -8,7 +9,7 @@ file.  It holds no test.
 from __future__ import annotations
 
 from cocotb.clock import Clock
-from cocotb.triggers import FallingEdge, RisingEdge
+from cocotb.triggers import FallingEdge, ReadOnly, RisingEdge
 
 
 def port_writer(handle):
@@ -38,15 +39,20 @@ def control_strobes(stimulus) -> tuple[set, dict]:
     return clears, writes
 
 
+async def pulse(dut, handle) -> None:
+    """Hold ``handle`` high over one rising clock edge; starts and ends between clock edges."""
+    handle.value = 1
+    await RisingEdge(dut.clk)
+    handle.value = 0
+    await FallingEdge(dut.clk)
+
+
 async def apply_strobes(dut, strobes, k: int) -> None:
     """Before update ``k``, between clock edges: pulse ``clear``, then the register writes, one
     per clock (the order of ``host_tools.engine_sim``).  Ends between clock edges."""
     clears, writes = strobes
     if k in clears:
-        dut.clear.value = 1
-        await RisingEdge(dut.clk)
-        dut.clear.value = 0
-        await FallingEdge(dut.clk)
+        await pulse(dut, dut.clear)
     if k in writes:
         data = port_writer(dut.reg_data)
         for address, code in writes[k]:
@@ -56,6 +62,19 @@ async def apply_strobes(dut, strobes, k: int) -> None:
             await RisingEdge(dut.clk)
             dut.reg_write.value = 0
             await FallingEdge(dut.clk)
+
+
+async def run_update(dut, writers, rows) -> None:
+    """Set the input ports (``writers[kind][joint]``) to ``rows[kind][joint]``, pulse ``update``
+    and wait for ``done``; returns in the read-only phase of that edge, outputs settled."""
+    for writer, codes in zip(writers, rows):
+        for j, write in enumerate(writer):
+            write(codes[j])
+    dut.update.value = 1
+    await RisingEdge(dut.clk)
+    dut.update.value = 0
+    await RisingEdge(dut.done)
+    await ReadOnly()
 
 
 def start_clock(dut, period_ps: int) -> None:

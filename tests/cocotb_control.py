@@ -27,9 +27,9 @@ import numpy as np
 
 import cocotb
 from cocotb.simtime import get_sim_time
-from cocotb.triggers import FallingEdge, ReadOnly, RisingEdge
+from cocotb.triggers import FallingEdge, RisingEdge
 
-from cocotb_common import port_writer, signed_value, start_clock
+from cocotb_common import port_writer, pulse, run_update, signed_value, start_clock
 
 
 def _segment_word(joint: int, target: int, duration: int) -> int:
@@ -86,36 +86,16 @@ async def control_stream(dut):
         await FallingEdge(dut.clk)
         for k in range(updates):
             if k in clears:
-                dut.clear.value = 1
-                await RisingEdge(dut.clk)
-                dut.clear.value = 0
-                await FallingEdge(dut.clk)
+                await pulse(dut, dut.clear)
             for word in segments.get(k, ()):
                 dut.segment__payload.value = word
-                dut.segment__valid.value = 1
-                await RisingEdge(dut.clk)
-                dut.segment__valid.value = 0
-                await FallingEdge(dut.clk)
+                await pulse(dut, dut.segment__valid)
                 status.append(int(dut.segment_status.value))
             if k in resets:
-                dut.reaction_reset.value = 1
-                await RisingEdge(dut.clk)
-                dut.reaction_reset.value = 0
-                await FallingEdge(dut.clk)
+                await pulse(dut, dut.reaction_reset)
             if k == 0:
-                dut.restart.value = 1
-                await RisingEdge(dut.clk)
-                dut.restart.value = 0
-                await FallingEdge(dut.clk)
-            for writer, codes in zip(writers, streams):
-                row = codes[k]
-                for j in range(n):
-                    writer[j](row[j])
-            dut.update.value = 1
-            await RisingEdge(dut.clk)
-            dut.update.value = 0
-            await RisingEdge(dut.done)
-            await ReadOnly()
+                await pulse(dut, dut.restart)
+            await run_update(dut, writers, [codes[k] for codes in streams])
             for j in range(n):
                 command[k, j] = signed_value(command_ports[j])
                 residual[k, j] = signed_value(residual_ports[j])

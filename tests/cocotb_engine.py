@@ -26,9 +26,9 @@ import numpy as np
 
 import cocotb
 from cocotb.simtime import get_sim_time
-from cocotb.triggers import FallingEdge, ReadOnly, RisingEdge
+from cocotb.triggers import FallingEdge, RisingEdge
 
-from cocotb_common import apply_strobes, control_strobes, port_writer, signed_value, start_clock
+from cocotb_common import apply_strobes, control_strobes, port_writer, run_update, signed_value, start_clock
 
 
 @cocotb.test()
@@ -55,14 +55,7 @@ async def engine_stream(dut):
     try:
         for k in range(updates):
             await apply_strobes(dut, strobes, k)
-            for writer, codes in zip(writers, (current[k], position[k], velocity[k])):
-                for j in range(n):
-                    writer[j](codes[j])
-            dut.update.value = 1
-            await RisingEdge(dut.clk)
-            dut.update.value = 0
-            await RisingEdge(dut.done)
-            await ReadOnly()
+            await run_update(dut, writers, (current[k], position[k], velocity[k]))
             for j in range(n):
                 residual[k, j] = signed_value(residual_ports[j])
             flags[k] = (int(dut.contact.value), int(dut.collision.value), int(dut.torque_enable.value),

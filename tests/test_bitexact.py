@@ -2,49 +2,25 @@
 faster than 1 kHz real time, and fixed vs float stays within the documented accuracy and the
 compiler's bound on physically consistent data."""
 
-import math
 import time
 
 import numpy as np
 import pytest
 
-from jointguard.hdl.qformat import CURRENT_A, VELOCITY_CPS, FixedPointRangeError
+from jointguard.hdl.qformat import CURRENT_A, FixedPointRangeError
 from jointguard.host_tools.bitexact import (REG_BAD_ADDRESS, REG_OUT_OF_RANGE, BitExactObserver,
                                             ProgramFloatObserver)
 from jointguard.host_tools.compiler import compile_observer
+from jointguard.host_tools.streams import smooth_motion_codes
 from jointguard.sim.dynamics import Dynamics
 from jointguard.sim.robot import load_robot
 
 PERIOD = 1e-3
 
 
-def physical_stream(robot, dyn, steps, seed, *, external_nm=0.0, friction_scale=1.0):
-    """Input codes of a smooth motion that starts at rest (as the observer's reset assumes):
-    currents from the inverse dynamics plus the observer's friction model (scaled) and an
-    external torque, counts and counts/s of that motion."""
-    rng = np.random.default_rng(seed)
-    n = robot.n_dof
-    cpr = np.array([j.counts_per_joint_rev for j in robot.joints])
-    lim = robot.position_limits()
-    centre = lim.mean(axis=1)
-    span = 0.3 * (lim[:, 1] - lim[:, 0]) / 2 * rng.choice((-1.0, 1.0), n)
-    freq = rng.uniform(0.2, 0.6, n)
-    kt = robot.torque_per_amp()
-    coulomb = np.array([j.friction.coulomb_nm for j in robot.joints]) * friction_scale
-    viscous = np.array([j.friction.viscous_nm_s_rad for j in robot.joints]) * friction_scale
-    out = []
-    for k in range(steps):
-        t = k * PERIOD
-        w = 2 * math.pi * freq
-        q = centre + span * (1 - np.cos(w * t))
-        qd = span * w * np.sin(w * t)
-        qdd = span * w * w * np.cos(w * t)
-        tau = dyn.inverse_dynamics(q, qd, qdd) + coulomb * np.sign(qd) + viscous * qd - external_nm
-        current = tau / kt
-        out.append(([CURRENT_A.to_int(x) for x in current],
-                    [int(x) for x in np.round(q * cpr / (2 * math.pi))],
-                    [VELOCITY_CPS.to_int(x) for x in qd * cpr / (2 * math.pi)]))
-    return out
+def physical_stream(robot, dyn, steps, seed, **kwargs):
+    """A smooth motion from rest as input codes (``host_tools.streams``), 1 kHz updates."""
+    return smooth_motion_codes(robot, dyn, steps, PERIOD, seed, **kwargs)
 
 
 @pytest.fixture(scope="module", params=["paper-2r", "ur5"])
