@@ -62,6 +62,7 @@ TARGET_CLOCK_HZ = 50e6
 #: with another simulation sharing the machine); router1's result was about 8 % faster (39.6
 #: against 36.7 MHz).  Use router1 for a timing sign-off.
 DEFAULT_ROUTER = "router2"
+ROUTERS = ("router1", "router2")
 
 
 class ReportError(RuntimeError):
@@ -337,6 +338,10 @@ def hdl_report(robot: Robot | str | pathlib.Path, device: str = "25k", *, clock_
     """
     if device not in DEVICES:
         raise ValueError(f"device {device!r}; expected one of {sorted(DEVICES)}")
+    if router not in ROUTERS:
+        raise ValueError(f"router {router!r}; expected one of {list(ROUTERS)}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2 ** 31:
+        raise ValueError(f"seed {seed!r}; expected an integer 0 .. 2**31 - 1 (nextpnr's placement seed)")
     robot = robot if isinstance(robot, Robot) else load_robot(robot)
     program = observer_program(robot, update_hz)
     pipeline = robot_pipeline(robot, clock_hz=clock_hz, update_hz=update_hz, program=program)

@@ -99,9 +99,13 @@ def _cmd_verify(args) -> int:
 
 
 def _cmd_hdl_report(args) -> int:
-    from jointguard.host_tools.report import hdl_report
+    from jointguard.host_tools.report import ReportError, hdl_report
     robot = _load_robot(args.robot)
-    report = hdl_report(robot, args.device)
+    try:
+        report = hdl_report(robot, args.device, seed=args.seed, router=args.router, work_dir=args.work_dir)
+    except ReportError as exc:                  # a tool failed: not the user's input (exit 1)
+        print(f"jointguard: error: {exc}", file=sys.stderr)
+        return 1
     if args.json:
         print(json.dumps(report))
     else:
@@ -174,6 +178,11 @@ def _parser() -> argparse.ArgumentParser:
     report = hdl_sub.add_parser("report", help="synthesize, place and route for ECP5; print utilization and Fmax")
     report.add_argument("--robot", required=True)
     report.add_argument("--device", default="25k", choices=("25k", "45k", "85k"))
+    report.add_argument("--seed", type=int, default=1, help="nextpnr placement seed (default 1)")
+    report.add_argument("--router", default="router2", choices=("router1", "router2"),
+                        help="nextpnr router: router2 (default, fast) or router1 (slower, often a little faster result)")
+    report.add_argument("--work-dir", default=None,
+                        help="keep the RTLIL, Verilog, netlist, logs and nextpnr's report here (default: a temporary directory)")
     report.add_argument("--json", action="store_true")
     report.set_defaults(func=_cmd_hdl_report)
     return parser

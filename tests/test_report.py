@@ -156,9 +156,13 @@ def test_flow_reports_other_yosys_errors(tmp_path, monkeypatch):
     assert len(calls) == 1
 
 
-def test_unknown_device():
+def test_unknown_device_router_or_seed():
     with pytest.raises(ValueError, match="device '12k'"):
         hdl_report("paper-2r", device="12k")
+    with pytest.raises(ValueError, match="router 'router3'"):
+        hdl_report("paper-2r", router="router3")
+    with pytest.raises(ValueError, match="seed 1.5"):
+        hdl_report("paper-2r", seed=1.5)
 
 
 @pytest.mark.slow
