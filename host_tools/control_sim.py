@@ -29,7 +29,7 @@ from jointguard.hdl.trajectory import segment_layout
 
 from .bitexact import ObserverOutputs
 from .compiler import ObserverProgram
-from .engine_sim import read_engine_outputs, run_testbench
+from .engine_sim import pulse, read_engine_outputs, run_testbench, write_registers
 
 __all__ = ["EngineWithControl", "ControlStep", "ControlOutputs", "ControlRecording", "simulate_engine_and_control",
            "model_engine_and_control", "record_closed_loop", "run_closed_loop_hdl_control"]
@@ -184,47 +184,26 @@ def simulate_engine_and_control(program: ObserverProgram, config: ControlConfig,
         if hold_counts is not None:
             for j in range(n):
                 ctx.set(dut.control_position[j], int(hold_counts[j]))
-            ctx.set(dut.reaction_reset, 1)
-            await tick(ctx)
-            ctx.set(dut.reaction_reset, 0)
-            ctx.set(dut.control_start, 1)
-            await tick(ctx)
-            ctx.set(dut.control_start, 0)
+            await pulse(ctx, dut.reaction_reset, tick)
+            await pulse(ctx, dut.control_start, tick)
             while not ctx.get(dut.done):
                 await tick(ctx)
         prev_flags = 0
         for step in steps:
             if step.clear:
-                ctx.set(dut.clear, 1)
-                await tick(ctx)
-                ctx.set(dut.clear, 0)
-            for address, code in step.writes:
-                ctx.set(dut.reg_address, address)
-                ctx.set(dut.reg_data, code)
-                ctx.set(dut.reg_write, 1)
-                await tick(ctx)
-                ctx.set(dut.reg_write, 0)
-            for address, code in step.control_writes:
-                ctx.set(dut.control_reg_address, address)
-                ctx.set(dut.control_reg_data, code)
-                ctx.set(dut.control_reg_write, 1)
-                await tick(ctx)
-                ctx.set(dut.control_reg_write, 0)
+                await pulse(ctx, dut.clear, tick)
+            await write_registers(ctx, dut.reg_address, dut.reg_data, dut.reg_write, step.writes, tick)
+            await write_registers(ctx, dut.control_reg_address, dut.control_reg_data, dut.control_reg_write,
+                                  step.control_writes, tick)
             statuses = []
             for joint, target, duration in step.segments:
                 ctx.set(dut.segment.payload, {"joint": int(joint), "target": int(target), "duration": int(duration)})
-                ctx.set(dut.segment.valid, 1)
-                await tick(ctx)
-                ctx.set(dut.segment.valid, 0)
+                await pulse(ctx, dut.segment.valid, tick)
                 statuses.append(ctx.get(dut.segment_status))
             if step.reaction_reset:
-                ctx.set(dut.reaction_reset, 1)
-                await tick(ctx)
-                ctx.set(dut.reaction_reset, 0)
+                await pulse(ctx, dut.reaction_reset, tick)
             if step.restart:
-                ctx.set(dut.restart, 1)
-                await tick(ctx)
-                ctx.set(dut.restart, 0)
+                await pulse(ctx, dut.restart, tick)
             position = step.position_counts if step.control_position is None else step.control_position
             velocity = step.velocity_codes if step.control_velocity is None else step.control_velocity
             for k in range(n):

@@ -18,7 +18,7 @@ from jointguard.hdl.observer_engine import ObserverEngine
 from .bitexact import ObserverOutputs
 from .compiler import ObserverProgram
 
-__all__ = ["EngineStep", "simulate_engine", "read_engine_outputs", "run_testbench"]
+__all__ = ["EngineStep", "simulate_engine", "read_engine_outputs", "run_testbench", "pulse", "write_registers"]
 
 
 @dataclass(frozen=True)
@@ -45,6 +45,23 @@ def run_testbench(dut, bench, *, vcd_path=None) -> None:
             sim.run()
     else:
         sim.run()
+
+
+async def pulse(ctx, signal, tick=None) -> None:
+    """Hold ``signal`` at 1 for one clock (``tick``: the bench's clock coroutine, default
+    ``ctx.tick``)."""
+    ctx.set(signal, 1)
+    await (ctx.tick() if tick is None else tick(ctx))
+    ctx.set(signal, 0)
+
+
+async def write_registers(ctx, address, data, strobe, writes, tick=None) -> None:
+    """Register writes ``(address, code)`` over a bus (``address``, ``data``, ``strobe`` ports),
+    one per clock, in order."""
+    for reg, code in writes:
+        ctx.set(address, reg)
+        ctx.set(data, code)
+        await pulse(ctx, strobe, tick)
 
 
 def read_engine_outputs(ctx, dut, program: ObserverProgram, prev_flags: int):
@@ -93,20 +110,11 @@ def simulate_engine(program: ObserverProgram, steps, *, vcd_path=None, on_update
         prev_flags = 0
         for step in steps:
             if step.clear:
-                ctx.set(dut.clear, 1)
-                await ctx.tick()
-                ctx.set(dut.clear, 0)
-            for address, code in step.writes:
-                ctx.set(dut.reg_address, address)
-                ctx.set(dut.reg_data, code)
-                ctx.set(dut.reg_write, 1)
-                await ctx.tick()
-                ctx.set(dut.reg_write, 0)
+                await pulse(ctx, dut.clear)
+            await write_registers(ctx, dut.reg_address, dut.reg_data, dut.reg_write, step.writes)
             statuses.append((ctx.get(dut.reg_error), ctx.get(dut.reg_status)))
             if step.restart:
-                ctx.set(dut.restart, 1)
-                await ctx.tick()
-                ctx.set(dut.restart, 0)
+                await pulse(ctx, dut.restart)
             for k in range(n):
                 ctx.set(dut.current[k], int(step.current_codes[k]))
                 ctx.set(dut.position[k], int(step.position_counts[k]))
