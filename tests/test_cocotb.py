@@ -107,19 +107,11 @@ def test_pipeline_paper_2r(paper_2r, tmp_path):
 
 
 @pytest.mark.slow
-def test_engine_paper_2r_long(tmp_path):
-    """100,000 updates (100 s of the 2R arm, collision at 60 s)."""
-    robot = load_robot("paper-2r")
-    updates = 100_000
-    _check_engine(observer_program(robot), record_run(robot, updates), tmp_path, start=0, updates=updates,
-                  clear_at=200)
-
-
-@pytest.mark.slow
-def test_engine_ur5_long(tmp_path):
-    """10,000 updates of the UR5 (collision at 6 s)."""
-    robot = load_robot("ur5")
-    updates = 10_000
+@pytest.mark.parametrize("name, updates", [("paper-2r", 100_000), ("ur5", 10_000)])
+def test_engine_long(tmp_path, name, updates):
+    """A long recorded run through the engine's Verilog: 100,000 updates of the 2R arm (100 s,
+    collision at 60 s), 10,000 of the UR5 (collision at 6 s)."""
+    robot = load_robot(name)
     _check_engine(observer_program(robot), record_run(robot, updates), tmp_path, start=0, updates=updates,
                   clear_at=200)
 

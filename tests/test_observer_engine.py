@@ -158,18 +158,13 @@ def test_stop_within_100_cycles_of_the_crossing(kind, rest):
 
 
 @pytest.mark.slow
-def test_paper_2r_long_run():
-    program = compile_observer(load_robot("paper-2r"), PERIOD, integration="euler",
-                               contact_threshold_nm=5.0, collision_threshold_nm=40.0)
-    mismatches, _ = compare(program, random_steps(program, 100_000, seed=10))
-    assert mismatches == 0
-
-
-@pytest.mark.slow
-def test_ur5_long_run():
-    program = compile_observer(load_robot("ur5"), PERIOD, integration="euler",
-                               contact_threshold_nm=20.0, collision_threshold_nm=200.0)
-    mismatches, _ = compare(program, random_steps(program, 10_000, seed=11))
+@pytest.mark.parametrize("name, contact_nm, collision_nm, updates, seed",
+                         [("paper-2r", 5.0, 40.0, 100_000, 10), ("ur5", 20.0, 200.0, 10_000, 11)])
+def test_long_run(name, contact_nm, collision_nm, updates, seed):
+    """Random inputs through the engine in the Amaranth simulator: 0 mismatches."""
+    program = compile_observer(load_robot(name), PERIOD, integration="euler",
+                               contact_threshold_nm=contact_nm, collision_threshold_nm=collision_nm)
+    mismatches, _ = compare(program, random_steps(program, updates, seed=seed))
     assert mismatches == 0
 
 
