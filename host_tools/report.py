@@ -63,6 +63,10 @@ TARGET_CLOCK_HZ = 50e6
 #: against 36.7 MHz).  Use router1 for a timing sign-off.
 DEFAULT_ROUTER = "router2"
 ROUTERS = ("router1", "router2")
+#: nextpnr's wall-time limit (s).  router2 has no iteration cap and can oscillate without
+#: converging (seen once on the UR5 pipeline: 600 overused wires after 800 iterations, where the
+#: same netlist with another seed routed in 88); a normal run here takes 1.5-4 minutes.
+DEFAULT_PNR_TIMEOUT_S = 1800.0
 
 
 class ReportError(RuntimeError):
@@ -140,12 +144,23 @@ class ImplementationTop(wiring.Component):
 
 
 # ------------------------------------------------------------------------------------ tools
-def _run_tool(module: str, function: str, argv: list[str], cwd: pathlib.Path, log: pathlib.Path) -> float:
-    """Run a YoWASP tool in a subprocess (its output to ``log``); return the wall time (s)."""
+def _run_tool(module: str, function: str, argv: list[str], cwd: pathlib.Path, log: pathlib.Path,
+              timeout_s: float | None = None) -> float:
+    """Run a YoWASP tool in a subprocess (its output to ``log``); return the wall time (s).  A
+    tool still running after ``timeout_s`` is stopped (its process, by PID) and reported."""
     code = f"import sys, {module}; sys.exit({module}.{function}(sys.argv[1:]))"
     start = time.perf_counter()
     with open(log, "w") as out:
-        result = subprocess.run([sys.executable, "-c", code, *argv], cwd=cwd, stdout=out, stderr=subprocess.STDOUT)
+        process = subprocess.Popen([sys.executable, "-c", code, *argv], cwd=cwd, stdout=out, stderr=subprocess.STDOUT)
+        try:
+            process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+            tail = log.read_text(errors="replace").splitlines()[-3:]
+            raise ReportError(f"{module} did not finish in {timeout_s:g} s (stopped); log {log}:\n  "
+                              + "\n  ".join(tail)) from None
+    result = process
     if result.returncode != 0:
         tail = log.read_text(errors="replace").splitlines()[-15:]
         raise ReportError(f"{module} exited with {result.returncode}; log {log}:\n  " + "\n  ".join(tail))
@@ -162,7 +177,7 @@ def write_rtlil(component, path, name: str) -> pathlib.Path:
 
 def run_flow(source_path, top: str, work_dir, *, device: str = "25k", package: str = DEFAULT_PACKAGE,
              freq_mhz: float = TARGET_CLOCK_HZ / 1e6, seed: int = 1, router: str = DEFAULT_ROUTER,
-             fallback_source=None) -> dict:
+             fallback_source=None, pnr_timeout_s: float | None = DEFAULT_PNR_TIMEOUT_S) -> dict:
     """Synthesize ``source_path`` (``.il``: RTLIL, else Verilog; top module ``top``) and place and
     route it; return the parsed report (:func:`parse_nextpnr_report`) plus the yosys cell counts,
     the tools' wall times and ``synthesis`` (the Yosys commands used).
@@ -172,7 +187,8 @@ def run_flow(source_path, top: str, work_dir, *, device: str = "25k", package: s
     re-read Verilog of one pipeline and from the RTLIL of another.  Such a netlist is never placed:
     with ``fallback_source`` (the same design in the other form) the flow synthesizes that
     instead; otherwise, or if that fails too, :class:`ReportError` names the tool, its log and
-    the check's findings (the log itself stops at ABC9, which takes over Yosys's output)."""
+    the check's findings (the log itself stops at ABC9, which takes over Yosys's output).
+    nextpnr is stopped after ``pnr_timeout_s`` (None: no limit) with a ReportError that says so."""
     if device not in DEVICES:
         raise ValueError(f"device {device!r}; expected one of {sorted(DEVICES)}")
     work = pathlib.Path(work_dir)
@@ -207,7 +223,7 @@ def run_flow(source_path, top: str, work_dir, *, device: str = "25k", package: s
                       [DEVICES[device]["flag"], "--package", package, "--json", netlist.name, "--freq", f"{freq_mhz:g}",
                        "--report", report.name, "--detailed-timing-report", "--lpf-allow-unconstrained",
                        "--timing-allow-fail", "--seed", str(seed), "--router", router],
-                      work, work / "nextpnr.log")
+                      work, work / "nextpnr.log", timeout_s=pnr_timeout_s)
     parsed = parse_nextpnr_report(json.loads(report.read_text()), freq_mhz)
     parsed["yosys_cells"] = _yosys_cells(json.loads(stat.read_text()), top)
     parsed["tool_time_s"] = {"yosys": round(synth_s, 1), "nextpnr": round(pnr_s, 1)}
@@ -306,7 +322,7 @@ def _summary(path: dict | None) -> dict | None:
 
 def hdl_report(robot: Robot | str | pathlib.Path, device: str = "25k", *, clock_hz: float = TARGET_CLOCK_HZ,
                update_hz: float | None = None, package: str = DEFAULT_PACKAGE, work_dir=None, seed: int = 1,
-               router: str = DEFAULT_ROUTER) -> dict:
+               router: str = DEFAULT_ROUTER, pnr_timeout_s: float | None = DEFAULT_PNR_TIMEOUT_S) -> dict:
     """Synthesize, place and route the pipeline of ``robot`` for an ECP5 ``device``.
 
     Parameters
@@ -321,6 +337,7 @@ def hdl_report(robot: Robot | str | pathlib.Path, device: str = "25k", *, clock_
     seed : nextpnr's placement seed.
     router : nextpnr's router, "router2" (default, fast) or "router1" (slower, often faster
         results).
+    pnr_timeout_s : nextpnr's wall-time limit (s; None: none), see :data:`DEFAULT_PNR_TIMEOUT_S`.
 
     Returns
     -------
@@ -340,6 +357,8 @@ def hdl_report(robot: Robot | str | pathlib.Path, device: str = "25k", *, clock_
         raise ValueError(f"device {device!r}; expected one of {sorted(DEVICES)}")
     if router not in ROUTERS:
         raise ValueError(f"router {router!r}; expected one of {list(ROUTERS)}")
+    if pnr_timeout_s is not None and not (isinstance(pnr_timeout_s, (int, float)) and pnr_timeout_s > 0):
+        raise ValueError(f"pnr_timeout_s {pnr_timeout_s!r}; expected a time > 0 s or None")
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2 ** 31:
         raise ValueError(f"seed {seed!r}; expected an integer 0 .. 2**31 - 1 (nextpnr's placement seed)")
     robot = robot if isinstance(robot, Robot) else load_robot(robot)
@@ -355,7 +374,7 @@ def hdl_report(robot: Robot | str | pathlib.Path, device: str = "25k", *, clock_
         fallback = work / f"{top}.v"
         fallback.write_text(verilog.convert(board, name=top, ports=component_ports(board)))
         result = run_flow(source, top, work, device=device, package=package, freq_mhz=clock_hz / 1e6, seed=seed,
-                          router=router, fallback_source=fallback)
+                          router=router, fallback_source=fallback, pnr_timeout_s=pnr_timeout_s)
     cycles = program.cycles_per_update()
     part = DEVICES[device]
     fits = all(result[key] <= (result["available"][key] or part.get(key, math.inf))

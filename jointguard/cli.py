@@ -102,7 +102,8 @@ def _cmd_hdl_report(args) -> int:
     from jointguard.host_tools.report import ReportError, hdl_report
     robot = _load_robot(args.robot)
     try:
-        report = hdl_report(robot, args.device, seed=args.seed, router=args.router, work_dir=args.work_dir)
+        report = hdl_report(robot, args.device, seed=args.seed, router=args.router, work_dir=args.work_dir,
+                            pnr_timeout_s=args.pnr_timeout)
     except ReportError as exc:                  # a tool failed: not the user's input (exit 1)
         print(f"jointguard: error: {exc}", file=sys.stderr)
         return 1
@@ -181,6 +182,8 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument("--seed", type=int, default=1, help="nextpnr placement seed (default 1)")
     report.add_argument("--router", default="router2", choices=("router1", "router2"),
                         help="nextpnr router: router2 (default, fast) or router1 (slower, often a little faster result)")
+    report.add_argument("--pnr-timeout", type=float, default=1800.0,
+                        help="stop nextpnr after this many seconds (default 1800; router2 can fail to converge)")
     report.add_argument("--work-dir", default=None,
                         help="keep the RTLIL, Verilog, netlist, logs and nextpnr's report here (default: a temporary directory)")
     report.add_argument("--json", action="store_true")
