@@ -8,8 +8,8 @@ program) inside a board-level wrapper (:class:`ImplementationTop`), synthesized 
 (:func:`parse_nextpnr_report`): utilization, Fmax and the critical path, named by the cells,
 nets and design signals it runs through.  Both tools are WebAssembly builds from PyPI; no
 system tool is used.  The design goes to Yosys as RTLIL, the netlist Amaranth makes its Verilog
-from (see :func:`hdl_report` for why not the Verilog).  It must not change the gateware: what
-it reports is the design ``hdl.export`` writes.
+from, and as that Verilog where Yosys mis-synthesizes the RTLIL (see :func:`run_flow`).  It must
+not change the gateware: what it reports is the design ``hdl.export`` writes.
 
 Why a wrapper: the pipeline's ports include the simulation taps (the engine's inputs, every
 residual, both register buses: about 200 pins for 2 joints, 850 for 6), more than the
