@@ -411,7 +411,8 @@ class QuadratureDecoder(wiring.Component):
                         m.d.sync += self.velocity.eq(0)
                 m.d.sync += [self.velocity_valid.eq(1), job.eq(IDLE)]
         # A capture (re)starts the job whatever its state: captures are a period apart, far
-        # longer than the job, so this only matters for an irregular capture.
+        # longer than the job, so this only matters for an irregular capture (one in the clock
+        # right after another would also see the stale flag from before SETUP updated it).
         with m.If(self.capture):
             # evaluated only here, at the capture: the free-running `now` feeds no other logic
             elapsed = modular(now - t_ref, self._stamp_bits)
