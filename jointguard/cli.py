@@ -102,8 +102,10 @@ def _cmd_hdl_report(args) -> int:
     from jointguard.host_tools.report import ReportError, hdl_report
     robot = _load_robot(args.robot)
     try:
-        report = hdl_report(robot, args.device, seed=args.seed, router=args.router, work_dir=args.work_dir,
-                            pnr_timeout_s=args.pnr_timeout)
+        # options not given keep hdl_report's defaults (one definition, in host_tools.report)
+        given = {key: value for key, value in (("device", args.device), ("seed", args.seed), ("router", args.router),
+                                               ("pnr_timeout_s", args.pnr_timeout)) if value is not None}
+        report = hdl_report(robot, work_dir=args.work_dir, **given)
     except ReportError as exc:                  # a tool failed: not the user's input (exit 1)
         print(f"jointguard: error: {exc}", file=sys.stderr)
         return 1
@@ -178,11 +180,11 @@ def _parser() -> argparse.ArgumentParser:
     export.set_defaults(func=_cmd_hdl_export)
     report = hdl_sub.add_parser("report", help="synthesize, place and route for ECP5; print utilization and Fmax")
     report.add_argument("--robot", required=True)
-    report.add_argument("--device", default="25k", choices=("25k", "45k", "85k"))
-    report.add_argument("--seed", type=int, default=1, help="nextpnr placement seed (default 1)")
-    report.add_argument("--router", default="router2", choices=("router1", "router2"),
-                        help="nextpnr router: router2 (default, fast) or router1 (slower, often a little faster result)")
-    report.add_argument("--pnr-timeout", type=float, default=1800.0,
+    report.add_argument("--device", help="ECP5 device: 25k (default, LFE5U-25F), 45k or 85k")
+    report.add_argument("--seed", type=int, help="nextpnr placement seed (default 1)")
+    report.add_argument("--router", help="nextpnr router: router2 (default, fast) or router1 (slower, often a "
+                                         "little faster result)")
+    report.add_argument("--pnr-timeout", type=float,
                         help="stop nextpnr after this many seconds (default 1800; router2 can fail to converge)")
     report.add_argument("--work-dir", default=None,
                         help="keep the RTLIL, Verilog, netlist, logs and nextpnr's report here (default: a temporary directory)")

@@ -68,6 +68,8 @@ def test_bad_robot_files_exit_2(capsys, tmp_path, mass, lower, upper, message):
     (["simulate", "--robot", "paper-2r", "--scenario", "free", "--duration", "-1"], "--duration"),
     (["hdl", "report", "--robot", "paper-2r", "--seed", "-3"], "seed -3; expected an integer 0 .. 2**31 - 1"),
     (["hdl", "report", "--robot", "nope"], "unknown robot 'nope'"),
+    (["hdl", "report", "--robot", "paper-2r", "--device", "12k"], "device '12k'; expected one of"),
+    (["hdl", "report", "--robot", "paper-2r", "--router", "router3"], "router 'router3'; expected one of"),
     (["hdl", "report", "--robot", "paper-2r", "--pnr-timeout", "0"], "pnr_timeout_s 0.0; expected a time > 0 s"),
 ])
 def test_bad_arguments_exit_2(capsys, argv, message):

@@ -5,13 +5,12 @@
 import time
 
 import pytest
-
-from jointguard.host_tools import report as report_module
 from amaranth.back import verilog
 from amaranth.hdl import Module, Signal
 from amaranth.lib import wiring
 from amaranth.lib.wiring import In, Out
 
+from jointguard.host_tools import report as report_module
 from jointguard.host_tools.report import (DEVICES, ReportError, hdl_report, parse_nextpnr_report, run_flow,
                                           write_rtlil)
 
@@ -140,6 +139,18 @@ def test_flow_synthesizes_the_fallback_on_conflicting_drivers(tmp_path, monkeypa
     assert result["synthesis"] == "read_verilog counter.v; synth_ecp5 -top counter"
     assert calls[1][-1].startswith("read_verilog counter.v;") and result["ffs"] >= 24 and result["meets_timing"]
     assert "conflicting drivers" in (tmp_path / "yosys_check_failed.log").read_text()
+
+
+def test_fallback_decided_on_all_findings(tmp_path, monkeypatch):
+    """Conflicting drivers listed after many other warnings (past what the error message carries)
+    still lead to the fallback."""
+    many = "".join(f"Warning: wire top.w{k} is used but has no driver.\n" for k in range(100))
+    _failing_first_yosys(monkeypatch, many + CONFLICT)
+    source = write_rtlil(_Counter(), tmp_path / "counter.il", "counter")
+    fallback = tmp_path / "counter.v"
+    fallback.write_text(verilog.convert(_Counter(), name="counter"))
+    result = run_flow(source, "counter", tmp_path, device="25k", fallback_source=fallback)
+    assert result["synthesis"].startswith("read_verilog counter.v;")
 
 
 def test_flow_without_fallback_reports_conflicting_drivers(tmp_path, monkeypatch):

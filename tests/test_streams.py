@@ -1,6 +1,5 @@
-"""Tests of host_tools/streams.py: the smooth motion starts at rest, its codes are the motion's
-counts and counts/s, and its currents are the inverse dynamics plus friction minus the
-external torque."""
+"""Tests of host_tools/streams.py: the smooth motion starts at rest, its counts and counts/s
+agree, and an external torque lowers the motor currents by exactly that torque."""
 
 import numpy as np
 
