@@ -12,6 +12,7 @@ from jointguard.hdl.frontend import SensorFrontEnd
 from jointguard.hdl.joint_control import ControlConfig, JointControl
 from jointguard.host_tools.compiler import compile_observer
 from jointguard.sim.robot import load_robot
+from jointguard.sim.observer_config import ObserverConfig
 
 CLOCK_HZ = 50e6
 UPDATE_HZ = 1000
@@ -49,9 +50,8 @@ def control_cycles(config) -> tuple[int, int]:
 def main():
     for name in ("paper-2r", "ur5"):
         robot = load_robot(name)
-        program = compile_observer(robot, 1.0 / UPDATE_HZ, friction_kind="stribeck", rest_friction="stiction")
-        observer_only = compile_observer(robot, 1.0 / UPDATE_HZ, friction_kind="stribeck", rest_friction="stiction",
-                                         gravity=False)
+        program = compile_observer(robot, ObserverConfig.for_robot(robot, update_hz=UPDATE_HZ, gain_per_s=10.0, friction_kind="stribeck", rest_friction="stiction"))
+        observer_only = compile_observer(robot, ObserverConfig.for_robot(robot, update_hz=UPDATE_HZ, gain_per_s=10.0, friction_kind="stribeck", rest_friction="stiction"), gravity=False)
         frontend = SensorFrontEnd.from_robot(robot, CLOCK_HZ, UPDATE_HZ)
         fe_cycles = round(frontend.sample_latency_s * CLOCK_HZ)
         config = ControlConfig.from_robot(robot, program, UPDATE_HZ, kp_nm_rad=100.0, kd_nm_s_rad=5.0)

@@ -21,6 +21,7 @@ from jointguard.host_tools.engine_sim import simulate_engine
 from jointguard.host_tools.streams import smooth_motion_codes
 from jointguard.sim.dynamics import Dynamics
 from jointguard.sim.robot import example_robot_data_dir, load_robot, robot_from_urdf
+from jointguard.sim.observer_config import ObserverConfig
 
 CLOCK_HZ = 50e6
 PERIOD_S = 1e-3
@@ -38,8 +39,7 @@ def main() -> None:
         for integration, kind, rest in product(("exact", "euler"), ("paper", "stribeck"), ("model", "stiction")):
             if (kind, rest) not in (("paper", "model"), ("stribeck", "stiction")):
                 continue
-            program = compile_observer(robot, PERIOD_S, integration=integration, friction_kind=kind,
-                                       rest_friction=rest, dynamics=dyn)
+            program = compile_observer(robot, ObserverConfig.for_robot(robot, update_hz=1 / PERIOD_S, gain_per_s=10.0, integration=integration, friction_kind=kind, rest_friction=rest), dynamics=dyn)
             stream = smooth_motion_codes(robot, dyn, args.updates, PERIOD_S, seed=1)
             model = BitExactObserver(program)
             start = time.perf_counter()

@@ -61,7 +61,7 @@ from amaranth.lib import data, wiring
 from amaranth.lib.wiring import In, Out
 
 from jointguard.hdl.qformat import ADC_CODE, CURRENT_A, GAIN_Q, OFFSET_A
-from jointguard.sim.ad7476 import AD7476_LIMITS
+from jointguard.board import AD7476_LIMITS
 
 __all__ = ["Ad7476Bus", "AdcSchedule", "Ad7476Sampler", "adc_current", "sensor_calibration",
            "OVERSAMPLING_RATIOS"]

@@ -33,7 +33,9 @@ register                 per joint  value
 ======================  =========  ==========================================================
 
 Values are truncated to the register's width; a write to a joint index >= n_joints is ignored.
-New ADC offsets and gains apply from the next period's correction.
+New ADC offsets and gains apply from the next period's correction.  ``read_register`` /
+``read_joint`` select a register whose value ``read_value`` shows in the same clock (sign-
+extended for the offset and gain): the register bus of the top (``hdl.top``) reads them back.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ from amaranth.hdl import Module, Signal, signed, unsigned
 from amaranth.lib import data, enum, stream, wiring
 from amaranth.lib.wiring import In, Out
 
+from jointguard.board import FPGA_CLOCK_HZ, VELOCITY_TIMEOUT_S
 from jointguard.hdl.adc import Ad7476Bus, Ad7476Sampler, OVERSAMPLING_RATIOS, sensor_calibration
 from jointguard.hdl.qformat import ADC_CODE, CURRENT_A, GAIN_Q, OFFSET_A, VELOCITY_CPS
 from jointguard.hdl.quadrature import (ILLEGAL_COUNT_BITS, EncoderSignature, IndexMode,
@@ -155,7 +158,7 @@ class SensorFrontEnd(wiring.Component):
 
     @staticmethod
     def check_parameters(n_joints, *, clock_hz, update_hz=DEFAULT_UPDATE_HZ, sample_hz=None, sclk_divider=None,
-                         position_widths=32, max_filter_length=63, filter_length=8, velocity_timeout_s=0.1,
+                         position_widths=32, max_filter_length=63, filter_length=8, velocity_timeout_s=VELOCITY_TIMEOUT_S,
                          offsets=None, gains=None, stuck_limit=0, index_mode=IndexMode.OFF) -> dict:
         """Validate the constructor arguments (ValueError names the value and the allowed range)
         and return the derived settings, without creating a component."""
@@ -216,7 +219,7 @@ class SensorFrontEnd(wiring.Component):
     def __init__(self, n_joints: int, *, clock_hz: float, update_hz: float = DEFAULT_UPDATE_HZ,
                  sample_hz: float | None = None, sclk_divider: int | None = None,
                  position_widths: int | Sequence[int] = 32, max_filter_length: int = 63,
-                 filter_length: int | Sequence[int] = 8, velocity_timeout_s: float = 0.1,
+                 filter_length: int | Sequence[int] = 8, velocity_timeout_s: float = VELOCITY_TIMEOUT_S,
                  offsets: int | Sequence[int] | None = None, gains: int | Sequence[int] | None = None,
                  stuck_limit: int = 0, index_mode: IndexMode | Sequence[IndexMode] = IndexMode.OFF,
                  src_loc_at: int = 0):
@@ -244,13 +247,16 @@ class SensorFrontEnd(wiring.Component):
             "encoder": In(EncoderSignature).array(n),
             "driven": In(n),
             "config": In(stream.Signature(ConfigWrite, always_ready=True)),
+            "read_register": In(FrontEndRegister),
+            "read_joint": In(unsigned(8)),
+            "read_value": Out(signed(32)),
             "update": Out(1),
             "samples": Out(stream.Signature(data.ArrayLayout(joint_sample_layout(w), n), always_ready=True)),
             "status": Out(data.ArrayLayout(joint_status_layout(w), n)),
         }, src_loc_at=1 + src_loc_at)
 
     @classmethod
-    def from_robot(cls, robot, clock_hz: float = 50e6, update_hz: float | None = None, **overrides):
+    def from_robot(cls, robot, clock_hz: float = FPGA_CLOCK_HZ, update_hz: float | None = None, **overrides):
         """The front end for a ``jointguard.sim.robot.Robot``.
 
         Position counter widths from :func:`position_width_for`; ADC offsets and gains from each
@@ -332,6 +338,18 @@ class SensorFrontEnd(wiring.Component):
                         m.d.sync += filters[j].eq(clipped)
                     with m.Case(FrontEndRegister.INDEX_MODE):
                         m.d.sync += modes[j].as_value().eq(value[:2])
+
+        with m.Switch(self.read_register):
+            with m.Case(FrontEndRegister.STUCK_LIMIT):
+                m.d.comb += self.read_value.eq(stuck_limit)
+            for reg, values in ((FrontEndRegister.ADC_OFFSET, offsets), (FrontEndRegister.ADC_GAIN, gains),
+                                (FrontEndRegister.FILTER_LENGTH, filters), (FrontEndRegister.INDEX_MODE, modes)):
+                with m.Case(reg):
+                    with m.Switch(self.read_joint):
+                        for j in range(n):
+                            with m.Case(j):
+                                value_j = values[j].as_value() if reg == FrontEndRegister.INDEX_MODE else values[j]
+                                m.d.comb += self.read_value.eq(value_j)
 
         # ------------------------------------------------------------------ ADC
         m.submodules.adc = adc = Ad7476Sampler(

@@ -24,10 +24,13 @@ Control law (joint j, one update; ``rnd(x, f)`` = round half up of x/2^f)
     τ   = clamp(τ, ±(2^32 − 1)·2^−20)
     i   = clamp(rnd(τ·inv_kt, 37), ±i_limit)     CURRENT_A; inv_kt = 1/(n·Tc) UQ4.28 A/(N·m)
 
-Reactions (registers ``contact_reaction``, ``collision_reaction``: :data:`REACTION_NAMES`)
------------------------------------------------------------------------------------------
-At ``start`` the flags that rose since the last update (``contact``/``collision``, any joint)
-are examined; a collision enters ``collision_reaction`` (unless it is "none") from tracking or
+    τ   = 0                "cut-torque" (and ``drive_enable`` low)
+
+Reactions (registers ``contact_reaction``, ``collision_reaction``, ``fault_reaction``: :data:`REACTION_NAMES`)
+--------------------------------------------------------------------------------------------------------------
+At ``start`` the flags that rose since the last update (``contact``/``collision``, any joint,
+and the ``fault`` input) are examined; a fault enters ``fault_reaction`` (unless it is "none")
+from any level but a fault reaction; a collision enters ``collision_reaction`` from tracking or
 from a contact reaction; a contact enters ``contact_reaction`` from tracking.  The reaction
 applies to every joint from the command of *this* update on: the first command computed after
 the engine latched the flag (no CPU or CAN in the path).  Entering a reaction drops the
@@ -37,10 +40,21 @@ reaction is active new segments are refused (``REFUSE_INHIBITED``).  Only ``reac
 leaves it: at the next update the trajectory holds the position measured then and tracking
 resumes (no jump).
 
+``drive_enable`` is low while the active reaction is "cut-torque", and already from the clock
+in which a flag (or ``fault``) rises whose reaction will be "cut-torque": the hardware stop, 2
+cycles after the crossing residual (the engine's CMP), with no CPU or CAN in the path.  Every
+other reaction keeps the drives enabled (zero-g must hold the arm up).
+
 Registers (``reg_address``/``reg_data``/``reg_write``; refused writes set ``reg_error``)
 ----------------------------------------------------------------------------------------
-address ``3·j + 0`` Kp, ``3·j + 1`` Kd, ``3·j + 2`` K_R of joint j (unsigned codes, 32/32/20
-bits); ``3·n`` contact_reaction, ``3·n + 1`` collision_reaction (0..3).
+The component's local port (the host reaches it through the top's register bus, whose map is
+``protocol.registers``; :meth:`ControlConfig.register_address` translates): address ``3·j + 0``
+Kp, ``3·j + 1`` Kd, ``3·j + 2`` K_R of joint j (unsigned codes, 32/32/20 bits); ``3·n``
+contact_reaction, ``3·n + 1`` collision_reaction, ``3·n + 2`` fault_reaction (0..4);
+``3·n + 3 + 4·j + k``: joint j's acceleration_limit (counts/s², 1..2^31−1), position_min,
+position_max (counts, signed), velocity_max (VELOCITY_CPS code, 1..2^31−1), k = 0..3: the
+trajectory's limits.  ``reg_status`` is the last write's ``protocol.registers.Status``;
+``reg_read_address`` → ``reg_read_data`` reads a register back (combinational).
 """
 
 from __future__ import annotations
@@ -52,11 +66,14 @@ from amaranth.hdl import Array, Const, Module, Mux, Signal, signed, unsigned
 from amaranth.lib import stream, wiring
 from amaranth.lib.wiring import In, Out
 
+from jointguard.protocol.registers import REACTION_NAMES, Status
+
 from .qformat import CURRENT_A, POSITION_COUNTS, VELOCITY_CPS, QFormat
 from .trajectory import SETPOINT_COUNTS, JointLimits, TrajectoryInterpolator, segment_layout
 
 __all__ = ["JointControl", "ControlConfig", "KP_FORMAT", "KD_FORMAT", "KR_FORMAT", "INV_KT_FORMAT", "TORQUE_NM",
-           "REACTION_NONE", "REACTION_STOP", "REACTION_ZERO_G", "REACTION_REFLEX", "REACTION_NAMES",
+           "REACTION_NONE", "REACTION_STOP", "REACTION_ZERO_G", "REACTION_REFLEX", "REACTION_CUT_TORQUE",
+           "REACTION_NAMES", "LEVEL_CONTACT", "LEVEL_COLLISION", "LEVEL_FAULT",
            "POSITION_ERROR_LIMIT"]
 
 #: Position gain, N·m per count, UQ4.28.
@@ -72,8 +89,14 @@ TORQUE_NM = QFormat(12, 20)
 #: |e| clamp, SETPOINT_COUNTS code (2^23 counts).
 POSITION_ERROR_LIMIT = (1 << 39) - 1
 
-REACTION_NONE, REACTION_STOP, REACTION_ZERO_G, REACTION_REFLEX = range(4)
-REACTION_NAMES = ("none", "stop", "zero-g", "reflex")
+REACTION_NONE, REACTION_STOP, REACTION_ZERO_G, REACTION_REFLEX, REACTION_CUT_TORQUE = range(len(REACTION_NAMES))
+#: ``reaction_level`` codes (``protocol.registers.REACTION_LEVELS``).
+LEVEL_CONTACT, LEVEL_COLLISION, LEVEL_FAULT = 1, 2, 3
+#: Local register slots of a joint's trajectory limits (after the three reactions).
+LIMIT_REGISTERS = ("acceleration_limit", "position_min", "position_max", "velocity_max")
+_GAIN_REGISTERS = ("kp", "kd", "kr")
+_REACTION_REGISTERS = ("contact_reaction", "collision_reaction", "fault_reaction")
+_LIMIT_FIELDS = ("acceleration_max", "position_min", "position_max", "velocity_max")
 _MUL = 42
 
 
@@ -102,10 +125,12 @@ class ControlConfig:
     kd_init: tuple
     kr_init: tuple
     reaction_init: tuple = (REACTION_NONE, REACTION_ZERO_G)
+    fault_reaction_init: int = REACTION_STOP
 
     @classmethod
     def from_robot(cls, robot, program, update_hz: int, *, kp_nm_rad=None, kd_nm_s_rad=None, reflex_gain=1.0,
-                   contact_reaction="none", collision_reaction="zero-g", acceleration_limit_rad_s2=20.0):
+                   contact_reaction="none", collision_reaction="zero-g", fault_reaction="stop",
+                   acceleration_limit_rad_s2=20.0):
         """Constants from ``robot`` and its compiled observer ``program`` (``gravity=True``);
         gains in physical units (per joint or scalar), converted to the register codes."""
         if program.gravity_format is None:
@@ -129,15 +154,76 @@ class ControlConfig:
             kp_init=tuple(KP_FORMAT.to_int(k / c, what="Kp (N·m/count)") for k, c in zip(kp, to_counts)),
             kd_init=tuple(KD_FORMAT.to_int(k / c, what="Kd (N·m·s/count)") for k, c in zip(kd, to_counts)),
             kr_init=tuple(KR_FORMAT.to_int(k, what="K_R") for k in kr),
-            reaction_init=(REACTION_NAMES.index(contact_reaction), REACTION_NAMES.index(collision_reaction)))
+            reaction_init=(_reaction_code(contact_reaction), _reaction_code(collision_reaction)),
+            fault_reaction_init=_reaction_code(fault_reaction))
+
+    @property
+    def register_count(self) -> int:
+        """Local register addresses 0 .. register_count − 1 (module docstring)."""
+        return 3 * self.n + 3 + len(LIMIT_REGISTERS) * self.n
+
+    def register_address(self, name: str, joint: int | None = None) -> int:
+        """Local address of register ``name`` (of ``joint`` for the per-joint ones)."""
+        if name in _REACTION_REGISTERS:
+            return 3 * self.n + _REACTION_REGISTERS.index(name)
+        if not (isinstance(joint, int) and 0 <= joint < self.n):
+            raise ValueError(f"control register {name} needs a joint 0..{self.n - 1}, got {joint!r}")
+        if name in _GAIN_REGISTERS:
+            return 3 * joint + _GAIN_REGISTERS.index(name)
+        if name in LIMIT_REGISTERS:
+            return 3 * self.n + 3 + len(LIMIT_REGISTERS) * joint + LIMIT_REGISTERS.index(name)
+        raise ValueError(f"control register {name!r}; expected one of "
+                         f"{', '.join(_GAIN_REGISTERS + _REACTION_REGISTERS + LIMIT_REGISTERS)}")
+
+    def register_kind(self, address: int) -> tuple[str, int | None]:
+        """``(name, joint)`` of a local address (ValueError for an unknown address)."""
+        n = self.n
+        if 0 <= address < 3 * n:
+            return _GAIN_REGISTERS[address % 3], address // 3
+        if 3 * n <= address < 3 * n + 3:
+            return _REACTION_REGISTERS[address - 3 * n], None
+        if 3 * n + 3 <= address < self.register_count:
+            k = address - 3 * n - 3
+            return LIMIT_REGISTERS[k % len(LIMIT_REGISTERS)], k // len(LIMIT_REGISTERS)
+        raise ValueError(f"control register address {address}; expected 0..{self.register_count - 1}")
+
+    @staticmethod
+    def register_range(name: str) -> tuple[int, int]:
+        """Writable code range of register ``name`` (signed for the position limits)."""
+        if name in _GAIN_REGISTERS:
+            return 0, (KP_FORMAT, KD_FORMAT, KR_FORMAT)[_GAIN_REGISTERS.index(name)].max_int
+        if name in _REACTION_REGISTERS:
+            return 0, len(REACTION_NAMES) - 1
+        if name in ("position_min", "position_max"):
+            return POSITION_COUNTS.min_int, POSITION_COUNTS.max_int
+        if name in ("acceleration_limit", "velocity_max"):
+            return 1, (1 << 31) - 1
+        raise ValueError(f"control register {name!r}")
 
     def register_max(self, address: int) -> int:
         """Largest writable code at ``address`` (ValueError for an unknown address)."""
-        if 0 <= address < 3 * self.n:
-            return (KP_FORMAT, KD_FORMAT, KR_FORMAT)[address % 3].max_int
-        if address in (3 * self.n, 3 * self.n + 1):
-            return len(REACTION_NAMES) - 1
-        raise ValueError(f"control register address {address}; expected 0..{3 * self.n + 1}")
+        return self.register_range(self.register_kind(address)[0])[1]
+
+    def register_init(self, name: str, joint: int | None = None) -> int:
+        """Reset code of register ``name``."""
+        if name in _GAIN_REGISTERS:
+            return (self.kp_init, self.kd_init, self.kr_init)[_GAIN_REGISTERS.index(name)][joint]
+        if name in _REACTION_REGISTERS:
+            return (*self.reaction_init, self.fault_reaction_init)[_REACTION_REGISTERS.index(name)]
+        self.register_address(name, joint)          # checks name and joint
+        return getattr(self.limits[joint], _LIMIT_FIELDS[LIMIT_REGISTERS.index(name)])
+
+    @property
+    def cycles_bound(self) -> int:
+        """Upper bound of ``start`` → ``done`` (clocks): the trajectory (at most 47 per joint,
+        a starting segment's division included) and the loop (6 per joint), plus the hand-overs."""
+        return 53 * self.n + 8
+
+
+def _reaction_code(name: str) -> int:
+    if name not in REACTION_NAMES:
+        raise ValueError(f"reaction {name!r}; expected one of {', '.join(REACTION_NAMES)}")
+    return REACTION_NAMES.index(name)
 
 
 def _rnd(x, f):
@@ -172,13 +258,19 @@ class JointControl(wiring.Component):
         The engine's latched flags.
     reaction_reset : In(1)
         Leave the reaction (applied at the next update).
-    reg_address : In(8), reg_data : In(32), reg_write : In(1); reg_error : Out(1)
+    fault : In(1)
+        External fault (e.g. the CAN heartbeat lost); its rising edge enters ``fault_reaction``.
+    reg_address : In(8), reg_data : In(32), reg_write : In(1); reg_error : Out(1), reg_status : Out(3)
+    reg_read_address : In(8), reg_read_data : Out(32)
+        Local register port (module docstring).
+    drive_enable : Out(1)
+        Low for the "cut-torque" reaction (module docstring).
     current_command : Out(CURRENT_A).array(n)
         Motor current commands (A), valid at ``done``.
     position_setpoint : Out(SETPOINT_COUNTS).array(n), velocity_setpoint : Out(VELOCITY_CPS).array(n)
-    reaction : Out(2), reaction_level : Out(2)
+    reaction : Out(3), reaction_level : Out(2)
         Active reaction (:data:`REACTION_NAMES`, 0 = tracking) and what caused it (1 contact,
-        2 collision).
+        2 collision, 3 fault).
     busy : Out(1), done : Out(1)
     """
 
@@ -188,6 +280,11 @@ class JointControl(wiring.Component):
                              "expected <= 60 and >= 4")
         if len(config.limits) != config.n or len(config.inv_kt) != config.n:
             raise ValueError(f"config for {config.n} joints has {len(config.limits)} limits, {len(config.inv_kt)} gains")
+        if config.register_count > 256:
+            raise ValueError(f"{config.n} joints need {config.register_count} local registers; the port has 256")
+        for code in (*config.reaction_init, config.fault_reaction_init):
+            if not 0 <= code < len(REACTION_NAMES):
+                raise ValueError(f"reaction code {code}; expected 0..{len(REACTION_NAMES) - 1} ({REACTION_NAMES})")
         self.config = config
         n, w = config.n, config.word_width
         self.trajectory = TrajectoryInterpolator(config.limits, config.update_hz)
@@ -204,14 +301,19 @@ class JointControl(wiring.Component):
             "contact": In(n),
             "collision": In(n),
             "reaction_reset": In(1),
+            "fault": In(1),
             "reg_address": In(8),
             "reg_data": In(32),
             "reg_write": In(1),
             "reg_error": Out(1),
+            "reg_status": Out(3),
+            "reg_read_address": In(8),
+            "reg_read_data": Out(32),
+            "drive_enable": Out(1),
             "current_command": Out(CURRENT_A.shape()).array(n),
             "position_setpoint": Out(SETPOINT_COUNTS.shape()).array(n),
             "velocity_setpoint": Out(VELOCITY_CPS.shape()).array(n),
-            "reaction": Out(2),
+            "reaction": Out(3),
             "reaction_level": Out(2),
             "busy": Out(1),
             "done": Out(1),
@@ -230,44 +332,62 @@ class JointControl(wiring.Component):
                          traj.hold_position[j].eq(self.position[j])]
 
         # ---------------------------------------------------------------- registers
-        kp = Array(Signal(unsigned(32), name=f"kp{j}", init=cfg.kp_init[j]) for j in range(n))
-        kd = Array(Signal(unsigned(32), name=f"kd{j}", init=cfg.kd_init[j]) for j in range(n))
-        kr = Array(Signal(unsigned(20), name=f"kr{j}", init=cfg.kr_init[j]) for j in range(n))
-        contact_reaction = Signal(2, init=cfg.reaction_init[0])
-        collision_reaction = Signal(2, init=cfg.reaction_init[1])
+        storage = {}
+        for address in range(cfg.register_count):
+            name, joint = cfg.register_kind(address)
+            low, high = cfg.register_range(name)
+            shape = signed(32) if low < 0 else unsigned(max(1, high.bit_length()))
+            storage[address] = Signal(shape, name=name if joint is None else f"{name}{joint}",
+                                      init=cfg.register_init(name, joint))
+        kp = Array(storage[cfg.register_address("kp", j)] for j in range(n))
+        kd = Array(storage[cfg.register_address("kd", j)] for j in range(n))
+        kr = Array(storage[cfg.register_address("kr", j)] for j in range(n))
+        contact_reaction = storage[cfg.register_address("contact_reaction")]
+        collision_reaction = storage[cfg.register_address("collision_reaction")]
+        fault_reaction = storage[cfg.register_address("fault_reaction")]
+        for j in range(n):
+            for name, port in zip(LIMIT_REGISTERS, (traj.acceleration_max, traj.position_min, traj.position_max,
+                                                    traj.velocity_max)):
+                m.d.comb += port[j].eq(storage[cfg.register_address(name, j)])
         with m.If(self.reg_write):
-            for j in range(n):
-                for slot, (reg, fmt) in enumerate(((kp, KP_FORMAT), (kd, KD_FORMAT), (kr, KR_FORMAT))):
-                    with m.If(self.reg_address == 3 * j + slot):
-                        with m.If(self.reg_data <= fmt.max_int):
-                            m.d.sync += reg[j].eq(self.reg_data)
+            with m.Switch(self.reg_address):
+                for address, reg in storage.items():
+                    low, high = cfg.register_range(cfg.register_kind(address)[0])
+                    with m.Case(address):
+                        data = self.reg_data.as_signed() if low < 0 else self.reg_data
+                        with m.If((data >= low) & (data <= high)):
+                            m.d.sync += [reg.eq(data), self.reg_status.eq(Status.OK)]
                         with m.Else():
-                            m.d.sync += self.reg_error.eq(1)
-            for address, reg in ((3 * n, contact_reaction), (3 * n + 1, collision_reaction)):
-                with m.If(self.reg_address == address):
-                    with m.If(self.reg_data <= 3):
-                        m.d.sync += reg.eq(self.reg_data)
-                    with m.Else():
-                        m.d.sync += self.reg_error.eq(1)
-            with m.If(self.reg_address > 3 * n + 1):
-                m.d.sync += self.reg_error.eq(1)
+                            m.d.sync += [self.reg_error.eq(1), self.reg_status.eq(Status.OUT_OF_RANGE)]
+                with m.Default():
+                    m.d.sync += [self.reg_error.eq(1), self.reg_status.eq(Status.BAD_ADDRESS)]
+        with m.Switch(self.reg_read_address):
+            for address, reg in storage.items():
+                with m.Case(address):
+                    m.d.comb += self.reg_read_data.eq(reg)
 
         # ---------------------------------------------------------------- reactions
         prev_contact = Signal(n)
         prev_collision = Signal(n)
+        prev_fault = Signal()
         resume = Signal()
         with m.If(self.reaction_reset):
             m.d.sync += resume.eq(1)
         rose_contact = (self.contact & ~prev_contact).any()
         rose_collision = (self.collision & ~prev_collision).any()
+        rose_fault = self.fault & ~prev_fault
         enter = Signal()
-        enter_code = Signal(2)
+        enter_code = Signal(3)
         enter_level = Signal(2)
-        with m.If(rose_collision & (collision_reaction != REACTION_NONE) & (self.reaction_level != 2)):
-            m.d.comb += [enter.eq(1), enter_code.eq(collision_reaction), enter_level.eq(2)]
+        with m.If(rose_fault & (fault_reaction != REACTION_NONE) & (self.reaction_level != LEVEL_FAULT)):
+            m.d.comb += [enter.eq(1), enter_code.eq(fault_reaction), enter_level.eq(LEVEL_FAULT)]
+        with m.Elif(rose_collision & (collision_reaction != REACTION_NONE) & (self.reaction_level < LEVEL_COLLISION)):
+            m.d.comb += [enter.eq(1), enter_code.eq(collision_reaction), enter_level.eq(LEVEL_COLLISION)]
         with m.Elif(rose_contact & (contact_reaction != REACTION_NONE) & (self.reaction_level == 0)):
-            m.d.comb += [enter.eq(1), enter_code.eq(contact_reaction), enter_level.eq(1)]
+            m.d.comb += [enter.eq(1), enter_code.eq(contact_reaction), enter_level.eq(LEVEL_CONTACT)]
         m.d.comb += traj.inhibit.eq(self.reaction != REACTION_NONE)
+        m.d.comb += self.drive_enable.eq(~((self.reaction == REACTION_CUT_TORQUE) |
+                                           (enter & (enter_code == REACTION_CUT_TORQUE))))
 
         # ---------------------------------------------------------------- loop datapath
         j = Signal(range(n + 1))
@@ -299,7 +419,7 @@ class JointControl(wiring.Component):
             with m.State("IDLE"):
                 with m.If(self.start):
                     m.d.sync += [prev_contact.eq(self.contact), prev_collision.eq(self.collision),
-                                 traj.start.eq(1), j.eq(0)]
+                                 prev_fault.eq(self.fault), traj.start.eq(1), j.eq(0)]
                     with m.If(enter):
                         m.d.sync += [self.reaction.eq(enter_code), self.reaction_level.eq(enter_level),
                                      traj.abort.eq(1), resume.eq(0)]
@@ -341,6 +461,8 @@ class JointControl(wiring.Component):
                         m.d.comb += total.eq(g20)
                     with m.Case(REACTION_REFLEX):
                         m.d.comb += total.eq(g20 + tau_r)
+                    with m.Case(REACTION_CUT_TORQUE):
+                        m.d.comb += total.eq(0)
                     with m.Default():
                         m.d.comb += total.eq(g20 + tau_p)
                 m.d.sync += tau.eq(Mux(total > tmax, tmax, Mux(total < -tmax, -tmax, total)))

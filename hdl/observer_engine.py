@@ -41,13 +41,17 @@ from amaranth.lib import data, wiring
 from amaranth.lib.memory import Memory
 from amaranth.lib.wiring import In, Out
 
+from jointguard.protocol.registers import Status
+
+from .isa import Opcode, Space
 from .qformat import CURRENT_A, POSITION_COUNTS, VELOCITY_CPS
 from .sincos import SinCos
 
 __all__ = ["ObserverEngine", "instruction_layout", "encode_program", "REG_OK", "REG_BAD_ADDRESS",
            "REG_OUT_OF_RANGE"]
 
-REG_OK, REG_BAD_ADDRESS, REG_OUT_OF_RANGE = 0, 1, 2
+#: Register-write status codes: the register bus's (``protocol.registers.Status``).
+REG_OK, REG_BAD_ADDRESS, REG_OUT_OF_RANGE = Status.OK, Status.BAD_ADDRESS, Status.OUT_OF_RANGE
 
 
 def _bits(count: int) -> int:
@@ -59,11 +63,11 @@ def instruction_layout(program) -> data.StructLayout:
     n = program.n_dof
     index_bits = _bits(max(program.register_count, len(program.params), len(program.inputs)))
     return data.StructLayout({
-        "op": unsigned(4),
+        "op": Opcode,
         "dst": unsigned(_bits(program.register_count)),
-        "a_space": unsigned(2),
+        "a_space": Space,
         "a_index": unsigned(index_bits),
-        "b_space": unsigned(2),
+        "b_space": Space,
         "b_index": unsigned(index_bits),
         "la": unsigned(7),
         "lb": unsigned(7),
@@ -118,6 +122,9 @@ class ObserverEngine(wiring.Component):
         unknown address or of a code outside the register's range is refused: the register keeps
         its value, ``reg_error`` latches and ``reg_status`` says why (1 address, 2 range).
     reg_error : Out(1), reg_status : Out(2)
+    reg_read_address : In(range(2**k)), reg_read_data : Out(signed(W))
+        Run-time register read (a third read port of the parameter RAM): ``reg_read_data`` is
+        the register at ``reg_read_address`` of the previous clock.
     residual : Out(signed(W)).array(n)
         Residual r per joint, ``program.residual_format`` (N·m), updated as each is computed.
     contact, collision : Out(n)
@@ -150,6 +157,8 @@ class ObserverEngine(wiring.Component):
             "reg_write": In(1),
             "reg_error": Out(1),
             "reg_status": Out(2),
+            "reg_read_address": In(unsigned(_bits(len(program.params)) + 1)),
+            "reg_read_data": Out(signed(w)),
             "residual": Out(signed(w)).array(n),
             "contact": Out(n),
             "collision": Out(n),
@@ -181,6 +190,8 @@ class ObserverEngine(wiring.Component):
         reg_b = regfile.read_port(transparent_for=(reg_wr,))
         m.submodules.params = params = Memory(shape=signed(w), depth=len(prog.params), init=prog.initial_params())
         par_a, par_b, par_wr = params.read_port(), params.read_port(), params.write_port()
+        par_host = params.read_port()
+        m.d.comb += [par_host.addr.eq(self.reg_read_address), self.reg_read_data.eq(par_host.data)]
         m.submodules.sincos = sincos = SinCos(prog.cordic)
 
         inputs = [Signal(signed(w), name=f"in{k}") for k in range(3 * n)]
@@ -223,7 +234,7 @@ class ObserverEngine(wiring.Component):
         ]
 
         def select(space, reg, par, inp):
-            return Mux(space == 0, reg, Mux(space == 1, par, inp))
+            return Mux(space == Space.REG, reg, Mux(space == Space.PARAM, par, inp))
 
         # operand stage: the selected operands and their left shifts, registered (cuts the
         # block-RAM read off the multiplier and the adders)
@@ -254,17 +265,15 @@ class ObserverEngine(wiring.Component):
         m.d.comb += a_mag.eq(Mux(a_sh < 0, -a_sh, a_sh))
         other = Signal(signed(xw))                              # every result but the product
         with m.Switch(ir.op):
-            with m.Case(1):                                     # ADD
+            with m.Case(Opcode.ADD):
                 m.d.comb += other.eq(a_sh + b_sh)
-            with m.Case(2):                                     # SUB
+            with m.Case(Opcode.SUB):
                 m.d.comb += other.eq(a_sh - b_sh)
-            with m.Case(3):                                     # CLAMP
+            with m.Case(Opcode.CLAMP):
                 m.d.comb += other.eq(Mux(a_sh > b_sh, b_sh, Mux(a_sh < -b_sh, -b_sh, a_sh)))
-            with m.Case(4):                                     # DEADZONE
-                m.d.comb += other.eq(Mux(a_mag > b_sh, a_sh, 0))
-            with m.Case(5):                                     # SGNSEL
+            with m.Case(Opcode.SGNSEL):
                 m.d.comb += other.eq(Mux(a > 0, b_sh, Mux(a < 0, -b_sh, 0)))
-            with m.Case(9):                                     # CSEL
+            with m.Case(Opcode.CSEL):
                 m.d.comb += other.eq(Mux(condition, a_sh, b_sh))
             with m.Default():                                   # CMP, TEST: no value
                 m.d.comb += other.eq(0)
@@ -336,13 +345,13 @@ class ObserverEngine(wiring.Component):
                 m.d.comb += self.busy.eq(1)
                 m.d.sync += [x.eq(other), pp_hh.eq(a_hi * b_hi), pp_hl.eq(a_hi * b_lo), pp_lh.eq(a_lo * b_hi),
                              pp_ll.eq(a_lo * b_lo)]
-                with m.If((ir.op == 0) | (ir.op == 7)):         # MUL, SINCOS: sum the product first
+                with m.If((ir.op == Opcode.MUL) | (ir.op == Opcode.SINCOS)):   # sum the product first
                     m.next = "MULSUM"
-                with m.Elif(ir.op == 6):                        # CMP: the flag, at once
+                with m.Elif(ir.op == Opcode.CMP):                              # the flag, at once
                     with m.If(a_mag > b_sh):
                         m.d.sync += flags.eq(flags | (Const(1, 2 * n) << ir.flag))
                     m.next = "SKIP"
-                with m.Elif(ir.op == 8):                        # TEST: the condition bit
+                with m.Elif(ir.op == Opcode.TEST):                             # the condition bit
                     m.d.sync += condition.eq(a_mag > b_sh)
                     m.next = "SKIP"
                 with m.Else():
@@ -350,7 +359,7 @@ class ObserverEngine(wiring.Component):
             with m.State("MULSUM"):
                 m.d.comb += self.busy.eq(1)
                 m.d.sync += x.eq(product)
-                with m.If(ir.op == 7):
+                with m.If(ir.op == Opcode.SINCOS):
                     m.next = "SINCOS_START"
                 with m.Else():
                     m.next = "WRITE"

@@ -129,6 +129,11 @@ class TrajectoryInterpolator(wiring.Component):
         Reason code of the last segment (``REFUSE_*``); one-clock pulses.
     inhibit : In(1)
         Refuse every segment (:data:`REFUSE_INHIBITED`): a reaction is active.
+    position_min, position_max : In(ArrayLayout(signed(32), n)), velocity_max, acceleration_max :
+        In(ArrayLayout(unsigned(32), n))
+        The limits segments are checked against (counts; VELOCITY_CPS code; counts/s²); they
+        reset to ``limits`` (undriven: those constants; ``hdl.joint_control`` drives them from
+        its registers).
     start : In(1), abort : In(1), hold_position : In(POSITION_COUNTS).array(n)
         Compute this update's setpoints; with ``abort`` first drop all segments and hold
         ``hold_position``.
@@ -161,6 +166,11 @@ class TrajectoryInterpolator(wiring.Component):
             "refused": Out(1),
             "accepted": Out(1),
             "inhibit": In(1),
+            "position_min": In(data.ArrayLayout(signed(32), n), init=[lim.position_min for lim in limits]),
+            "position_max": In(data.ArrayLayout(signed(32), n), init=[lim.position_max for lim in limits]),
+            "velocity_max": In(data.ArrayLayout(unsigned(32), n), init=[lim.velocity_max for lim in limits]),
+            "acceleration_max": In(data.ArrayLayout(unsigned(32), n),
+                                   init=[lim.acceleration_max for lim in limits]),
             "start": In(1),
             "abort": In(1),
             "hold_position": In(POSITION_COUNTS.shape()).array(n),
@@ -200,10 +210,10 @@ class TrajectoryInterpolator(wiring.Component):
         seg = self.segment.payload
         m.d.comb += self.segment.ready.eq(~self.busy & ~self.start)
         m.d.sync += [self.refused.eq(0), self.accepted.eq(0)]
-        pos_min = Array(Const(lim.position_min, signed(32)) for lim in self.limits)
-        pos_max = Array(Const(lim.position_max, signed(32)) for lim in self.limits)
-        v_max = Array(Const(lim.velocity_max, unsigned(32)) for lim in self.limits)
-        a_max = Array(Const(lim.acceleration_max, unsigned(32)) for lim in self.limits)
+        pos_min = Array(self.position_min[jj] for jj in range(n))
+        pos_max = Array(self.position_max[jj] for jj in range(n))
+        v_max = Array(self.velocity_max[jj] for jj in range(n))
+        a_max = Array(self.acceleration_max[jj] for jj in range(n))
         jsel = Signal(range(max(n, 2)))
         m.d.comb += jsel.eq(Mux(seg.joint < n, seg.joint, 0))
         origin = Signal(signed(32))

@@ -27,13 +27,15 @@ import numpy as np
 from jointguard.hdl.qformat import CURRENT_A, POSITION_COUNTS, VELOCITY_CPS, FixedPointRangeError
 from jointguard.hdl.sincos import cordic_sincos
 
-from .compiler import PARAM_KINDS, ObserverProgram, Opcode, Space
+from jointguard.hdl.isa import NO_WRITE, Opcode, Space
+# the engine's register-write status codes (``reg_status``: the register bus's)
+from jointguard.hdl.observer_engine import REG_BAD_ADDRESS, REG_OK, REG_OUT_OF_RANGE
+
+from .program import PARAM_KINDS, ObserverProgram
 
 __all__ = ["ObserverOutputs", "BitExactObserver", "ProgramFloatObserver", "round_shift",
            "REG_OK", "REG_BAD_ADDRESS", "REG_OUT_OF_RANGE"]
 
-#: Register-write status codes (also the engine's ``reg_status`` output).
-REG_OK, REG_BAD_ADDRESS, REG_OUT_OF_RANGE = 0, 1, 2
 
 
 def round_shift(value: int, shift: int) -> int:
@@ -120,10 +122,6 @@ def _generate(program: ObserverProgram):
             lines.append(f"    _x = {sh(a, ins.la)}; _b = {sh(b, ins.lb)}")
             lines.append("    _x = _b if _x > _b else (-_b if _x < -_b else _x)")
             lines.append(f"    {d} = {rounded('_x', ins.shift)}")
-        elif op == Opcode.DEADZONE:
-            lines.append(f"    _x = {sh(a, ins.la)}")
-            lines.append(f"    _x = _x if abs(_x) > {sh(b, ins.lb)} else 0")
-            lines.append(f"    {d} = {rounded('_x', ins.shift)}")
         elif op == Opcode.SGNSEL:
             lines.append(f"    _b = {sh(b, ins.lb)}")
             lines.append(f"    _x = _b if {a} > 0 else (-_b if {a} < 0 else 0)")
@@ -139,7 +137,7 @@ def _generate(program: ObserverProgram):
             written.add(ins.dst + 1)
         else:  # pragma: no cover - the opcode set is closed
             raise ValueError(f"unknown opcode {op}")
-        if op not in Opcode.NO_WRITE:
+        if op not in NO_WRITE:
             written.add(ins.dst)
         if ins.export:
             lines.append(f"    out[{ins.export - 1}] = {d}")
@@ -300,8 +298,6 @@ class BitExactObserver:
                     x = xa - xb
                 elif op == Opcode.CLAMP:
                     x = max(-xb, min(xb, xa))
-                elif op == Opcode.DEADZONE:
-                    x = xa if abs(xa) > xb else 0
                 elif op == Opcode.SGNSEL:
                     x = xb if a > 0 else (-xb if a < 0 else 0)
                 elif op == Opcode.CSEL:
@@ -318,7 +314,7 @@ class BitExactObserver:
                         raise FixedPointRangeError(f"instruction {k}: ALU operand {v} exceeds {prog.alu_width} bits")
             if not -alu_limit <= x < alu_limit:
                 raise FixedPointRangeError(f"instruction {k}: ALU value {x} exceeds {prog.alu_width} bits")
-            if op in Opcode.NO_WRITE:
+            if op in NO_WRITE:
                 continue
             d = round_shift(x, ins.shift)
             if op == Opcode.SINCOS:

@@ -17,9 +17,13 @@ reset, and (6) the admittance reaction is not in hardware.
 
 from __future__ import annotations
 
-from jointguard.hdl.joint_control import (INV_KT_FORMAT, KD_FORMAT, KP_FORMAT, KR_FORMAT, POSITION_ERROR_LIMIT,
-                                          REACTION_NONE, REACTION_REFLEX, REACTION_ZERO_G, TORQUE_NM, ControlConfig,
-                                          align)
+from dataclasses import replace
+
+from jointguard.hdl.joint_control import (INV_KT_FORMAT, KD_FORMAT, KP_FORMAT, KR_FORMAT, LEVEL_COLLISION,
+                                          LEVEL_CONTACT, LEVEL_FAULT, LIMIT_REGISTERS, POSITION_ERROR_LIMIT,
+                                          REACTION_CUT_TORQUE, REACTION_NONE, REACTION_REFLEX, REACTION_ZERO_G,
+                                          TORQUE_NM, ControlConfig, align)
+from jointguard.protocol.registers import Status
 from jointguard.hdl.trajectory import (ACCEL_PEAK_Q16, REFUSE_ACCELERATION, REFUSE_DURATION, REFUSE_INHIBITED,
                                        REFUSE_JOINT, REFUSE_NONE, REFUSE_POSITION, REFUSE_QUEUE_FULL,
                                        REFUSE_VELOCITY)
@@ -52,7 +56,7 @@ class BitExactTrajectory:
     """
 
     def __init__(self, limits, update_hz: int):
-        self.limits = tuple(limits)
+        self.limits = list(limits)
         self.update_hz = int(update_hz)
         self.n = len(self.limits)
         self.joints = [_Joint() for _ in range(self.n)]
@@ -149,34 +153,72 @@ class BitExactJointControl:
         self.trajectory = BitExactTrajectory(config.limits, config.update_hz)
         self.kp, self.kd, self.kr = list(config.kp_init), list(config.kd_init), list(config.kr_init)
         self.contact_reaction, self.collision_reaction = config.reaction_init
+        self.fault_reaction = config.fault_reaction_init
         self.reaction = REACTION_NONE
         self.reaction_level = 0
         self.reg_error = False
-        self._prev = (0, 0)
+        self.reg_status = Status.OK
+        self._prev = (0, 0, False)
         self._resume = False
         self.current_command = [0] * n
         self.updates = 0
 
     # ----------------------------------------------------------------- host side
     def write_register(self, address: int, code: int) -> bool:
-        """Register write as the HDL port: refused (False, ``reg_error``) if unknown or too large."""
-        n = self.n
-        code = int(code) & 0xFFFFFFFF
+        """Register write as the HDL's local port (``hdl.joint_control`` module docstring):
+        refused (False, ``reg_error``, ``reg_status``) if unknown or out of range."""
         try:
-            top = self.config.register_max(address)
+            name, joint = self.config.register_kind(address)
         except ValueError:
-            self.reg_error = True
+            self.reg_error, self.reg_status = True, Status.BAD_ADDRESS
             return False
-        if code > top:
-            self.reg_error = True
+        low, high = self.config.register_range(name)
+        code = int(code) & 0xFFFFFFFF
+        if low < 0 and code >> 31:
+            code -= 1 << 32
+        if not low <= code <= high:
+            self.reg_error, self.reg_status = True, Status.OUT_OF_RANGE
             return False
-        if address < 3 * n:
-            (self.kp, self.kd, self.kr)[address % 3][address // 3] = code
-        elif address == 3 * n:
-            self.contact_reaction = code
+        self.reg_status = Status.OK
+        if name in ("kp", "kd", "kr"):
+            getattr(self, name)[joint] = code
+        elif name in LIMIT_REGISTERS:
+            field = {"acceleration_limit": "acceleration_max"}.get(name, name)
+            limits = self.trajectory.limits
+            limits[joint] = replace(limits[joint], **{field: code})
         else:
-            self.collision_reaction = code
+            setattr(self, name, code)
         return True
+
+    def read_register(self, address: int) -> int:
+        """The code at a local address (ValueError for an unknown one)."""
+        name, joint = self.config.register_kind(address)
+        if name in ("kp", "kd", "kr"):
+            return getattr(self, name)[joint]
+        if name in LIMIT_REGISTERS:
+            field = {"acceleration_limit": "acceleration_max"}.get(name, name)
+            return getattr(self.trajectory.limits[joint], field)
+        return getattr(self, name)
+
+    def entering(self, contact: int, collision: int, fault: bool = False):
+        """``(reaction, level)`` the next update enters for these flags and fault input (the
+        rises since the last update), or None."""
+        rose_contact = bool(contact & ~self._prev[0])
+        rose_collision = bool(collision & ~self._prev[1])
+        rose_fault = bool(fault) and not self._prev[2]
+        if rose_fault and self.fault_reaction != REACTION_NONE and self.reaction_level != LEVEL_FAULT:
+            return self.fault_reaction, LEVEL_FAULT
+        if rose_collision and self.collision_reaction != REACTION_NONE and self.reaction_level < LEVEL_COLLISION:
+            return self.collision_reaction, LEVEL_COLLISION
+        if rose_contact and self.contact_reaction != REACTION_NONE and self.reaction_level == 0:
+            return self.contact_reaction, LEVEL_CONTACT
+        return None
+
+    def drive_enable(self, contact: int, collision: int, fault: bool = False) -> bool:
+        """The HDL's ``drive_enable`` for the engine's flags and the fault input now: low in the
+        "cut-torque" reaction and as soon as a rise would enter it."""
+        entering = self.entering(contact, collision, fault)
+        return self.reaction != REACTION_CUT_TORQUE and (entering is None or entering[0] != REACTION_CUT_TORQUE)
 
     def push_segment(self, joint: int, target: int, duration: int) -> int:
         return self.trajectory.push(joint, target, duration, inhibit=self.reaction != REACTION_NONE)
@@ -185,19 +227,18 @@ class BitExactJointControl:
         self._resume = True
 
     # ----------------------------------------------------------------- update
-    def update(self, position, velocity, gravity, residual, contact: int, collision: int) -> list[int]:
+    def update(self, position, velocity, gravity, residual, contact: int, collision: int,
+               fault: bool = False) -> list[int]:
         """One update from the engine's outputs: positions (counts), velocities (VELOCITY_CPS),
-        gravity and residual codes (program formats), latched flag vectors (bit j = joint j).
-        Returns the current commands (CURRENT_A codes)."""
+        gravity and residual codes (program formats), latched flag vectors (bit j = joint j),
+        the fault input.  Returns the current commands (CURRENT_A codes)."""
         cfg, n = self.config, self.n
-        rose_contact = bool(contact & ~self._prev[0])
-        rose_collision = bool(collision & ~self._prev[1])
-        self._prev = (contact, collision)
+        fault = bool(fault)
+        entering = self.entering(contact, collision, fault)
+        self._prev = (contact, collision, fault)
         abort = False
-        if rose_collision and self.collision_reaction != REACTION_NONE and self.reaction_level != 2:
-            self.reaction, self.reaction_level, abort, self._resume = self.collision_reaction, 2, True, False
-        elif rose_contact and self.contact_reaction != REACTION_NONE and self.reaction_level == 0:
-            self.reaction, self.reaction_level, abort, self._resume = self.contact_reaction, 1, True, False
+        if entering is not None:
+            (self.reaction, self.reaction_level), abort, self._resume = entering, True, False
         elif self._resume:
             self.reaction, self.reaction_level, abort, self._resume = REACTION_NONE, 0, True, False
         sp_pos, sp_vel = self.trajectory.step(abort, position)
@@ -213,6 +254,8 @@ class BitExactJointControl:
                 total = g
             elif self.reaction == REACTION_REFLEX:
                 total = g + tau_r
+            elif self.reaction == REACTION_CUT_TORQUE:
+                total = 0
             else:
                 total = g + tau_p
             tau = max(-tmax, min(tmax, total))

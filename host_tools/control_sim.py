@@ -4,20 +4,17 @@ Owns the simulation top of the FPGA's update path (:class:`EngineWithControl`: t
 ``done`` starts :class:`~jointguard.hdl.joint_control.JointControl`, which reads the engine's
 g(q), residual and latched flags, as on the FPGA), the driver of that top from a (possibly lazy)
 stream of :class:`ControlStep` (:func:`simulate_engine_and_control`, the counterpart of
-``host_tools.engine_sim.simulate_engine``), the recording of a closed-loop run with the
-bit-exact FPGA controller as such a stream (:func:`record_closed_loop`), and the closed loop with
-the HDL controller in it (:func:`run_closed_loop_hdl_control`).  It must not model the engine or
-the controller (``host_tools.bitexact``, ``host_tools.bitexact_control``) and does not change
-``sim/`` or the loop adapters: it wraps their instances.
+``host_tools.engine_sim.simulate_engine``) and the bit-exact models over the same steps
+(:func:`model_engine_and_control`); recorded runs are ``host_tools.recording``'s.  It must not
+model the engine or the controller (``host_tools.bitexact``, ``host_tools.bitexact_control``) and does not
+change ``sim/`` or the loop adapters: it wraps their instances.  The closed loop with the HDL in
+it is ``host_tools.hdl_loop``.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
-from types import SimpleNamespace
+from dataclasses import dataclass
 
-import numpy as np
 from amaranth.hdl import Module
 from amaranth.lib import stream, wiring
 from amaranth.lib.wiring import In, Out
@@ -28,11 +25,11 @@ from jointguard.hdl.qformat import CURRENT_A, POSITION_COUNTS, VELOCITY_CPS
 from jointguard.hdl.trajectory import segment_layout
 
 from .bitexact import ObserverOutputs
-from .compiler import ObserverProgram
 from .engine_sim import pulse, read_engine_outputs, run_testbench, write_registers
+from .program import ObserverProgram
 
-__all__ = ["EngineWithControl", "ControlStep", "ControlOutputs", "ControlRecording", "simulate_engine_and_control",
-           "model_engine_and_control", "record_closed_loop", "run_closed_loop_hdl_control"]
+__all__ = ["EngineWithControl", "ControlStep", "ControlOutputs", "simulate_engine_and_control",
+           "model_engine_and_control"]
 
 
 class EngineWithControl(wiring.Component):
@@ -267,207 +264,3 @@ def model_engine_and_control(program: ObserverProgram, config: ControlConfig, st
         commands.append(tuple(control.update([int(q) for q in position], [int(v) for v in velocity],
                                              list(out.gravity_codes), list(out.residual_codes), contact, collision)))
     return commands
-
-
-# ------------------------------------------------------------------------------------ recording
-@dataclass
-class ControlRecording:
-    """A closed-loop run with the bit-exact FPGA controller, as the stream the HDL replays.
-
-    Arrays ``(updates, n)``: ``current``, ``position``, ``velocity`` (engine input codes),
-    ``control_position``, ``control_velocity`` (the controller model's inputs), ``command``
-    (the model's current commands, CURRENT_A codes); ``reaction`` (updates,) the model's reaction
-    after each update; ``segments`` [(update, joint, target, N)] offered before the update's
-    command, ``statuses`` the model's answer to each; ``reaction_resets`` [update];
-    ``hold_counts`` the controller's start pose; ``program``, ``config``; ``summary`` of the run.
-    """
-
-    program: ObserverProgram
-    config: ControlConfig
-    hold_counts: tuple
-    current: np.ndarray
-    position: np.ndarray
-    velocity: np.ndarray
-    control_position: np.ndarray
-    control_velocity: np.ndarray
-    command: np.ndarray
-    reaction: np.ndarray
-    segments: list = field(default_factory=list)
-    statuses: list = field(default_factory=list)
-    reaction_resets: list = field(default_factory=list)
-    summary: dict = field(default_factory=dict)
-
-    @property
-    def updates(self) -> int:
-        return len(self.command)
-
-    def steps(self, start: int = 0, stop: int | None = None):
-        """:class:`ControlStep` of updates ``start``..``stop`` (lazily; a window not starting at 0
-        restarts the engine and starts the controller afresh, so compare from 0)."""
-        stop = self.updates if stop is None else stop
-        by_update: dict = {}
-        for k, joint, target, duration in self.segments:
-            by_update.setdefault(k, []).append((joint, target, duration))
-        resets = set(self.reaction_resets)
-        for k in range(start, stop):
-            yield ControlStep(tuple(self.current[k]), tuple(self.position[k]), tuple(self.velocity[k]),
-                              segments=tuple(by_update.get(k, ())), control_position=tuple(self.control_position[k]),
-                              control_velocity=tuple(self.control_velocity[k]), reaction_reset=k in resets,
-                              restart=k == start)
-
-
-def record_closed_loop(settings, *, reset_after_s: float | None = None, return_after_s: float | None = None,
-                       return_duration_s: float = 3.0) -> ControlRecording:
-    """Run ``settings`` (``observer="fixed"``) as ``sim.closed_loop.simulate`` does, with the
-    bit-exact FPGA controller (``use_fpga_controller``), and record every update's inputs and
-    the model's commands.
-
-    ``reset_after_s``: ``reaction_reset`` that long after the reaction began (the operator's
-    release); ``return_after_s``: that long after the reset, a segment per joint back to the
-    start pose over ``return_duration_s`` (tracking resumed after the reaction).
-    """
-    from jointguard.sim.closed_loop import ClosedLoop
-
-    from .loop_controllers import FpgaJointController
-    from .loop_observers import FixedPointLoopObserver
-
-    if settings.observer != "fixed":
-        raise ValueError(f"observer '{settings.observer}': the recording needs the bit-exact observer ('fixed')")
-    loop = ClosedLoop(settings)
-    observer = FixedPointLoopObserver(settings, loop.dynamics, loop.period)
-    loop.use_fpga_controller(observer)
-    controller = loop.controller
-    if not isinstance(controller, FpgaJointController):
-        raise ValueError(f"scenario '{settings.scenario}' with reaction '{settings.reaction}' does not run the FPGA "
-                         "controller (a quintic move and a reaction the FPGA implements are needed)")
-    model, engine_model = controller.model, observer.model
-    hold = tuple(st.hold for st in model.trajectory.joints)
-    rec = {key: [] for key in ("current", "position", "velocity", "control_position", "control_velocity", "command",
-                               "reaction")}
-    segments, statuses, resets = [], [], []
-    update_hz = round(1.0 / loop.period)
-    plan = {"reset_at": None, "return_at": None}
-
-    engine_update, push, control_update = engine_model.update, model.push_segment, model.update
-
-    def recorded_engine_update(currents, counts, velocities):
-        rec["current"].append([int(c) for c in currents])
-        rec["position"].append([int(c) for c in counts])
-        rec["velocity"].append([int(v) for v in velocities])
-        return engine_update(currents, counts, velocities)
-
-    def recorded_push(joint, target, duration):
-        reason = push(joint, target, duration)
-        segments.append((len(rec["current"]) - 1, int(joint), int(target), int(duration)))
-        statuses.append(reason)
-        return reason
-
-    def recorded_control_update(position, velocity, gravity, residual, contact, collision):
-        k = len(rec["current"]) - 1
-        if plan["reset_at"] is None and reset_after_s is not None and model.reaction != 0:
-            plan["reset_at"] = k + round(reset_after_s * update_hz)
-        if k == plan["reset_at"]:
-            # the reset arrives before this update: as a CPU write between updates
-            model.reaction_reset()
-            resets.append(k)
-            if return_after_s is not None:
-                plan["return_at"] = k + round(return_after_s * update_hz)
-                n_updates = round(return_duration_s * update_hz)
-                controller.segments.setdefault(plan["return_at"], [])
-                # pushed by command_a of that update, before this function is called
-                controller.segments[plan["return_at"]] += [(j, q, n_updates) for j, q in enumerate(hold)]
-        rec["control_position"].append([int(c) for c in position])
-        rec["control_velocity"].append([int(v) for v in velocity])
-        codes = control_update(position, velocity, gravity, residual, contact, collision)
-        rec["command"].append(list(codes))
-        rec["reaction"].append(model.reaction)
-        return codes
-
-    engine_model.update, model.push_segment, model.update = recorded_engine_update, recorded_push, \
-        recorded_control_update
-    observer.reset(loop.initial_counts())
-    while not loop.done:
-        codes, counts, velocity = loop.sample()
-        loop.advance(observer.update(codes, counts, velocity), observer)
-    n = settings.robot.n_dof
-    arrays = {key: np.array(value, dtype=np.int64).reshape(-1, n) for key, value in rec.items() if key != "reaction"}
-    return ControlRecording(program=observer.program, config=controller.config, hold_counts=hold,
-                            reaction=np.array(rec["reaction"], dtype=np.int64), segments=segments, statuses=statuses,
-                            reaction_resets=resets, summary=loop.result().summary, **arrays)
-
-
-# ------------------------------------------------------------------------------------ closed loop
-def run_closed_loop_hdl_control(loop, observer, controller) -> None:
-    """Run ``loop`` (``sim.closed_loop.ClosedLoop``) to its end with engine + controller in the
-    Amaranth simulator in the loop, as ``FixedPointLoopObserver.run_hdl`` does for the engine:
-    ``observer`` is the run's ``FixedPointLoopObserver`` (its program), ``controller`` the
-    ``FpgaJointController`` of the loop (its config, segments and start pose).  Each update the
-    HDL's commands replace the model's: the loop's ``controller`` is swapped for a shim that
-    returns them; the model is not run.  Afterwards ``controller.hdl_commands`` holds the
-    commands (CURRENT_A codes) and ``controller.refusals`` the refused segments."""
-    robot, n = observer.robot, observer.robot.n_dof
-    from .loop_observers import front_end_codes
-
-    cpr = np.array([j.counts_per_joint_rev for j in robot.joints], dtype=float)
-    hold = tuple(st.hold for st in controller.model.trajectory.joints)
-    pending = {}
-    commands = controller.hdl_commands = []
-
-    class _Shim:
-        """The loop's controller: the HDL's commands of the update (``trigger`` is the engine's
-        own stop in hardware; recorded only)."""
-
-        reacting = False
-        reacted_at_s = None
-
-        def trigger(self, t_s, q_meas):
-            if not self.reacting:
-                self.reacting, self.reacted_at_s = True, t_s
-                controller.reacting, controller.reacted_at_s = True, t_s
-
-        def command_a(self, t_s, q_meas, qd_est, reference_now, residual_nm, period_s):
-            return np.array(pending["command"], dtype=float) * CURRENT_A.lsb
-
-    shim = _Shim()
-    kind = loop.controller_kind
-    loop.controller = shim
-
-    def steps():
-        first = True
-        k = 0
-        while not loop.done:
-            codes, counts, velocity = loop.sample()
-            currents, velocities = front_end_codes(robot, codes, velocity)
-            # the controller's sample as FpgaJointController computes it from the loop's output
-            q_meas = np.asarray(counts) * (2 * math.pi / cpr)
-            control_position = tuple(int(round(q * c / (2 * math.pi))) for q, c in zip(q_meas, cpr))
-            control_velocity = tuple(VELOCITY_CPS.to_int(float(v) * c / (2 * math.pi), saturate=True)
-                                     for v, c in zip(velocity, cpr))
-            pending["counts"], pending["velocity"] = counts, velocity
-            pending["segments"] = tuple(controller.segments.get(k, ()))
-            yield ControlStep(tuple(currents), tuple(int(c) for c in counts), tuple(velocities),
-                              segments=pending["segments"], control_position=control_position,
-                              control_velocity=control_velocity, restart=first)
-            first = False
-            k += 1
-
-    def on_update(index, out):
-        for seg, status in zip(pending["segments"], out.segment_statuses):
-            if status:
-                controller.refusals.append((index, seg, status))
-        pending["command"] = out.current_codes
-        commands.append(out.current_codes)
-        observer.engine_state = SimpleNamespace(
-            residual_codes=list(out.engine.residual_codes), gravity_codes=list(out.engine.gravity_codes),
-            flags=sum((int(c) << (2 * i)) | (int(k) << (2 * i + 1))
-                      for i, (c, k) in enumerate(zip(out.engine.contact, out.engine.collision))))
-        loop.advance(observer._output(out.engine, pending["counts"], pending["velocity"]))
-
-    try:
-        simulate_engine_and_control(observer.program, controller.config, steps(), hold_counts=hold,
-                                    on_update=on_update)
-    finally:
-        loop.controller = controller
-        loop.controller_kind = kind
-        controller.k = len(commands)
-    assert n == controller.config.n

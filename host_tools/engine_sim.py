@@ -16,7 +16,7 @@ from amaranth.sim import Simulator
 from jointguard.hdl.observer_engine import ObserverEngine
 
 from .bitexact import ObserverOutputs
-from .compiler import ObserverProgram
+from .program import ObserverProgram
 
 __all__ = ["EngineStep", "simulate_engine", "read_engine_outputs", "run_testbench", "pulse", "write_registers"]
 

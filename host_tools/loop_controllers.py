@@ -7,10 +7,8 @@ residual and the latched flags of the bit-exact observer (``host_tools.loop_obse
 is attached — with the reference given as quintic segments (:func:`segments_from_quintic`).
 It must not change the controller's arithmetic, and it does not touch ``sim/``.
 
-Use: ``loop = ClosedLoop(settings)`` with ``observer="fixed"``; ``observer =
-FixedPointLoopObserver(...)`` (``gravity=True`` is the compiler's default);
-``loop.controller = FpgaJointController.for_loop(loop, observer)``; then run the loop as
-``sim.closed_loop.simulate`` does.
+Use: ``host_tools.runs.fpga_controller`` (a ``make_controller`` for ``sim.closed_loop.simulate``)
+builds it with ``FpgaJointController.for_loop(loop, observer)``.
 """
 
 from __future__ import annotations
@@ -33,10 +31,7 @@ def segments_from_quintic(robot, quintic, update_hz: int) -> dict:
     k = 1 falls on t = t0 + 1/f)."""
     n_updates = max(1, round(quintic.duration_s * update_hz))
     first = round(quintic.t0_s * update_hz) + 1
-    out = []
-    for j, (joint, goal) in enumerate(zip(robot.joints, quintic.goal)):
-        out.append((j, round(float(goal) * joint.counts_per_joint_rev / (2 * math.pi)), n_updates))
-    return {first: out}
+    return {first: [(j, target, n_updates) for j, target in enumerate(robot.to_counts(quintic.goal))]}
 
 
 class FpgaJointController:
@@ -65,9 +60,7 @@ class FpgaJointController:
             reflex_gain=reflex_gain, contact_reaction="none", collision_reaction=reaction if reaction != "admittance"
             else "stop")
         self.model = BitExactJointControl(self.config)
-        self.cpr = np.array([j.counts_per_joint_rev for j in robot.joints], dtype=float)
-        q0_counts = [int(round(q * c / (2 * math.pi))) for q, c in zip(q0, self.cpr)]
-        self.model.trajectory.abort(q0_counts)
+        self.model.trajectory.abort(robot.to_counts(q0))
         self.segments = dict(segments or {})
         self.observer = observer
         if observer is None:
@@ -82,10 +75,11 @@ class FpgaJointController:
     @classmethod
     def for_loop(cls, loop, observer=None, **kw) -> "FpgaJointController":
         """For a ``sim.closed_loop.ClosedLoop`` whose reference is a ``Quintic``."""
-        program = observer.program if observer is not None else None
-        if program is None:
+        if observer is not None:
+            program = observer.program
+        else:
             from .compiler import compile_observer
-            program = compile_observer(loop.robot, loop.period, dynamics=loop.dynamics)
+            program = compile_observer(loop.robot, loop.settings.observer_config, dynamics=loop.dynamics)
         segments = segments_from_quintic(loop.robot, loop.scenario.reference, round(1.0 / loop.period))
         return cls(loop.robot, loop.dynamics, program, loop.period, loop.scenario.q0, segments, observer,
                    reaction=loop.settings.reaction, **kw)
@@ -104,8 +98,8 @@ class FpgaJointController:
             reason = self.model.push_segment(*seg)
             if reason:
                 self.refusals.append((self.k, seg, reason))
-        counts = [int(round(q * c / (2 * math.pi))) for q, c in zip(q_meas, self.cpr)]
-        velocity = [VELOCITY_CPS.to_int(float(v) * c / (2 * math.pi), saturate=True) for v, c in zip(qd_est, self.cpr)]
+        counts = self.robot.to_counts(q_meas)
+        velocity = [VELOCITY_CPS.to_int(float(v), saturate=True) for v in self.robot.to_counts_per_s(qd_est)]
         if self.observer is not None:
             engine = self.observer.engine_state
             gravity, residual = engine.gravity_codes, engine.residual_codes

@@ -11,6 +11,9 @@ Owns the on-disk format of ``jointguard simulate --out DIR``:
   current without / with the friction model (the paper's Fig. 5 and 6).
 * ``fig8_residual.png`` — residual vs collision threshold around the collision (Fig. 8).
 
+and of ``jointguard replay --out DIR`` (:func:`write_replay`): the same ``timeseries.csv`` naming
+and ``summary.json``, and ``residual.png`` (residual vs threshold over the whole log).
+
 It must not run simulations.
 """
 
@@ -21,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_run", "timeseries_columns", "model_currents_a"]
+__all__ = ["write_run", "write_replay", "residual_figure", "timeseries_columns", "model_currents_a"]
 
 
 def timeseries_columns(series: dict) -> tuple[list[str], np.ndarray]:
@@ -52,7 +55,7 @@ def _split_unit(key: str) -> tuple[str, str]:
 def model_currents_a(result, with_friction: bool) -> np.ndarray:
     """Motor currents (A) the nominal model predicts along the measured motion.
 
-    τ = M(q) q̈ + C q̇ + g (+ the observer's friction model, ``settings.friction_kind``), q and q̇ measured, q̈ the
+    τ = M(q) q̈ + C q̇ + g (+ the observer's friction model, ``settings.observer_config``), q and q̇ measured, q̈ the
     derivative of the estimated velocity smoothed over 15 ms (offline, for the figure only).
     """
     from jointguard.sim.dynamics import Dynamics
@@ -67,11 +70,22 @@ def model_currents_a(result, with_friction: bool) -> np.ndarray:
     padded = np.pad(qd, ((width // 2, width // 2), (0, 0)), mode="edge")     # no roll-off at the ends
     smooth = np.column_stack([np.convolve(padded[:, j], kernel, mode="valid") for j in range(qd.shape[1])])
     qdd = np.gradient(smooth, period, axis=0)
-    friction = FrictionModel.from_robot(robot, result.settings.friction_kind)
+    config = result.settings.observer_config
+    friction = FrictionModel.from_params(config.friction, config.friction_kind)
     tau = np.array([dyn.inverse_dynamics(q, v, a) for q, v, a in zip(series["q_meas_rad"], smooth, qdd)])
     if with_friction:
         tau = tau + friction.torque(smooth)
     return tau / robot.torque_per_amp()
+
+
+def _write_series_and_summary(series: dict, summary: dict, out: Path) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    names, table = timeseries_columns(series)
+    csv_path = out / "timeseries.csv"
+    np.savetxt(csv_path, table, delimiter=",", header=",".join(names), comments="", fmt="%.9g")
+    summary_path = out / "summary.json"
+    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+    return [csv_path, summary_path]
 
 
 def write_run(result, out_dir) -> list[Path]:
@@ -81,13 +95,7 @@ def write_run(result, out_dir) -> list[Path]:
     import matplotlib.pyplot as plt
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    names, table = timeseries_columns(result.series)
-    csv_path = out / "timeseries.csv"
-    np.savetxt(csv_path, table, delimiter=",", header=",".join(names), comments="", fmt="%.9g")
-    summary_path = out / "summary.json"
-    summary_path.write_text(json.dumps(result.summary, indent=2) + "\n")
-    written = [csv_path, summary_path]
+    written = _write_series_and_summary(result.series, result.summary, out)
 
     t = result.series["t_s"]
     measured = result.series["current_meas_a"]
@@ -118,25 +126,61 @@ def write_run(result, out_dir) -> list[Path]:
 
     residual = result.series["residual_nm"]
     window = np.ones_like(t, dtype=bool) if onset is None else (t > onset - 0.5) & (t < onset + 1.0)
+    path = out / "fig8_residual.png"
+    residual_figure(path, t[window], residual[window], result.settings.collision_threshold_nm,
+                    f"{result.settings.robot.name} / {result.settings.scenario}: residual vs threshold",
+                    reference=result.series["tau_ext_true_nm"][window], reference_label="true τ_ext",
+                    onset_s=onset, detection_s=result.summary.get("detection_time_s"))
+    written.append(path)
+    return written
+
+
+def residual_figure(path, t_s, residual_nm, threshold_nm, title: str, *, reference=None,
+                    reference_label: str = "", onset_s=None, detection_s=None) -> Path:
+    """One panel per joint: the residual (N·m) against ± its collision threshold ((n,), or
+    (m, n) for a threshold per sample), with an
+    optional reference torque (the true or injected τ_ext), the onset and the detection."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = residual_nm.shape[1]
     fig, axes = plt.subplots(n, 1, figsize=(8, 2.2 * n), sharex=True, squeeze=False)
-    threshold = result.settings.collision_threshold_nm
     for j in range(n):
         ax = axes[j, 0]
-        ax.plot(t[window], residual[window, j], lw=0.9, label="residual r̂")
-        ax.plot(t[window], result.series["tau_ext_true_nm"][window, j], lw=0.7, ls="--", label="true τ_ext")
-        ax.axhline(threshold[j], color="r", lw=0.8, label="collision threshold")
-        ax.axhline(-threshold[j], color="r", lw=0.8)
-        if onset is not None:
-            ax.axvline(onset, color="k", lw=0.6, ls=":", label="onset")
-        if result.summary.get("detection_time_s") is not None:
-            ax.axvline(result.summary["detection_time_s"], color="g", lw=0.8, label="detected")
+        ax.plot(t_s, residual_nm[:, j], lw=0.9, label="residual r̂")
+        if reference is not None:
+            ax.plot(t_s, reference[:, j], lw=0.7, ls="--", label=reference_label)
+        if np.ndim(threshold_nm) == 2:          # a threshold per sample (motion-dependent)
+            ax.plot(t_s, threshold_nm[:, j], color="r", lw=0.8, label="collision threshold")
+            ax.plot(t_s, -threshold_nm[:, j], color="r", lw=0.8)
+        else:
+            ax.axhline(threshold_nm[j], color="r", lw=0.8, label="collision threshold")
+            ax.axhline(-threshold_nm[j], color="r", lw=0.8)
+        if onset_s is not None:
+            ax.axvline(onset_s, color="k", lw=0.6, ls=":", label="onset")
+        if detection_s is not None:
+            ax.axvline(detection_s, color="g", lw=0.8, label="detected")
         ax.set_ylabel(f"joint {j + 1} (N·m)")
         ax.legend(loc="upper right", fontsize=7)
     axes[-1, 0].set_xlabel("time (s)")
-    fig.suptitle(f"{result.settings.robot.name} / {result.settings.scenario}: residual vs threshold")
+    fig.suptitle(title)
     fig.tight_layout()
-    path = out / "fig8_residual.png"
+    path = Path(path)
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    written.append(path)
-    return written
+    return path
+
+
+def write_replay(result, out_dir) -> list[Path]:
+    """Write a replay (``host_tools.replay.ReplayResult``) as ``simulate --out`` writes a run:
+    ``timeseries.csv`` (same naming), ``summary.json`` and ``residual.png`` (residual vs
+    threshold over the whole log, with the injected test torque)."""
+    out = Path(out_dir)
+    csv_path, summary_path = _write_series_and_summary(result.series, result.summary, out)
+    injected = result.series["tau_inj_nm"]
+    figure = residual_figure(out / "residual.png", result.series["t_s"], result.series["residual_nm"],
+                             result.series["collision_threshold_nm"], f"{result.title}: residual vs threshold",
+                             reference=injected if np.any(injected) else None, reference_label="injected τ_ext",
+                             onset_s=result.summary.get("onset_s"), detection_s=result.summary.get("detection_time_s"))
+    return [csv_path, summary_path, figure]

@@ -30,7 +30,6 @@ def smooth_motion_codes(robot, dyn, steps: int, period_s: float, seed: int, *, e
     robot's Coulomb and viscous friction (0: none)."""
     rng = np.random.default_rng(seed)
     n = robot.n_dof
-    cpr = np.array([j.counts_per_joint_rev for j in robot.joints])
     lim = robot.position_limits()
     centre = lim.mean(axis=1)
     span = 0.3 * (lim[:, 1] - lim[:, 0]) / 2 * rng.choice((-1.0, 1.0), n)
@@ -46,6 +45,5 @@ def smooth_motion_codes(robot, dyn, steps: int, period_s: float, seed: int, *, e
         qdd = span * w * w * np.cos(w * t)
         tau = dyn.inverse_dynamics(q, qd, qdd) + coulomb * np.sign(qd) + viscous * qd - external_nm
         out.append(([CURRENT_A.to_int(x) for x in tau / kt],
-                    [int(x) for x in np.round(q * cpr / (2 * math.pi))],
-                    [VELOCITY_CPS.to_int(x) for x in qd * cpr / (2 * math.pi)]))
+                    robot.to_counts(q), [VELOCITY_CPS.to_int(x) for x in robot.to_counts_per_s(qd)]))
     return out

@@ -18,54 +18,56 @@ import math
 import numpy as np
 from amaranth.sim import Simulator
 
+from jointguard.board import FPGA_CLOCK_HZ
 from jointguard.hdl.frontend import SensorFrontEnd
 from jointguard.hdl.pipeline import ObserverPipeline
 from jointguard.hdl.qformat import CURRENT_A, VELOCITY_CPS
 from jointguard.sim.ad7476 import Ad7476Model, ClockEdgeCounter
-from jointguard.sim.closed_loop import ClosedLoop, SimulationSettings, _make_observer
+from jointguard.sim.closed_loop import ClosedLoop, SimulationSettings, run_loop
 from jointguard.sim.encoder_model import EncoderModel
-from jointguard.sim.friction import FrictionModel
 from jointguard.sim.observer import MomentumObserver
+from jointguard.sim.observer_config import ObserverConfig
 
 from .bitexact import BitExactObserver
+from .runs import fixed_point_observer
 
 __all__ = ["verify", "TARGET_CLOCK_HZ"]
 
-#: The FPGA's system clock (design.md §7): update rates are reported for it.
-TARGET_CLOCK_HZ = 50e6
+#: The FPGA's system clock: update rates are reported for it.
+TARGET_CLOCK_HZ = FPGA_CLOCK_HZ
 
 
 def _simulation_clock_hz(robot, cycles_per_update: int, update_hz: float, peak_counts_s: float) -> int:
     """The slowest clock (a multiple of 100 kHz) at which the pipeline still works: the engine
     fits in one period with room for the front end, and the glitch filter follows the
     encoders at the robot's velocity limit (``SensorFrontEnd.from_robot``'s check)."""
-    rates = [j.velocity_limit / (2 * math.pi) * j.counts_per_joint_rev for j in robot.joints]
-    need = max(1.5 * (cycles_per_update + 400) * update_hz, 4 * max(rates), 4 * peak_counts_s)
+    rates = robot.to_counts_per_s(robot.velocity_limits())
+    need = max(1.5 * (cycles_per_update + 400) * update_hz, 4 * float(max(rates)), 4 * peak_counts_s)
     return int(math.ceil(need / 100e3) * 100e3)
 
 
-def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None = None) -> dict:
-    """Run the comparison over ``updates`` observer updates (1 kHz); return the report."""
+def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None = None,
+           observer_config: ObserverConfig | None = None) -> dict:
+    """Run the comparison over ``updates`` observer updates; return the report.  The observer is
+    ``observer_config`` (default: the robot file's, ``ObserverConfig.for_robot``): the same
+    program that ``simulate`` and ``hdl export`` build from it."""
     if updates < 20:
         raise ValueError(f"--updates {updates}; expected >= 20")
-    period = 1e-3
-    settings = SimulationSettings.for_robot(robot, scenario="random-hit", reaction="none",
+    config = observer_config if observer_config is not None else ObserverConfig.for_robot(robot)
+    period = config.sample_period_s
+    settings = SimulationSettings.for_robot(robot, scenario="random-hit", reaction="none", observer_config=config,
                                             duration_s=updates * period, seed=seed, observer="fixed")
     # 1. The closed loop, with the bit-exact observer in it, recorded as analog signals.
     loop = ClosedLoop(settings, record_analog=True)
-    loop_observer = _make_observer(settings, loop.dynamics, period)
+    loop_observer = fixed_point_observer(loop)
     loop_counts0 = loop.initial_counts()
-    loop_observer.reset(loop_counts0)
-    while not loop.done:
-        codes, counts, velocity = loop.sample()
-        loop.advance(loop_observer.update(codes, counts, velocity))
+    run_loop(loop, loop_observer)
     run = loop.result()
     program = loop_observer.program
     q_steps = np.array(loop.q_steps)                          # (updates * substeps + 1, n)
     hall = np.array(loop.hall_v)                              # (updates, n)
     n = robot.n_dof
-    cpr = np.array([j.counts_per_joint_rev for j in robot.joints])
-    peak_cps = float(np.max(np.abs(run.series["qd_true_rad_s"]) * cpr / (2 * math.pi))) if len(hall) else 0.0
+    peak_cps = float(np.max(np.abs(robot.to_counts_per_s(run.series["qd_true_rad_s"])))) if len(hall) else 0.0
     sim_clock = int(clock_hz) if clock_hz else _simulation_clock_hz(
         robot, program.cycles_per_update(), 1 / period, peak_cps)
 
@@ -127,13 +129,9 @@ def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None =
 
     # 3. The bit-exact model and the float reference on the engine's inputs.
     model = BitExactObserver(program)
-    reference = MomentumObserver(
-        robot, loop.dynamics, period, settings.gain_per_s, settings.contact_threshold_nm,
-        settings.collision_threshold_nm, discretization=settings.discretization,
-        friction=FrictionModel.from_robot(robot, settings.friction_kind), rest_friction="stiction")
+    reference = MomentumObserver.from_config(robot, loop.dynamics, config)
     first = engine_in[0]
     reference.reset(np.array(first[1]))
-    rad_per_count = 2 * math.pi / cpr
     mismatches = 0
     errors = np.zeros(n)
     first_detection = {"hdl": None, "model": None, "float": None}
@@ -146,7 +144,7 @@ def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None =
                 or mask_collision != collision or out.torque_enable != bool(enable)):
             mismatches += 1
         ref = reference.update_currents(np.array(currents) * CURRENT_A.lsb, np.array(positions),
-                                        np.array(velocities) * VELOCITY_CPS.lsb * rad_per_count)
+                                        robot.to_rad(np.array(velocities) * VELOCITY_CPS.lsb))
         errors = np.maximum(errors, np.abs(np.array(codes) * lsb - ref.residual_nm))
         if first_detection["hdl"] is None and not enable:
             first_detection["hdl"] = k
@@ -154,9 +152,9 @@ def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None =
             first_detection["model"] = k
         if first_detection["float"] is None and ref.stop:
             first_detection["float"] = k
-    agree = (first_detection["hdl"] == first_detection["model"] and
-             (first_detection["float"] is None) == (first_detection["hdl"] is None) and
-             (first_detection["hdl"] is None or abs(first_detection["float"] - first_detection["hdl"]) <= 1))
+    # agreement needs a detection to agree on: a run in which nothing fired proves nothing
+    agree = (first_detection["hdl"] is not None and first_detection["hdl"] == first_detection["model"]
+             and first_detection["float"] is not None and abs(first_detection["float"] - first_detection["hdl"]) <= 1)
     violations = [v for adc in adcs for v in adc.violations]
     cycles = program.cycles_per_update()
     return {
@@ -168,6 +166,7 @@ def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None =
         "error_bound_nm": [round(b, 9) for b in program.error_bound_nm],
         "within_bound": bool(np.all(errors <= np.array(program.error_bound_nm))),
         "cycles_per_update": cycles,
+        "program_sha256": program.sha256,
         "clock_hz": TARGET_CLOCK_HZ,
         "update_rate_hz": round(TARGET_CLOCK_HZ / cycles, 1),
         "simulation_clock_hz": sim_clock,

@@ -44,25 +44,37 @@ def _cmd_scenarios(args) -> int:
     return 0
 
 
+def _observer_config(args, robot):
+    """The ``ObserverConfig`` of the robot file with the command line's observer options."""
+    from jointguard.sim.observer_config import ObserverConfig
+    return ObserverConfig.for_robot(robot, gain_per_s=args.gain, threshold_nm=args.threshold,
+                                    friction_kind=args.friction, rest_friction=args.rest_friction,
+                                    integration=args.integration)
+
+
+def _print_report(report: dict, as_json: bool, width: int = 34) -> None:
+    if as_json:
+        print(json.dumps(report))
+    else:
+        for key, value in report.items():
+            print(f"{key:{width}s} {value}")
+
+
 def _cmd_simulate(args) -> int:
-    from jointguard.sim.closed_loop import SimulationSettings, simulate
+    from jointguard.host_tools.runs import simulate_run
+    from jointguard.sim.closed_loop import SimulationSettings
     robot = _load_robot(args.robot)
     settings = SimulationSettings.for_robot(
-        robot, scenario=args.scenario, observer=args.observer, reaction=args.reaction, gain_per_s=args.gain,
-        threshold_nm=args.threshold, duration_s=args.duration, seed=args.seed,
-        discretization=args.discretization, control_law=args.controller)
-    result = simulate(settings)
+        robot, scenario=args.scenario, observer_config=_observer_config(args, robot), observer=args.observer,
+        reaction=args.reaction, duration_s=args.duration, seed=args.seed, control_law=args.controller)
+    result = simulate_run(settings)
     if args.out:
         from jointguard.host_tools.plots import write_run
         files = write_run(result, args.out)
         if not args.json:
             for path in files:
                 print(f"wrote {path}")
-    if args.json:
-        print(json.dumps(result.summary))
-    else:
-        for key, value in result.summary.items():
-            print(f"{key:34s} {value}")
+    _print_report(result.summary, args.json)
     return 0
 
 
@@ -74,27 +86,24 @@ def _cmd_calibrate(args) -> int:
     kw = {"duration_s": args.duration} if args.duration else {}
     if args.seed is not None:
         kw["seeds"] = (args.seed,)
-    result = calibrate_thresholds(robot, args.gain, **kw)
+    result = calibrate_thresholds(robot, gain_per_s=args.gain, friction_kind=args.friction,
+                                  rest_friction=args.rest_friction, integration=args.integration, **kw)
     if args.json:
         print(json.dumps(result))
         return 0
     print(f"# paste into the robot file; largest collision-free |r| = {result['max_abs_residual_nm']} N·m")
     print("[observer]")
-    print(f"gain_per_s = {result['gain_per_s']}")
-    print(f"contact_threshold_nm = {result['contact_threshold_nm']}")
-    print(f"collision_threshold_nm = {result['collision_threshold_nm']}")
+    for key in ("gain_per_s", "friction_kind", "rest_friction", "integration", "contact_threshold_nm",
+                "collision_threshold_nm"):
+        print(f"{key} = {json.dumps(result[key])}")
     return 0
 
 
 def _cmd_verify(args) -> int:
     from jointguard.host_tools.verify import verify
     robot = _load_robot(args.robot)
-    report = verify(robot, updates=args.updates, seed=args.seed)
-    if args.json:
-        print(json.dumps(report))
-    else:
-        for key, value in report.items():
-            print(f"{key:28s} {value}")
+    report = verify(robot, updates=args.updates, seed=args.seed, observer_config=_observer_config(args, robot))
+    _print_report(report, args.json, 28)
     return 0 if report["hdl_vs_model_mismatches"] == 0 and report["within_bound"] else 1
 
 
@@ -105,27 +114,45 @@ def _cmd_hdl_report(args) -> int:
         # options not given keep hdl_report's defaults (one definition, in host_tools.report)
         given = {key: value for key, value in (("device", args.device), ("seed", args.seed), ("router", args.router),
                                                ("pnr_timeout_s", args.pnr_timeout)) if value is not None}
-        report = hdl_report(robot, work_dir=args.work_dir, **given)
+        report = hdl_report(robot, work_dir=args.work_dir, config=_observer_config(args, robot), **given)
     except ReportError as exc:                  # a tool failed: not the user's input (exit 1)
         print(f"jointguard: error: {exc}", file=sys.stderr)
         return 1
-    if args.json:
-        print(json.dumps(report))
-    else:
-        for key, value in report.items():
-            print(f"{key:20s} {value}")
+    _print_report(report, args.json, 20)
     return 0
 
 
 def _cmd_hdl_export(args) -> int:
-    from jointguard.hdl.export import export_verilog
+    from jointguard.host_tools.export import export_verilog
     robot = _load_robot(args.robot)
-    for path in export_verilog(robot, args.out):
+    paths = export_verilog(robot, args.out, config=_observer_config(args, robot))
+    design = json.loads(paths[-1].read_text())
+    for path in paths:
         print(f"wrote {path}")
+    print(f"program_sha256 {design['program_sha256']}")
+    print(f"cycles_per_update {design['cycles_per_update']}")
     return 0
 
 
+def _add_observer_options(parser, *, thresholds: bool = True) -> None:
+    """The observer options every command that builds an observer takes (one list of choices,
+    ``sim.observer_config``; unset options keep the robot file's ``[observer]`` value, else the
+    defaults)."""
+    from jointguard.sim.observer_config import FRICTION_KINDS, INTEGRATIONS, REST_FRICTIONS
+    parser.add_argument("--gain", type=float, default=None, help="observer gain K (1/s), all joints")
+    if thresholds:
+        parser.add_argument("--threshold", type=float, default=None,
+                            help="collision threshold (N·m), all joints; the contact level is set to half of it")
+    parser.add_argument("--friction", choices=FRICTION_KINDS, default=None, help="the observer's friction model")
+    parser.add_argument("--rest-friction", choices=REST_FRICTIONS, default=None,
+                        help="friction of a joint at rest: the model's, or the paper's eq. 16 stick branch")
+    parser.add_argument("--integration", "--discretization", dest="integration", choices=INTEGRATIONS, default=None,
+                        help="the residual's integration over one sample")
+
+
 def _parser() -> argparse.ArgumentParser:
+    from jointguard.log_cli import cmd_calibrate, cmd_identify, cmd_replay
+    from jointguard.sim.closed_loop import OBSERVER_KINDS
     from jointguard.sim.controller import CONTROL_LAWS, REACTIONS
     parser = argparse.ArgumentParser(prog="jointguard", description=(
         "Sensorless collision detection for robot arms: simulate, verify and export the "
@@ -144,13 +171,10 @@ def _parser() -> argparse.ArgumentParser:
     sim = sub.add_parser("simulate", help="run the closed-loop plant with the observer")
     sim.add_argument("--robot", required=True, help="built-in name or .toml/.urdf file")
     sim.add_argument("--scenario", required=True, help="see 'jointguard scenarios'")
-    sim.add_argument("--observer", default="float", choices=("float", "fixed", "hdl"))
+    sim.add_argument("--observer", default="float", choices=OBSERVER_KINDS)
     sim.add_argument("--reaction", default="zero-g", choices=REACTIONS)
     sim.add_argument("--controller", default="pd", choices=CONTROL_LAWS)
-    sim.add_argument("--gain", type=float, default=None, help="observer gain K (1/s), all joints")
-    sim.add_argument("--threshold", type=float, default=None,
-                     help="collision threshold (N·m), all joints; the contact level is set to half of it")
-    sim.add_argument("--discretization", default="exact", choices=("exact", "euler"))
+    _add_observer_options(sim)
     sim.add_argument("--duration", type=float, default=None, help="simulated seconds")
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--out", default=None, help="directory for the time series (CSV) and plots (PNG)")
@@ -159,16 +183,48 @@ def _parser() -> argparse.ArgumentParser:
 
     cal = sub.add_parser("calibrate", help="thresholds from a collision-free run of random excitation")
     cal.add_argument("--robot", required=True)
-    cal.add_argument("--gain", type=float, default=None, help="observer gain K (1/s)")
+    _add_observer_options(cal, thresholds=False)
     cal.add_argument("--duration", type=float, default=None, help="simulated seconds (default 30)")
     cal.add_argument("--seed", type=int, default=None, help="one seed instead of the default three")
+    cal.add_argument("--log", nargs="+", default=None, help="calibrate from these collision-free logs instead (CSV)")
+    cal.add_argument("--columns", default=None, help="column map of the logs: 'ur10-ext-observer' or a TOML file")
+    cal.add_argument("--motion", default=None, metavar="FILE",
+                     help="with --log: also fit r_th = c0 + c1|q̇| + c2|τ_m| per joint, written to FILE (TOML)")
     cal.add_argument("--json", action="store_true")
-    cal.set_defaults(func=_cmd_calibrate)
+    cal.set_defaults(func=cmd_calibrate)
+
+    rep = sub.add_parser("replay", help="run the observer over a recorded log (CSV)")
+    rep.add_argument("--robot", required=True)
+    rep.add_argument("--log", required=True, help="time, positions, [velocities], motor currents or joint torques")
+    rep.add_argument("--columns", default=None, help="column map: 'ur10-ext-observer' or a TOML file (default: "
+                                                     "the header names, as timeseries.csv)")
+    rep.add_argument("--observer", default="float", choices=("float", "fixed"),
+                     help="fixed: the bit-exact engine, on the log resampled to its update rate")
+    _add_observer_options(rep)
+    rep.add_argument("--inject", default=None, help="test torque, e.g. 'joint=2,step=10,at=5.0' (N·m, s from the "
+                                                    "log's start); ramp=/pulse= take duration=")
+    rep.add_argument("--onset", type=float, default=None, help="known contact onset (s from the log's start)")
+    rep.add_argument("--motion-thresholds", default=None, help="motion-dependent thresholds (calibrate --motion)")
+    rep.add_argument("--out", default=None, help="directory for the time series (CSV), summary and figure")
+    rep.add_argument("--json", action="store_true")
+    rep.set_defaults(func=cmd_replay)
+
+    ident = sub.add_parser("identify", help="friction from collision-free logs, cross-validated")
+    ident.add_argument("--robot", required=True)
+    ident.add_argument("--log", nargs="+", required=True)
+    ident.add_argument("--columns", default=None, help="column map: 'ur10-ext-observer' or a TOML file")
+    _add_observer_options(ident, thresholds=False)
+    ident.add_argument("--armature", action="store_true", help="also fit each joint's reflected rotor inertia")
+    ident.add_argument("--holdout", type=float, default=0.3, help="share of each log (its end) held back")
+    ident.add_argument("--out", default=None, help="write the identified robot file (TOML)")
+    ident.add_argument("--json", action="store_true")
+    ident.set_defaults(func=cmd_identify)
 
     ver = sub.add_parser("verify", help="one sensor stream through the HDL pipeline, the bit-exact model and the float reference")
     ver.add_argument("--robot", required=True)
     ver.add_argument("--updates", type=int, default=300, help="observer updates (1 kHz)")
     ver.add_argument("--seed", type=int, default=0)
+    _add_observer_options(ver)
     ver.add_argument("--json", action="store_true")
     ver.set_defaults(func=_cmd_verify)
 
@@ -177,9 +233,11 @@ def _parser() -> argparse.ArgumentParser:
     export = hdl_sub.add_parser("export", help="write Verilog of the pipeline for a robot")
     export.add_argument("--robot", required=True)
     export.add_argument("--out", required=True)
+    _add_observer_options(export)
     export.set_defaults(func=_cmd_hdl_export)
     report = hdl_sub.add_parser("report", help="synthesize, place and route for ECP5; print utilization and Fmax")
     report.add_argument("--robot", required=True)
+    _add_observer_options(report)
     report.add_argument("--device", help="ECP5 device: 25k (default, LFE5U-25F), 45k or 85k")
     report.add_argument("--seed", type=int, help="nextpnr placement seed (default 1)")
     report.add_argument("--router", help="nextpnr router: router2 (default, fast) or router1 (slower, often a "

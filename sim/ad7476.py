@@ -1,8 +1,8 @@
 """Simulation model of an AD7476-class 12-bit SPI ADC, with a timing checker.
 
 Owns the behaviour of one ADC as seen on its three pins (CS, SCLK, SDATA) in an Amaranth
-simulation, and the datasheet limits that a controller must respect (:data:`AD7476_LIMITS`,
-read by ``jointguard.hdl.adc`` to check its parameters).  It does not model the Hall sensor in
+simulation, checked against the datasheet limits (``jointguard.board.AD7476_LIMITS``, which
+``jointguard.hdl.adc`` also reads to check its parameters).  It does not model the Hall sensor in
 front of the ADC (the testbench supplies the input voltage) and it must not touch any gateware.
 
 Behaviour (AD7476/AD7477/AD7478 datasheet, serial interface section):
@@ -37,45 +37,12 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
+from jointguard.board import AD7476_LIMITS, Ad7476Limits
+
 __all__ = ["Ad7476Limits", "AD7476_LIMITS", "Ad7476TimingError", "Ad7476Model", "ClockEdgeCounter",
            "voltage_to_code"]
 
 
-@dataclass(frozen=True)
-class Ad7476Limits:
-    """Datasheet timing limits of the AD7476 (all in seconds, except ``sclk_max_hz`` in Hz).
-
-    Attributes
-    ----------
-    sclk_max_hz : maximum SCLK frequency, 20 MHz (1 MS/s with 16 SCLK + quiet time).
-    sclk_min_phase : minimum SCLK low (t5) and high (t6) time as a fraction of the SCLK period.
-    t1_cs_high_s : minimum CS pulse width, 10 ns.
-    t2_cs_setup_s : CS falling edge to the first SCLK falling edge, 10 ns.
-    t3_sdata_enable_s : CS falling edge to SDATA out of three-state (first leading zero valid),
-        22 ns maximum; a controller reading the first zero at the first SCLK falling edge must
-        wait at least this long.
-    t4_access_s : data access time after an SCLK falling edge, 40 ns maximum.  The model drives
-        each new bit (and the first zero after CS falls) one clock period after the edge, so a
-        controller must not read SDATA sooner than one clock after the edge it made.
-    t_quiet_s : quiet time between the end of a frame and the next CS falling edge, 50 ns.
-    bits_per_frame : SCLK falling edges per conversion, 16.
-    leading_zeros : zeros before the MSB, 4.
-    """
-
-    sclk_max_hz: float = 20e6
-    sclk_min_phase: float = 0.4
-    t1_cs_high_s: float = 10e-9
-    t2_cs_setup_s: float = 10e-9
-    t3_sdata_enable_s: float = 22e-9
-    t4_access_s: float = 40e-9
-    t_quiet_s: float = 50e-9
-    bits_per_frame: int = 16
-    leading_zeros: int = 4
-    resolution_bits: int = 12
-
-
-#: The one table of AD7476 limits (controller checks and the model's checker both read it).
-AD7476_LIMITS = Ad7476Limits()
 
 
 class Ad7476TimingError(AssertionError):

@@ -1,38 +1,35 @@
 """The closed loop: plant → sensors → observer → controller (→ reaction) → plant.
 
 Owns one simulated run and its summary (what ``jointguard simulate`` prints): the plant steps at
-its own rate (10 kHz), the FPGA side (sampling, observer, control) at the control rate (1 kHz),
-and everything the FPGA side uses comes through the sensors as integers.  It also owns the
-default observer gains and thresholds (:data:`DEFAULTS`), justified in the README.
+its own rate (10 kHz), the FPGA side (sampling, observer, control) at the observer's update rate
+(1 kHz), and everything the FPGA side uses comes through the sensors as integers.  The observer
+and the controller are objects given to the loop (:func:`simulate`'s ``make_observer`` and
+``make_controller``): the float observer and the float controller by default; the fixed-point and
+HDL ones are chosen by ``host_tools`` (``host_tools.runs``), which this module never imports.
+The observer's settings are one ``sim.observer_config.ObserverConfig``.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .controller import JointController
 from .dynamics import Dynamics
-from .friction import FrictionModel
 from .observer import MomentumObserver
+from .observer_config import ObserverConfig
 from .plant import Plant, PlantConfig
 from .robot import Robot
 from .scenarios import SCENARIOS, Sheet, build_scenario
 from .sensors import CurrentDecoder, EdgeTimedVelocity, JointSensors
 
-__all__ = ["SimulationSettings", "SimulationResult", "ClosedLoop", "simulate", "calibrate_thresholds", "PAPER_SETTING",
-           "DEFAULTS", "CALIBRATION", "CALIBRATION_MARGINS"]
+__all__ = ["SimulationSettings", "SimulationResult", "ClosedLoop", "simulate", "run_loop", "calibrate_thresholds",
+           "thresholds_from_peak", "CALIBRATION", "CALIBRATION_MARGINS", "OBSERVER_KINDS"]
 
-#: The paper's setting: K = 10 1/s, r_th = 2 N·m on every joint.
-PAPER_SETTING = {"gain_per_s": 10.0, "collision_threshold_nm": 2.0}
-
-#: Our defaults (README, "Why these defaults").  The gain, when the robot file has none.  The
-#: thresholds: those the robot file stores (written by ``jointguard calibrate``: the largest
-#: collision-free residual times ``CALIBRATION_MARGINS``), else ``collision_per_coulomb`` times
-#: each joint's Coulomb friction, the contact level ``contact_fraction`` of it.
-DEFAULTS = {"gain_per_s": 60.0, "collision_per_coulomb": 0.75, "contact_fraction": 0.6}
+#: Which observer runs in the loop: the float reference, the bit-exact model or the HDL
+#: (the last two are built by ``host_tools.runs``).
+OBSERVER_KINDS = ("float", "fixed", "hdl")
 #: Calibration: (contact, collision) = margins × max |r| of a collision-free run.
 CALIBRATION_MARGINS = (1.3, 1.6)
 CALIBRATION = {"scenario": "free", "duration_s": 30.0, "seeds": (1000, 1001, 1002)}
@@ -47,52 +44,47 @@ DIAGNOSIS_SPAN_S = 0.3
 
 @dataclass
 class SimulationSettings:
-    """One run.  Build with :meth:`for_robot`, which fills the defaults."""
+    """One run.  Build with :meth:`for_robot`, which resolves the observer configuration."""
 
     robot: Robot
     scenario: str
+    observer_config: ObserverConfig
     observer: str = "float"
     reaction: str = "zero-g"
-    gain_per_s: np.ndarray = None
-    contact_threshold_nm: np.ndarray = None
-    collision_threshold_nm: np.ndarray = None
     duration_s: float | None = None
     seed: int = 0
-    discretization: str = "exact"
     control_law: str = "pd"
-    control_period_s: float = 1e-3
-    friction_kind: str = "stribeck"
     plant: PlantConfig = field(default_factory=PlantConfig)
 
     @classmethod
-    def for_robot(cls, robot: Robot, *, scenario: str, gain_per_s: float | None = None,
-                  threshold_nm: float | None = None, **kw) -> "SimulationSettings":
+    def for_robot(cls, robot: Robot, *, scenario: str, observer_config: ObserverConfig | None = None,
+                  gain_per_s: float | None = None, threshold_nm: float | None = None,
+                  friction_kind: str | None = None, rest_friction: str | None = None,
+                  integration: str | None = None, **kw) -> "SimulationSettings":
+        """Settings of one run; the observer options (``gain_per_s``, ``threshold_nm``,
+        ``friction_kind``, ``rest_friction``, ``integration``) resolve with the robot file's
+        ``[observer]`` table (``ObserverConfig.for_robot``) unless ``observer_config`` is given."""
         if scenario not in SCENARIOS:
             raise ValueError(f"unknown scenario '{scenario}'; expected one of {sorted(SCENARIOS)}")
-        n = robot.n_dof
-        if gain_per_s is None:
-            gain = robot.observer_gain_per_s or DEFAULTS["gain_per_s"]
-        else:
-            gain = gain_per_s
-        if not (isinstance(gain, (int, float)) and math.isfinite(gain) and gain > 0):
-            raise ValueError(f"--gain {gain}; expected a positive number of 1/s")
-        if threshold_nm is not None:
-            if not (math.isfinite(threshold_nm) and threshold_nm > 0):
-                raise ValueError(f"--threshold {threshold_nm}; expected a positive torque in N·m")
-            collision = np.full(n, float(threshold_nm))
-            contact = 0.5 * collision
-        elif robot.collision_threshold_nm is not None:
-            collision = np.array(robot.collision_threshold_nm, dtype=float)
-            contact = np.array(robot.contact_threshold_nm, dtype=float)
-        else:
-            coulomb = np.array([j.friction.coulomb_nm for j in robot.joints])
-            collision = DEFAULTS["collision_per_coulomb"] * np.maximum(coulomb, 0.1)
-            contact = DEFAULTS["contact_fraction"] * collision
+        if kw.get("observer") is not None and kw["observer"] not in OBSERVER_KINDS:
+            raise ValueError(f"observer '{kw['observer']}'; expected one of {', '.join(OBSERVER_KINDS)}")
+        if observer_config is None:
+            observer_config = ObserverConfig.for_robot(
+                robot, gain_per_s=gain_per_s, threshold_nm=threshold_nm, friction_kind=friction_kind,
+                rest_friction=rest_friction, integration=integration)
         if kw.get("duration_s") is not None and not kw["duration_s"] > 0:
             raise ValueError(f"--duration {kw['duration_s']}; expected > 0 s")
-        return cls(robot=robot, scenario=scenario, gain_per_s=np.full(n, float(gain)),
-                   contact_threshold_nm=contact, collision_threshold_nm=collision,
+        return cls(robot=robot, scenario=scenario, observer_config=observer_config,
                    **{k: v for k, v in kw.items() if v is not None})
+
+    @property
+    def control_period_s(self) -> float:
+        """The FPGA side's period (s): the observer's sample period."""
+        return self.observer_config.sample_period_s
+
+    @property
+    def collision_threshold_nm(self) -> np.ndarray:
+        return np.array(self.observer_config.collision_threshold_nm)
 
 
 @dataclass
@@ -103,19 +95,6 @@ class SimulationResult:
     series: dict
     summary: dict
     units: dict
-
-
-def _make_observer(settings: SimulationSettings, dynamics: Dynamics, period_s: float):
-    robot = settings.robot
-    if settings.observer == "float":
-        return MomentumObserver(robot, dynamics, period_s, settings.gain_per_s, settings.contact_threshold_nm,
-                                settings.collision_threshold_nm, discretization=settings.discretization,
-                                friction=FrictionModel.from_robot(robot, settings.friction_kind),
-                                rest_friction="stiction")
-    if settings.observer in ("fixed", "hdl"):
-        from jointguard.host_tools.loop_observers import FixedPointLoopObserver
-        return FixedPointLoopObserver(settings, dynamics, period_s)
-    raise ValueError(f"observer '{settings.observer}'; expected float, fixed or hdl")
 
 
 class ClosedLoop:
@@ -170,16 +149,12 @@ class ClosedLoop:
         self.diagnosis = None
         self._codes = None
 
-    def use_fpga_controller(self, observer) -> None:
-        """Control with the FPGA's joint controller (bit-exact model, issue 5) fed by the
-        fixed-point ``observer``, where it can run this scenario: a quintic move and a reaction
-        the FPGA implements (none, stop, zero-g, reflex).  Otherwise the float controller stays
-        (``controller_kind`` in the summary says which ran)."""
-        from .trajectory import Quintic
-        if isinstance(self.scenario.reference, Quintic) and self.settings.reaction != "admittance":
-            from jointguard.host_tools.loop_controllers import FpgaJointController
-            self.controller = FpgaJointController.for_loop(self, observer)
-            self.controller_kind = "fpga"
+    def set_controller(self, controller, kind: str) -> None:
+        """Control with ``controller`` (``trigger`` and ``command_a`` as
+        ``sim.controller.JointController``) instead of the float controller; ``kind`` is what the
+        summary's ``controller`` reports (e.g. "fpga")."""
+        self.controller = controller
+        self.controller_kind = kind
 
     @property
     def done(self) -> bool:
@@ -246,20 +221,35 @@ class ClosedLoop:
         return SimulationResult(self.settings, columns, summary, units)
 
 
-def simulate(settings: SimulationSettings) -> SimulationResult:
-    """Run the closed loop and summarise it."""
+def simulate(settings: SimulationSettings, *, make_observer=None, make_controller=None) -> SimulationResult:
+    """Run the closed loop and summarise it.
+
+    ``make_observer(loop)`` returns the observer (default: the float observer of
+    ``settings.observer_config``); ``make_controller(loop, observer)`` returns ``(controller,
+    kind)`` or None to keep the float controller.  An observer with a ``run(loop)`` method drives
+    the loop itself (an HDL testbench); otherwise :func:`run_loop` does."""
     loop = ClosedLoop(settings)
-    observer = _make_observer(settings, loop.dynamics, loop.period)
-    if settings.observer != "float":
-        loop.use_fpga_controller(observer)
-    if settings.observer == "hdl":
-        observer.run_hdl(loop)
-        return loop.result()
+    if make_observer is None:
+        observer = MomentumObserver.from_config(settings.robot, loop.dynamics, settings.observer_config)
+    else:
+        observer = make_observer(loop)
+    if make_controller is not None:
+        chosen = make_controller(loop, observer)
+        if chosen is not None:
+            loop.set_controller(*chosen)
+    if hasattr(observer, "run"):
+        observer.run(loop)
+    else:
+        run_loop(loop, observer)
+    return loop.result()
+
+
+def run_loop(loop: "ClosedLoop", observer) -> None:
+    """Tick ``loop`` to its end: sample, ``observer.update``, advance."""
     observer.reset(loop.initial_counts())
     while not loop.done:
         codes, counts, velocity = loop.sample()
         loop.advance(observer.update(codes, counts, velocity), observer)
-    return loop.result()
 
 
 def _summarise(settings, scenario, columns, controller, plant, diagnosis) -> dict:
@@ -289,14 +279,18 @@ def _summarise(settings, scenario, columns, controller, plant, diagnosis) -> dic
         isolated = int(flagged.max()) + 1 if flagged.size else None
     max_before = (np.abs(columns["residual_nm"][before]).max(axis=0).round(4).tolist()
                   if before.any() else [0.0] * settings.robot.n_dof)
+    config = settings.observer_config
     summary = {
         "robot": settings.robot.name,
         "scenario": settings.scenario,
         "observer": settings.observer,
         "reaction": settings.reaction,
-        "gain_per_s": settings.gain_per_s.tolist(),
-        "contact_threshold_nm": np.round(settings.contact_threshold_nm, 4).tolist(),
-        "collision_threshold_nm": np.round(settings.collision_threshold_nm, 4).tolist(),
+        "gain_per_s": list(config.gain_per_s),
+        "contact_threshold_nm": np.round(config.contact_threshold_nm, 4).tolist(),
+        "collision_threshold_nm": np.round(config.collision_threshold_nm, 4).tolist(),
+        "friction_kind": config.friction_kind,
+        "rest_friction": config.rest_friction,
+        "integration": config.integration,
         "duration_s": float(t[-1] + period) if len(t) else 0.0,
         "collision_onset_s": onset,
         "detected": bool(detected),
@@ -316,25 +310,39 @@ def _summarise(settings, scenario, columns, controller, plant, diagnosis) -> dic
     return summary
 
 
-def calibrate_thresholds(robot: Robot, gain_per_s: float | None = None, *, duration_s: float = CALIBRATION["duration_s"],
-                         seeds=CALIBRATION["seeds"], margins=CALIBRATION_MARGINS) -> dict:
+def calibrate_thresholds(robot: Robot, *, duration_s: float = CALIBRATION["duration_s"], seeds=CALIBRATION["seeds"],
+                         margins=CALIBRATION_MARGINS, **observer_options) -> dict:
     """Thresholds from collision-free runs, as the paper sets its 2 N·m ("according to the
     maximum value of r̂(t) when there is no collision").
 
-    Runs the ``free`` scenario (random excitation, no reaction) for each seed and returns the
-    gain, the largest |r| per joint over all runs and (contact, collision) = ``margins`` × that
-    maximum (N·m).
+    Runs the ``free`` scenario (random excitation, no reaction) for each seed with the observer
+    that ``observer_options`` (``ObserverConfig.for_robot``'s: ``gain_per_s``,
+    ``friction_kind``, ``rest_friction``, ``integration``) and the robot file configure, and
+    returns the settings, the largest |r| per joint over all runs and (contact, collision) =
+    ``margins`` × that maximum (N·m).
     """
     seeds = tuple(int(s) for s in seeds)
     if not seeds:
         raise ValueError("calibration needs at least one seed")
+    if not (duration_s > 0):
+        raise ValueError(f"duration {duration_s}; expected > 0 s")
+    config = ObserverConfig.for_robot(robot, threshold_nm=1e9, **observer_options)
     peak = None
     for seed in seeds:
-        settings = SimulationSettings.for_robot(robot, scenario=CALIBRATION["scenario"], gain_per_s=gain_per_s,
-                                                threshold_nm=1e9, duration_s=duration_s, seed=seed, reaction="none")
+        settings = SimulationSettings.for_robot(robot, scenario=CALIBRATION["scenario"], observer_config=config,
+                                                duration_s=duration_s, seed=seed, reaction="none")
         run_peak = np.abs(simulate(settings).series["residual_nm"]).max(axis=0)
         peak = run_peak if peak is None else np.maximum(peak, run_peak)
-    return {"gain_per_s": float(settings.gain_per_s[0]), "duration_s": duration_s, "seeds": list(seeds),
-            "max_abs_residual_nm": peak.round(4).tolist(),
+    return {"gain_per_s": config.gain_per_s[0], "friction_kind": config.friction_kind,
+            "rest_friction": config.rest_friction, "integration": config.integration,
+            "duration_s": duration_s, "seeds": list(seeds), **thresholds_from_peak(peak, margins)}
+
+
+def thresholds_from_peak(peak_nm, margins=CALIBRATION_MARGINS) -> dict:
+    """The calibration's margin rule: (contact, collision) = ``margins`` × the largest
+    collision-free |r| per joint (N·m), as :func:`calibrate_thresholds` and
+    ``jointguard calibrate --log`` apply it."""
+    peak = np.asarray(peak_nm, dtype=float)
+    return {"max_abs_residual_nm": peak.round(4).tolist(),
             "contact_threshold_nm": (margins[0] * peak).round(3).tolist(),
             "collision_threshold_nm": (margins[1] * peak).round(3).tolist()}

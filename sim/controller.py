@@ -3,8 +3,8 @@
 Owns the control law that turns measured positions, estimated velocities and a reference into
 motor current commands, and what it does once a collision is flagged: ``none``, ``stop`` (hold
 the position where the collision was detected), ``zero-g`` (gravity compensation only, the
-paper's reaction), ``reflex`` (τ = g(q) + K_R·r) and ``admittance`` (q̇_d = K_A·r under position
-control).  It reads only measured quantities, never the plant's state.
+paper's reaction), ``reflex`` (τ = g(q) + K_R·r), ``cut-torque`` (the drives disabled: no current; on
+a real arm its brakes hold it) and ``admittance`` (q̇_d = K_A·r under position control).  It reads only measured quantities, never the plant's state.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from .robot import Robot
 
 __all__ = ["JointController", "REACTIONS", "CONTROL_LAWS"]
 
-REACTIONS = ("none", "stop", "zero-g", "reflex", "admittance")
+REACTIONS = ("none", "stop", "zero-g", "reflex", "cut-torque", "admittance")
 CONTROL_LAWS = ("pd", "computed-torque")
 
 
@@ -70,6 +70,8 @@ class JointController:
         ``reference_now`` is the reference ``(q_d, q̇_d, q̈_d)`` at ``t_s`` (rad, rad/s, rad/s²).
         """
         dyn = self.dynamics
+        if self.reacting and self.reaction == "cut-torque":
+            return np.zeros(self.robot.n_dof)
         if self.reacting and self.reaction == "zero-g":
             tau = dyn.gravity(q_meas)
         elif self.reacting and self.reaction == "reflex":

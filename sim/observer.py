@@ -46,6 +46,10 @@ FPGA's form: no state beyond p_{k−1} and r_{k−1}).  Then, with ``a = e^{−K
   but the step response is ``1 − (1 − KT)^k`` instead of ``1 − e^{−KTk}``: it overshoots and
   oscillates for 1 < K·T < 2 and diverges for K·T > 2.
 
+Recorded logs have their own, varying steps: :meth:`MomentumObserver.update_logged` takes each
+sample's interval Δt_k and uses ``a_k = e^{−K·Δt_k}`` and ``d̄_k = Δp/Δt_k − ū_k`` — the same
+exact solution, with no resampling (:func:`lag_weights` gives the weights).
+
 The momentum at a sample uses the velocity estimate from encoder differences, which is the mean
 velocity over the last period (half a period old) and moves in steps of one count per period;
 on paper-2r swings at 1 kHz (tests/test_observer.py) this costs at most about 0.07 N·m of
@@ -81,19 +85,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from .friction import FrictionModel
+from .observer_config import FRICTION_COMPENSATIONS, INTEGRATIONS, REST_FRICTIONS, ObserverConfig
 from .sensors import CurrentDecoder, EncoderQuantizer, VelocityEstimator
 
-__all__ = ["DISCRETIZATIONS", "FRICTION_COMPENSATIONS", "ObserverOutput", "FaultDiagnosis",
-           "MomentumObserver"]
+__all__ = ["ObserverOutput", "FaultDiagnosis", "MomentumObserver", "lag_weights", "motion_threshold_nm"]
 
-DISCRETIZATIONS = ("exact", "euler")
-FRICTION_COMPENSATIONS = ("integrand", "comparison")
-#: What the friction model gives a joint whose estimated velocity is in the zero band:
-#: "model" — the model's own rest value (0, ``sim.friction``); "stiction" — the paper's eq. 16
-#: stick branch, friction = clip(τ_m + β, ±τ_s), so stiction holding the motor's torque is not
-#: mistaken for a push (a push smaller than τ_s on a resting joint is then not seen: it does not
-#: move the joint either).
-REST_FRICTION = ("model", "stiction")
+#: Where the friction model enters (the observer_config choice "none" is ``friction=None`` here).
+_COMPENSATIONS = tuple(c for c in FRICTION_COMPENSATIONS if c != "none")
+# rest_friction (``sim.observer_config.REST_FRICTIONS``): what the friction model gives a joint
+# whose estimated velocity is in the zero band: "model" — the model's own rest value (0,
+# ``sim.friction``); "stiction" — the paper's eq. 16 stick branch, friction = clip(τ_m + β, ±τ_s),
+# so stiction holding the motor's torque is not mistaken for a push (a push smaller than τ_s on a
+# resting joint is then not seen: it does not move the joint either).
 
 
 @dataclass(frozen=True)
@@ -171,6 +174,24 @@ class FaultDiagnosis:
     reason: str = ""
 
 
+def lag_weights(gain_per_s, interval_s, discretization: str = "exact"):
+    """``(old, new)`` weights of the residual recursion ``r_k = old·r_{k−1} + new·d̄_k`` over a
+    sample of ``interval_s`` (s, scalar or array broadcasting with the gains, 1/s): ``new =
+    1 − e^{−K·Δt}`` ("exact") or ``K·Δt`` ("euler"), ``old = 1 − new`` (module docstring)."""
+    kt = np.asarray(gain_per_s, dtype=float) * np.asarray(interval_s, dtype=float)
+    weight_new = -np.expm1(-kt) if discretization == "exact" else kt     # 1 − e^{−KT}, accurate for small KT
+    return 1.0 - weight_new, weight_new
+
+
+def motion_threshold_nm(coefficients, velocity_rad_s, motor_torque_nm) -> np.ndarray:
+    """Motion-dependent threshold ``r_th,i = c0,i + c1,i·|q̇_i| + c2,i·|τ_m,i|`` (N·m).
+
+    ``coefficients`` (n, 3): c0 (N·m), c1 (N·m·s/rad), c2 (N·m per N·m of motor torque);
+    ``velocity_rad_s``, ``motor_torque_nm``: (..., n)."""
+    c = np.asarray(coefficients, dtype=float)
+    return c[:, 0] + c[:, 1] * np.abs(velocity_rad_s) + c[:, 2] * np.abs(motor_torque_nm)
+
+
 def _finite_vector(value, n: int, what: str) -> np.ndarray:
     arr = np.array(value, dtype=float)          # a copy: callers may reuse their buffers
     if arr.shape != (n,):
@@ -218,7 +239,7 @@ class MomentumObserver:
     history_s : float
         How much history (s) :meth:`diagnose` can look back on.
     rest_friction : {"model", "stiction"}
-        Friction of a joint at rest (:data:`REST_FRICTION`).
+        Friction of a joint at rest (``sim.observer_config.REST_FRICTIONS``).
 
     Raises
     ------
@@ -239,21 +260,21 @@ class MomentumObserver:
         if not (math.isfinite(period) and period > 0):
             raise ValueError(f"sample_period_s = {sample_period_s!r}; expected a finite value > 0 (s)")
         self.sample_period_s = period
-        if discretization not in DISCRETIZATIONS:
-            raise ValueError(f"discretization {discretization!r}; expected one of {DISCRETIZATIONS}")
+        if discretization not in INTEGRATIONS:
+            raise ValueError(f"discretization {discretization!r}; expected one of {INTEGRATIONS}")
         self.discretization = discretization
         if friction is not None:
             if not isinstance(friction, FrictionModel):
                 raise ValueError(f"friction: {type(friction).__name__}; expected a FrictionModel or None")
             if friction.n != n:
                 raise ValueError(f"friction model has {friction.n} joints; the robot has {n}")
-        if friction_compensation not in FRICTION_COMPENSATIONS:
+        if friction_compensation not in _COMPENSATIONS:
             raise ValueError(f"friction_compensation {friction_compensation!r}; expected one of "
-                             f"{FRICTION_COMPENSATIONS}")
+                             f"{_COMPENSATIONS}")
         self.friction = friction
         self.friction_compensation = friction_compensation
-        if rest_friction not in REST_FRICTION:
-            raise ValueError(f"rest_friction {rest_friction!r}; expected one of {REST_FRICTION}")
+        if rest_friction not in REST_FRICTIONS:
+            raise ValueError(f"rest_friction {rest_friction!r}; expected one of {REST_FRICTIONS}")
         self.rest_friction = rest_friction
         self.current_decoder = current_decoder or CurrentDecoder.from_robot(robot)
         if self.current_decoder.n != n:
@@ -270,6 +291,18 @@ class MomentumObserver:
         self._mode: str | None = None
         self._clear_state(np.zeros(n))
 
+    @classmethod
+    def from_config(cls, robot, dynamics, config: ObserverConfig, **kw) -> "MomentumObserver":
+        """The observer ``config`` describes (``sim.observer_config``): the same settings the
+        compiled program is built from.  ``kw``: the other constructor arguments."""
+        friction = (None if config.friction_compensation == "none"
+                    else FrictionModel.from_params(config.friction, config.friction_kind))
+        return cls(robot, dynamics, config.sample_period_s, np.array(config.gain_per_s),
+                   np.array(config.contact_threshold_nm), np.array(config.collision_threshold_nm),
+                   discretization=config.integration, friction=friction,
+                   friction_compensation="integrand" if friction is None else config.friction_compensation,
+                   rest_friction=config.rest_friction, **kw)
+
     # ----------------------------------------------------------------- configuration
     def set_gain(self, gain_per_s) -> None:
         """Set K (1/s, scalar or per joint, > 0); the residual state is kept.
@@ -279,14 +312,8 @@ class MomentumObserver:
         the history it looks at.
         """
         gain = _per_joint_positive(gain_per_s, self.n, "gain_per_s")
-        kt = gain * self.sample_period_s
-        if self.discretization == "exact":
-            weight_new = -np.expm1(-kt)          # 1 − e^{−KT}, accurate for small KT
-        else:
-            weight_new = kt
         self.gain_per_s = gain
-        self._weight_new = weight_new
-        self._weight_old = 1.0 - weight_new
+        self._weight_old, self._weight_new = lag_weights(gain, self.sample_period_s, self.discretization)
 
     def set_thresholds(self, contact_threshold_nm, collision_threshold_nm) -> None:
         """Set the two per-joint thresholds (N·m), ``0 < contact <= collision``."""
@@ -299,6 +326,23 @@ class MomentumObserver:
                              f"{collision.tolist()}; expected contact <= collision")
         self.contact_threshold_nm = contact
         self.collision_threshold_nm = collision
+        self.motion_thresholds = None
+
+    def set_motion_thresholds(self, contact_coefficients, collision_coefficients) -> None:
+        """Thresholds that follow the motion (:func:`motion_threshold_nm`), replacing the fixed
+        levels in the comparison: per joint ``(c0, c1, c2)``, arrays (n, 3), all >= 0, c0 > 0,
+        contact <= collision coefficient by coefficient.  :meth:`set_thresholds` returns to
+        fixed levels.  The fixed-point engine does not implement them (float observer only)."""
+        contact = np.array(contact_coefficients, dtype=float)
+        collision = np.array(collision_coefficients, dtype=float)
+        for what, c in (("contact", contact), ("collision", collision)):
+            if c.shape != (self.n, 3) or not np.all(np.isfinite(c)) or np.any(c < 0) or np.any(c[:, 0] <= 0):
+                raise ValueError(f"{what} motion-threshold coefficients {c.tolist()}; expected ({self.n}, 3) finite "
+                                 "values (c0 > 0 N·m, c1 >= 0 N·m·s/rad, c2 >= 0)")
+        if np.any(contact > collision):
+            raise ValueError(f"motion-threshold coefficients out of order: contact {contact.tolist()} > collision "
+                             f"{collision.tolist()}; expected contact <= collision")
+        self.motion_thresholds = (contact, collision)
 
     @property
     def discrete_pole(self) -> np.ndarray:
@@ -468,9 +512,43 @@ class MomentumObserver:
         qd = _finite_vector(qd_rad_s, self.n, "qd_rad_s")
         return self._step(self.torque_per_amp_nm_a * current, q, qd, trapezoid=True)
 
-    def _step(self, tau_m: np.ndarray, q: np.ndarray, velocity: np.ndarray, trapezoid: bool) -> ObserverOutput:
+    def update_logged(self, motor_torque_nm, q_rad, qd_rad_s, interval_s: float, *,
+                      point_velocity: bool = True) -> ObserverOutput:
+        """One sample of a recorded log, ``interval_s`` after the previous one (variable steps).
+
+        The same recursion as the fixed-period updates, discretized exactly over this sample's
+        own interval Δt: ``a = e^{−K·Δt}`` ("exact") or ``1 − K·Δt`` ("euler") and
+        ``d̄ = Δp/Δt − ū``.  ``motor_torque_nm`` is τ_m (N·m, n·T_c·i_m, or a measured joint
+        torque) held over the interval; with ``point_velocity`` (a logged velocity sampled at the
+        instant) the smooth terms are the trapezoid over the interval, as
+        :meth:`update_physical`; without it (a backward difference or edge-timed estimate, the
+        mean over the interval) the newest value, as :meth:`update`.  Pairs with
+        :meth:`reset_physical`.
+
+        Raises
+        ------
+        ValueError
+            Wrong shape, non-finite values or ``interval_s <= 0``; the state is unchanged.
+        """
+        if self._mode != "physical":
+            raise RuntimeError("update_logged() needs reset_physical() first")
+        interval = float(interval_s)
+        if not (math.isfinite(interval) and interval > 0):
+            raise ValueError(f"interval_s = {interval_s!r}; expected a finite time step > 0 (s)")
+        torque = _finite_vector(motor_torque_nm, self.n, "motor_torque_nm")
+        q = _finite_vector(q_rad, self.n, "q_rad")
+        qd = _finite_vector(qd_rad_s, self.n, "qd_rad_s")
+        return self._step(torque, q, qd, trapezoid=point_velocity, interval_s=interval)
+
+    def _step(self, tau_m: np.ndarray, q: np.ndarray, velocity: np.ndarray, trapezoid: bool,
+              interval_s: float | None = None) -> ObserverOutput:
         # Everything is computed into locals first; state changes only at the end, so an error
         # anywhere leaves the observer as it was.
+        if interval_s is None:
+            period, weight_old, weight_new = self.sample_period_s, self._weight_old, self._weight_new
+        else:
+            period = interval_s
+            weight_old, weight_new = lag_weights(self.gain_per_s, period, self.discretization)
         momentum, smooth, friction = self._state_terms(q, velocity, tau_m)
         # Mean of the known torque over the sample (t_{k−1}, t_k]: the motor current sampled at
         # t_k is the one held over the sample; the smooth terms are taken at the sample's middle,
@@ -482,18 +560,22 @@ class MomentumObserver:
         else:
             smooth_mean, friction_mean = smooth, friction
         known_mean = tau_m + smooth_mean
-        disturbance = (momentum - self._momentum) / self.sample_period_s - known_mean
-        residual = self._weight_old * self._residual + self._weight_new * disturbance
+        disturbance = (momentum - self._momentum) / period - known_mean
+        residual = weight_old * self._residual + weight_new * disturbance
         if not np.all(np.isfinite(residual)):
             raise ValueError(f"residual became non-finite ({residual.tolist()}); the inputs or the gain "
-                             f"(discrete pole {self._weight_old.tolist()}) are out of range")
+                             f"(discrete pole {weight_old.tolist()}) are out of range")
         comparison = self.friction is not None and self.friction_compensation == "comparison"
         external = residual + friction if comparison else residual
-        lagged_friction = (self._weight_old * self._lagged_friction + self._weight_new * friction_mean
+        lagged_friction = (weight_old * self._lagged_friction + weight_new * friction_mean
                            if comparison else self._lagged_friction)
         magnitude = np.abs(external)
-        contact = magnitude > self.contact_threshold_nm
-        collision = magnitude > self.collision_threshold_nm
+        if self.motion_thresholds is None:
+            contact = magnitude > self.contact_threshold_nm
+            collision = magnitude > self.collision_threshold_nm
+        else:
+            contact = magnitude > motion_threshold_nm(self.motion_thresholds[0], velocity, tau_m)
+            collision = magnitude > motion_threshold_nm(self.motion_thresholds[1], velocity, tau_m)
         flagged = np.flatnonzero(contact)
         # commit
         self._residual = residual

@@ -24,6 +24,8 @@ import math
 
 import numpy as np
 
+from jointguard.board import FPGA_CLOCK_HZ, VELOCITY_TIMEOUT_S
+
 __all__ = ["HallCurrentSensor", "Adc", "CurrentDecoder", "EncoderQuantizer", "VelocityEstimator", "EdgeTimedVelocity",
            "JointSensors", "make_rng"]
 
@@ -472,7 +474,7 @@ class EdgeTimedVelocity:
     rest_after_s : time without edges after which the joint reads 0 (s).
     """
 
-    def __init__(self, counts_per_rev, clock_hz: float = 50e6, rest_after_s: float = 0.05):
+    def __init__(self, counts_per_rev, clock_hz: float = FPGA_CLOCK_HZ, rest_after_s: float = VELOCITY_TIMEOUT_S):
         self._quantizer = EncoderQuantizer(counts_per_rev)
         self.n = self._quantizer.n
         self.clock_hz = float(clock_hz)
@@ -482,7 +484,7 @@ class EdgeTimedVelocity:
         self.reset(np.zeros(self.n), 0.0)
 
     @classmethod
-    def from_robot(cls, robot, clock_hz: float = 50e6) -> "EdgeTimedVelocity":
+    def from_robot(cls, robot, clock_hz: float = FPGA_CLOCK_HZ) -> "EdgeTimedVelocity":
         return cls([j.counts_per_joint_rev for j in robot.joints], clock_hz)
 
     def reset(self, q_rad, t_s: float) -> None:

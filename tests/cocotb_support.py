@@ -7,7 +7,7 @@ turning the analog record into device-model stimulus for a given clock (encoder 
 per cycle, ADC codes per update period, as ``host_tools.verify`` replays them in the Amaranth
 simulator); the control strobes of a run (flag clears, observer register writes) and the
 bit-exact model's outputs under them; writing the Verilog of the engine or of the pipeline
-(``hdl.export``); running a cocotb module on it with ``cocotb_tools.runner`` (Icarus,
+(``host_tools.export``); running a cocotb module on it with ``cocotb_tools.runner`` (Icarus,
 ``timescale=("1ns", "1ps")``); and the same pipeline run in the Amaranth simulator for a
 cross-check.  The HDL-side testbenches are ``tests/cocotb_engine.py`` and
 ``tests/cocotb_pipeline.py``; stimulus and results travel as ``.npz`` files named by the
@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from jointguard.hdl.export import module_name, observer_program, robot_pipeline, write_verilog
+from jointguard.host_tools.export import module_name, observer_program, robot_pipeline, write_verilog
 from jointguard.hdl.observer_engine import ObserverEngine
 from jointguard.host_tools.bitexact import BitExactObserver
 from jointguard.host_tools.loop_observers import front_end_codes
@@ -71,13 +71,14 @@ def record_run(robot, updates: int, *, seed: int = 0, scenario: str = "random-hi
     """A ``scenario`` run of ``updates`` ticks at 1 kHz, recorded both ways.  The float observer
     is in the loop and the reaction is none, so the motion does not depend on the observer under
     test (``random-hit`` runs into its obstacle at 60 % of the run)."""
-    from jointguard.sim.closed_loop import ClosedLoop, SimulationSettings, _make_observer
+    from jointguard.sim.closed_loop import ClosedLoop, SimulationSettings
+    from jointguard.sim.observer import MomentumObserver
 
     period = 1.0 / UPDATE_HZ
     settings = SimulationSettings.for_robot(robot, scenario=scenario, reaction="none", duration_s=updates * period,
                                             seed=seed, observer="float")
     loop = ClosedLoop(settings, record_analog=True)
-    observer = _make_observer(settings, loop.dynamics, period)
+    observer = MomentumObserver.from_config(robot, loop.dynamics, settings.observer_config)
     observer.reset(loop.initial_counts())
     current, position, velocity = [], [], []
     while not loop.done:
@@ -246,7 +247,7 @@ def write_engine(program, build_dir) -> tuple[pathlib.Path, str]:
 
 def write_pipeline(robot, program, clock_hz: int, build_dir) -> tuple[pathlib.Path, str, object]:
     """The pipeline's Verilog: (path, top-module name, the ``ObserverPipeline`` converted)."""
-    pipeline = robot_pipeline(robot, clock_hz=clock_hz, update_hz=UPDATE_HZ, program=program)
+    pipeline = robot_pipeline(robot, clock_hz=clock_hz, program=program)
     name = module_name("pipeline", robot.name)
     return write_verilog(pipeline, pathlib.Path(build_dir) / f"{name}.v", name), name, pipeline
 
@@ -298,7 +299,7 @@ def amaranth_pipeline(robot, program, stimulus: dict, updates: int) -> tuple[dic
 
     clock = int(stimulus["clock_hz"])
     n = robot.n_dof
-    dut = robot_pipeline(robot, clock_hz=clock, update_hz=UPDATE_HZ, program=program)
+    dut = robot_pipeline(robot, clock_hz=clock, program=program)
     pins = [pin for j in range(n) for pin in (dut.encoder[j].a, dut.encoder[j].b, dut.encoder[j].z)]
     timebase = ClockEdgeCounter(clock)
     adcs = []

@@ -14,6 +14,7 @@ from jointguard.host_tools.compiler import compile_observer
 from jointguard.host_tools.streams import smooth_motion_codes
 from jointguard.sim.dynamics import Dynamics
 from jointguard.sim.robot import load_robot
+from configs import config_for
 
 PERIOD = 1e-3
 
@@ -37,8 +38,7 @@ VARIANTS = [("exact", "paper", "model"), ("euler", "paper", "model"), ("exact", 
 @pytest.mark.parametrize("integration,kind,rest", VARIANTS)
 def test_generated_code_equals_interpreter(setup, integration, kind, rest):
     robot, dyn = setup
-    program = compile_observer(robot, PERIOD, integration=integration, friction_kind=kind, rest_friction=rest,
-                               dynamics=dyn)
+    program = compile_observer(robot, config_for(robot, PERIOD, integration=integration, friction_kind=kind, rest_friction=rest), dynamics=dyn)
     fast, checked = BitExactObserver(program), BitExactObserver(program)
     rng = np.random.default_rng(3)
     n = robot.n_dof
@@ -61,8 +61,7 @@ def test_fixed_vs_float(setup, integration, kind, rest):
     """Against the same equations on the same codes (the arithmetic alone; tests/
     test_fixed_vs_float.py compares with sim.observer itself)."""
     robot, dyn = setup
-    program = compile_observer(robot, PERIOD, integration=integration, friction_kind=kind, rest_friction=rest,
-                               dynamics=dyn)
+    program = compile_observer(robot, config_for(robot, PERIOD, integration=integration, friction_kind=kind, rest_friction=rest), dynamics=dyn)
     fixed, ref = BitExactObserver(program), ProgramFloatObserver(program, dyn)
     worst = np.zeros(robot.n_dof)
     for codes in physical_stream(robot, dyn, 1500, seed=1, friction_scale=1.3):
@@ -81,8 +80,7 @@ def test_fixed_vs_float(setup, integration, kind, rest):
 
 def test_comparison_mode_and_detection(setup):
     robot, dyn = setup
-    program = compile_observer(robot, PERIOD, friction_compensation="comparison", dynamics=dyn,
-                               contact_threshold_nm=1.0, collision_threshold_nm=3.0)
+    program = compile_observer(robot, config_for(robot, PERIOD, friction_compensation="comparison", contact_threshold_nm=1.0, collision_threshold_nm=3.0), dynamics=dyn)
     fixed, ref = BitExactObserver(program), ProgramFloatObserver(program, dyn)
     worst = np.zeros(robot.n_dof)
     stream = physical_stream(robot, dyn, 400, seed=2, external_nm=5.0)
@@ -99,7 +97,7 @@ def test_comparison_mode_and_detection(setup):
 
 def test_register_writes_are_checked(setup):
     robot, dyn = setup
-    program = compile_observer(robot, PERIOD, dynamics=dyn)
+    program = compile_observer(robot, config_for(robot, PERIOD), dynamics=dyn)
     model = BitExactObserver(program)
     before = list(model.params)
     spec = program.param("gain_per_s", 0)
@@ -125,7 +123,7 @@ def test_register_writes_are_checked(setup):
 
 def test_faster_than_real_time(setup):
     robot, dyn = setup
-    program = compile_observer(robot, PERIOD, dynamics=dyn)
+    program = compile_observer(robot, config_for(robot, PERIOD), dynamics=dyn)
     model = BitExactObserver(program)
     stream = physical_stream(robot, dyn, 300, seed=4)
     start = time.perf_counter()

@@ -64,7 +64,7 @@ def test_bad_robot_files_exit_2(capsys, tmp_path, mass, lower, upper, message):
 @pytest.mark.parametrize("argv, message", [
     (["simulate", "--robot", "nope", "--scenario", "free"], "unknown robot 'nope'"),
     (["simulate", "--robot", "paper-2r", "--scenario", "nope"], "unknown scenario 'nope'"),
-    (["simulate", "--robot", "paper-2r", "--scenario", "free", "--gain", "0"], "--gain 0"),
+    (["simulate", "--robot", "paper-2r", "--scenario", "free", "--gain", "0"], "gain 0.0; expected a positive number of 1/s"),
     (["simulate", "--robot", "paper-2r", "--scenario", "free", "--duration", "-1"], "--duration"),
     (["hdl", "report", "--robot", "paper-2r", "--seed", "-3"], "seed -3; expected an integer 0 .. 2**31 - 1"),
     (["hdl", "report", "--robot", "nope"], "unknown robot 'nope'"),

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from jointguard.sim.closed_loop import PAPER_SETTING, SimulationSettings, simulate
+from jointguard.sim.closed_loop import SimulationSettings, simulate
+from jointguard.sim.dynamics import Dynamics
+from jointguard.sim.observer_config import PAPER_SETTING
 from jointguard.sim.robot import load_robot
 
 
@@ -38,14 +40,19 @@ def test_zero_g_backs_off_after_detection(sheet_runs):
     after = t > detected + 0.2
     # once in zero-g the sheet pushes the arm back out: the contact force decays to zero
     assert run.series["contact_force_n"][after][-1] == 0.0
-    # and the commanded current is the gravity current only (no tracking torque)
-    assert run.series["stop"][after].all()
+    # and the commanded current is the gravity current of the measured pose only (no tracking
+    # torque, no reaction torque): g(q_meas) / (n·Tc)
+    robot = run.settings.robot
+    dyn = Dynamics(robot)
+    expected = np.array([dyn.gravity(q) for q in run.series["q_meas_rad"][after]]) / robot.torque_per_amp()
+    assert np.allclose(run.series["current_cmd_a"][after], expected, rtol=0, atol=1e-9)
+    assert np.abs(expected).max() > 0.01                      # gravity loads the arm (A): not trivially zero
 
 
 def test_our_defaults_detect_five_times_sooner_than_the_paper(paper, sheet_runs):
     ours = sheet_runs["zero-g"].summary["detection_delay_ms"]
     theirs = _run(paper, "paper-sheet", reaction="zero-g", gain_per_s=PAPER_SETTING["gain_per_s"],
-                  threshold_nm=PAPER_SETTING["collision_threshold_nm"]).summary
+                  threshold_nm=PAPER_SETTING["threshold_nm"]).summary
     assert theirs["detected"]
     assert theirs["detection_delay_ms"] >= 5 * ours
 
@@ -89,15 +96,15 @@ def test_same_commands_on_the_ur5():
 def test_bad_settings_are_refused(paper):
     with pytest.raises(ValueError, match="unknown scenario 'nope'"):
         SimulationSettings.for_robot(paper, scenario="nope")
-    with pytest.raises(ValueError, match="--gain -1"):
+    with pytest.raises(ValueError, match="gain -1"):
         SimulationSettings.for_robot(paper, scenario="free", gain_per_s=-1.0)
-    with pytest.raises(ValueError, match="--threshold"):
+    with pytest.raises(ValueError, match="threshold nan"):
         SimulationSettings.for_robot(paper, scenario="free", threshold_nm=float("nan"))
 
 
 def test_euler_and_exact_agree_at_small_kt(paper):
-    exact = _run(paper, "stiff-hit", discretization="exact").summary
-    euler = _run(paper, "stiff-hit", discretization="euler").summary
+    exact = _run(paper, "stiff-hit", integration="exact").summary
+    euler = _run(paper, "stiff-hit", integration="euler").summary
     assert exact["detected"] and euler["detected"]
     assert abs(exact["detection_delay_ms"] - euler["detection_delay_ms"]) <= 1.0
     assert np.allclose(exact["max_abs_residual_before_onset_nm"], euler["max_abs_residual_before_onset_nm"], atol=0.05)

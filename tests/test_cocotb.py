@@ -1,6 +1,6 @@
 """Independent verification of the emitted Verilog: cocotb 2 testbenches on Icarus Verilog.
 
-The Verilog that ``hdl/export.py`` writes (the observer engine alone, and the whole pipeline of
+The Verilog that ``host_tools/export.py`` writes (the observer engine alone, and the whole pipeline of
 front end + engine) is simulated by Icarus under cocotb (``cocotb_tools.runner``), on recorded
 closed-loop runs, and compared update by update with the bit-exact model
 (``host_tools.bitexact``): residuals, latched contact/collision flags and torque enable.  The

@@ -17,6 +17,7 @@ from jointguard.host_tools.compiler import (PARAM_KINDS, ObserverCompileError, O
 from jointguard.sim.dynamics import Dynamics
 from jointguard.sim.friction import FrictionModel
 from jointguard.sim.robot import load_robot
+from configs import config_for
 
 PERIOD = 1e-3
 VARIANTS = [("paper-2r", "paper", "model"), ("paper-2r", "stribeck", "stiction"), ("ur5", "paper", "model"),
@@ -28,7 +29,7 @@ def compiled(request):
     name, kind, rest = request.param
     robot = load_robot(name)
     dyn = Dynamics(robot)
-    return robot, dyn, compile_observer(robot, PERIOD, dynamics=dyn, friction_kind=kind, rest_friction=rest)
+    return robot, dyn, compile_observer(robot, config_for(robot, PERIOD, friction_kind=kind, rest_friction=rest), dynamics=dyn)
 
 
 def _states(robot, program, rng, count, corners):
@@ -124,7 +125,7 @@ def test_absurd_velocity_limit_is_refused_by_name():
     robot = load_robot("paper-2r")
     bad = replace(robot, joints=(replace(robot.joints[0], velocity_limit=1e9),) + robot.joints[1:])
     with pytest.raises(ObserverCompileError, match=r"velocity limit of joint 'joint1' = 1e\+09 rad/s"):
-        compile_observer(bad, PERIOD)
+        compile_observer(bad, config_for(bad, PERIOD))
 
 
 def test_absurd_masses_are_refused_by_name():
@@ -132,21 +133,23 @@ def test_absurd_masses_are_refused_by_name():
     heavy = tuple(replace(j, link=replace(j.link, mass_kg=j.link.mass_kg * 1e12,
                                           inertia_kgm2=j.link.inertia_kgm2 * 1e12)) for j in robot.joints)
     with pytest.raises(ObserverCompileError, match=r"value '.*' ranges over .* needs \d+ integer bits"):
-        compile_observer(replace(robot, joints=heavy), PERIOD)
+        compile_observer(replace(robot, joints=heavy), config_for(replace(robot, joints=heavy), PERIOD))
 
 
 def test_options_checked():
     robot = load_robot("paper-2r")
-    with pytest.raises(ObserverCompileError, match="integration"):
-        compile_observer(robot, PERIOD, integration="rk4")
+    with pytest.raises(ValueError, match="integration 'rk4'; expected one of exact, euler"):
+        config_for(robot, PERIOD, integration="rk4")
     with pytest.raises(ObserverCompileError, match="K·T"):
-        compile_observer(robot, PERIOD, gain_max_per_s=5000)
-    with pytest.raises(ObserverCompileError, match="sample_period_s"):
-        compile_observer(robot, -1.0)
+        compile_observer(robot, config_for(robot, PERIOD), gain_max_per_s=5000)
+    with pytest.raises(ValueError, match="update_hz = -1.0; expected a rate > 0 Hz"):
+        config_for(robot, -1.0)
+    with pytest.raises(ObserverCompileError, match="observer config for 6 joints"):
+        compile_observer(robot, config_for(load_robot("ur5"), PERIOD))
 
 
 def test_param_codes_and_ranges():
-    program = compile_observer(load_robot("paper-2r"), PERIOD, gain_per_s=25.0)
+    program = compile_observer(load_robot("paper-2r"), config_for(load_robot("paper-2r"), PERIOD, gain_per_s=25.0))
     spec = program.param("gain_per_s", 1)
     assert spec.fmt.to_float(spec.init_code) == 25.0
     address, code = program.param_code("collision_threshold_nm", 0, 5.0)
@@ -220,7 +223,7 @@ def test_stribeck_decay_plan_bound():
         poly = np.polynomial.polynomial.polyval(clamped, plan["coefficients"]) ** (2 ** plan["squarings"])
         worst = np.max(np.abs(poly - np.exp(-y)))
         assert worst <= math.ldexp(plan["taylor_error"], plan["squarings"]) * 1.01 + plan["cutoff_error"] + 1e-15
-    program = compile_observer(load_robot("paper-2r"), PERIOD, friction_kind="stribeck")
+    program = compile_observer(load_robot("paper-2r"), config_for(load_robot("paper-2r"), PERIOD, friction_kind="stribeck"))
     plan = stribeck_decay_plan(program.word_width)
     assert (program.stribeck["squarings"], program.stribeck["degree"]) == (plan["squarings"], plan["degree"])
     assert len(program.stribeck["decay_error_bound"]) == 2 and max(program.stribeck["decay_error_bound"]) < 1e-4
@@ -228,18 +231,17 @@ def test_stribeck_decay_plan_bound():
 
 def test_friction_options_checked():
     robot = load_robot("paper-2r")
-    with pytest.raises(ObserverCompileError, match="friction_kind 'sigmoid'"):
-        compile_observer(robot, PERIOD, friction_kind="sigmoid")
-    with pytest.raises(ObserverCompileError, match="rest_friction 'zero'"):
-        compile_observer(robot, PERIOD, rest_friction="zero")
+    with pytest.raises(ObserverCompileError, match="friction kind 'sigmoid': the engine runs paper, stribeck"):
+        compile_observer(robot, config_for(robot, PERIOD, friction_kind="sigmoid"))
+    with pytest.raises(ValueError, match="rest friction 'zero'; expected one of model, stiction"):
+        config_for(robot, PERIOD, rest_friction="zero")
     with pytest.raises(ObserverCompileError, match="stribeck_velocity_min_rad_s of joint 'joint1' = 0.1 rad/s"):
-        compile_observer(robot, PERIOD, friction_kind="stribeck", stribeck_velocity_min_rad_s=0.1)
+        compile_observer(robot, config_for(robot, PERIOD, friction_kind="stribeck"), stribeck_velocity_min_rad_s=0.1)
 
 
 def test_stribeck_registers():
     robot = load_robot("paper-2r")
-    program = compile_observer(robot, PERIOD, friction_kind="stribeck", rest_friction="stiction",
-                               stribeck_velocity_min_rad_s=0.01)
+    program = compile_observer(robot, config_for(robot, PERIOD, friction_kind="stribeck", rest_friction="stiction"), stribeck_velocity_min_rad_s=0.01)
     spec = program.param("inverse_stribeck_velocity_s_rad", 0)
     assert spec.unit == "s/rad" and spec.fmt.to_float(spec.init_code) == pytest.approx(20.0, abs=spec.fmt.lsb)
     address, code = program.param_code("stribeck_velocity_rad_s", 0, 0.02)
@@ -261,8 +263,7 @@ def test_gravity_is_additive(compiled):
     """The observer part of the program (instructions, formats, bounds, registers) is the same
     with and without the gravity outputs; only instructions are appended."""
     robot, dyn, program = compiled
-    observer_only = compile_observer(robot, PERIOD, dynamics=dyn, friction_kind=program.friction_kind,
-                                     rest_friction=program.rest_friction, gravity=False)
+    observer_only = compile_observer(robot, config_for(robot, PERIOD, friction_kind=program.friction_kind, rest_friction=program.rest_friction), dynamics=dyn, gravity=False)
     k = len(observer_only.instructions)
     assert not observer_only.has_gravity and program.has_gravity
     assert [(i.op, i.la, i.lb, i.shift, i.gate, i.export, i.flag, i.note) for i in program.instructions[:k]] == \

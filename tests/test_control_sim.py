@@ -1,7 +1,7 @@
 """HDL (observer engine + joint control) against the bit-exact models on recorded closed-loop runs.
 
 A closed-loop run with the bit-exact FPGA controller (``host_tools.control_sim.record_closed_loop``:
-``sim.closed_loop`` with ``use_fpga_controller``) is replayed through the gateware, engine and
+``host_tools.runs`` with the FPGA controller) is replayed through the gateware, engine and
 controller together (``host_tools.control_sim.EngineWithControl``), and the current commands are
 compared update by update with the model's: in the Amaranth simulator
 (``simulate_engine_and_control``) and, for the long runs, on the Verilog Amaranth emits under
@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 from cocotb_support import icarus_available, run_cocotb
-from jointguard.hdl.export import module_name, write_verilog
+from jointguard.host_tools.export import module_name, write_verilog
 from jointguard.hdl.joint_control import REACTION_NONE, REACTION_ZERO_G
-from jointguard.host_tools.control_sim import (EngineWithControl, model_engine_and_control, record_closed_loop,
-                                               simulate_engine_and_control)
+from jointguard.host_tools.control_sim import EngineWithControl, model_engine_and_control, simulate_engine_and_control
+from jointguard.host_tools.recording import record_closed_loop
 from jointguard.sim.closed_loop import SimulationSettings
 from jointguard.sim.robot import load_robot
 
@@ -140,19 +140,19 @@ def test_amaranth_start_of_the_run(paper_2r):
 
 
 def test_closed_loop_with_the_hdl_controller():
-    """``run_closed_loop_hdl_control``: the HDL's commands drive the plant; over the first
-    updates they are the bit-exact loop's (which runs the same plant and sensors)."""
-    from jointguard.host_tools.control_sim import run_closed_loop_hdl_control
-    from jointguard.host_tools.loop_observers import FixedPointLoopObserver
+    """``host_tools.hdl_loop``: the HDL's commands drive the plant; over the first updates they
+    are the bit-exact loop's (which runs the same plant and sensors)."""
+    from jointguard.host_tools.hdl_loop import HdlLoopObserver
+    from jointguard.host_tools.runs import fixed_point_observer, fpga_controller
     from jointguard.sim.closed_loop import ClosedLoop
 
     settings = SimulationSettings.for_robot(load_robot("paper-2r"), scenario="paper-sheet", observer="fixed",
                                             reaction="zero-g", duration_s=0.02)
     loop = ClosedLoop(settings)
-    observer = FixedPointLoopObserver(settings, loop.dynamics, loop.period)
-    loop.use_fpga_controller(observer)
+    observer = HdlLoopObserver(fixed_point_observer(loop))
+    loop.set_controller(*fpga_controller(loop, observer))
     controller = loop.controller
-    run_closed_loop_hdl_control(loop, observer, controller)
+    observer.run(loop)
     assert loop.done and loop.result().summary["controller"] == "fpga"
     assert np.array_equal(np.array(controller.hdl_commands), record_closed_loop(settings).command)
 

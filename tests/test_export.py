@@ -1,12 +1,13 @@
 # amaranth: UnusedElaboratable=no
-"""Tests of hdl/export.py: the pipeline's and the front end's Verilog, and the JSON description."""
+"""Tests of host_tools/export.py: the pipeline's and the front end's Verilog, and the JSON description."""
 
 import json
 import re
 
 import pytest
 
-from jointguard.hdl.export import export_verilog, observer_program
+from jointguard.sim.observer_config import ObserverConfig
+from jointguard.host_tools.export import export_verilog, observer_program
 from jointguard.hdl.frontend import FrontEndRegister
 from jointguard.hdl.qformat import CURRENT_A, POSITION_COUNTS, VELOCITY_CPS
 from jointguard.sim.robot import load_robot
@@ -102,17 +103,18 @@ def test_export_description(exported):
 
 def test_export_accepts_a_robot_and_rates(tmp_path):
     robot = load_robot("paper-2r")
-    paths = export_verilog(robot, tmp_path, clock_hz=25e6, update_hz=2000)
+    paths = export_verilog(robot, tmp_path, clock_hz=25e6, config=ObserverConfig.for_robot(robot, update_hz=2000))
     description = json.loads(paths[2].read_text())
     assert description["clock_hz"] == 25_000_000 and description["update_period_cycles"] == 12500
     assert description["observer"]["program"]["sample_period_s"] == pytest.approx(0.5e-3)
     with pytest.raises(ValueError, match="update_hz = 3000"):
-        export_verilog(robot, tmp_path / "bad", update_hz=3000)
+        export_verilog(robot, tmp_path / "bad", config=ObserverConfig.for_robot(robot, update_hz=3000))
     assert not (tmp_path / "bad").exists()
 
 
 def test_export_refuses_an_engine_that_does_not_fit(tmp_path):
     # 1 MHz, 2 kHz: 500 clocks per update, fewer than the 2R program needs
     with pytest.raises(ValueError, match="cycles per update"):
-        export_verilog("paper-2r", tmp_path / "slow", clock_hz=1e6, update_hz=2000)
+        export_verilog("paper-2r", tmp_path / "slow", clock_hz=1e6,
+                       config=ObserverConfig.for_robot(load_robot("paper-2r"), update_hz=2000))
     assert not (tmp_path / "slow").exists()

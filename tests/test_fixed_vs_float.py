@@ -25,6 +25,7 @@ from jointguard.sim.observer import MomentumObserver
 from jointguard.sim.robot import load_robot
 from jointguard.sim.sensors import CurrentDecoder, EdgeTimedVelocity, JointSensors
 from jointguard.sim.trajectory import Quintic
+from configs import config_for
 
 PERIOD = 1e-3
 
@@ -108,9 +109,7 @@ def run_both(robot, dyn, stream, integration="exact"):
     per-sample flags of both."""
     gain = robot.observer_gain_per_s
     contact, collision = robot.contact_threshold_nm, robot.collision_threshold_nm
-    program = compile_observer(robot, PERIOD, gain_per_s=gain, contact_threshold_nm=contact,
-                               collision_threshold_nm=collision, integration=integration,
-                               friction_kind="stribeck", rest_friction="stiction", dynamics=dyn)
+    program = compile_observer(robot, config_for(robot, PERIOD, gain_per_s=gain, contact_threshold_nm=contact, collision_threshold_nm=collision, integration=integration, friction_kind="stribeck", rest_friction="stiction"), dynamics=dyn)
     reference = MomentumObserver(robot, dyn, PERIOD, gain, contact, collision, discretization=integration,
                                  friction=FrictionModel.from_robot(robot, "stribeck"), rest_friction="stiction",
                                  friction_compensation="integrand")

@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 from amaranth.sim import Simulator
 
-from jointguard.hdl.joint_control import (REACTION_NONE, REACTION_REFLEX, REACTION_STOP, REACTION_ZERO_G,
+from jointguard.hdl.joint_control import (REACTION_NAMES, REACTION_NONE, REACTION_REFLEX, REACTION_STOP, REACTION_ZERO_G,
                                           ControlConfig, JointControl)
 from jointguard.hdl.qformat import CURRENT_A
 from jointguard.host_tools.bitexact_control import BitExactJointControl
 from jointguard.host_tools.compiler import compile_observer
 from jointguard.sim.robot import load_robot
+from configs import config_for
 
 UPDATE_HZ = 1000
 
@@ -20,7 +21,7 @@ UPDATE_HZ = 1000
 @pytest.fixture(scope="module")
 def setup():
     robot = load_robot("paper-2r")
-    program = compile_observer(robot, 1.0 / UPDATE_HZ)
+    program = compile_observer(robot, config_for(robot, 1.0 / UPDATE_HZ))
     config = ControlConfig.from_robot(robot, program, UPDATE_HZ, kp_nm_rad=[150.0, 60.0], kd_nm_s_rad=[8.0, 3.0],
                                       reflex_gain=1.5, contact_reaction="none", collision_reaction="zero-g")
     return robot, program, config
@@ -206,7 +207,9 @@ def test_current_clamped_to_the_limit(setup):
 def test_register_refusals(setup):
     _, _, config = setup
     n = config.n
-    steps = [quiet_step(config, [0, 0], writes=[(3 * n, 4)]), quiet_step(config, [0, 0], writes=[(3 * n + 5, 0)])]
+    # a reaction code past the last one (REACTION_NAMES), then the first address past the map
+    steps = [quiet_step(config, [0, 0], writes=[(3 * n, len(REACTION_NAMES))]),
+             quiet_step(config, [0, 0], writes=[(config.register_count, 0)])]
     hdl, model = run_hdl(config, steps), run_model(config, steps)
     assert hdl == model and hdl[0][5] == 1
 
@@ -216,17 +219,15 @@ def test_closed_loop_paper_sheet_with_the_fpga_controller():
     (segments) within a few mrad, the observer detects the sheet and the sheet is not torn."""
     from jointguard.host_tools.loop_controllers import FpgaJointController
     from jointguard.host_tools.loop_observers import FixedPointLoopObserver
-    from jointguard.sim.closed_loop import ClosedLoop, SimulationSettings
+    from jointguard.sim.closed_loop import ClosedLoop, SimulationSettings, run_loop
 
     robot = load_robot("paper-2r")
     settings = SimulationSettings.for_robot(robot, scenario="paper-sheet", observer="fixed", reaction="zero-g")
     loop = ClosedLoop(settings)
-    observer = FixedPointLoopObserver(settings, loop.dynamics, loop.period)
-    loop.controller = controller = FpgaJointController.for_loop(loop, observer)
-    observer.reset(loop.initial_counts())
-    while not loop.done:
-        codes, counts, velocity = loop.sample()
-        loop.advance(observer.update(codes, counts, velocity), observer)
+    observer = FixedPointLoopObserver(settings, loop.dynamics)
+    controller = FpgaJointController.for_loop(loop, observer)
+    loop.set_controller(controller, "fpga")
+    run_loop(loop, observer)
     result = loop.result()
     series = result.series
     stop = series["stop"]

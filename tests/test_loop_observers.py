@@ -1,9 +1,10 @@
-"""host_tools.loop_observers: the bit-exact observer closes the loop like the float one."""
+"""host_tools.loop_observers (through host_tools.runs): the bit-exact observer closes the loop like the float one."""
 
 import numpy as np
 
 from jointguard.host_tools.loop_observers import front_end_codes
-from jointguard.sim.closed_loop import SimulationSettings, simulate
+from jointguard.host_tools.runs import simulate_run
+from jointguard.sim.closed_loop import SimulationSettings
 from jointguard.sim.robot import load_robot
 from jointguard.sim.sensors import CurrentDecoder
 
@@ -12,7 +13,7 @@ def test_fixed_point_loop_behaves_like_the_float_loop():
     """``--observer fixed`` runs the bit-exact observer and the FPGA's controller (bit-exact):
     the experiment's outcome and its figures match the float loop's."""
     robot = load_robot("paper-2r")
-    runs = {kind: simulate(SimulationSettings.for_robot(robot, scenario="paper-sheet", observer=kind))
+    runs = {kind: simulate_run(SimulationSettings.for_robot(robot, scenario="paper-sheet", observer=kind))
             for kind in ("float", "fixed")}
     fixed, float_ = runs["fixed"].summary, runs["float"].summary
     assert fixed["controller"] == "fpga" and float_["controller"] == "float"

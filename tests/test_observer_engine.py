@@ -12,6 +12,7 @@ from jointguard.host_tools.compiler import compile_observer
 from jointguard.host_tools.engine_sim import EngineStep, simulate_engine
 from jointguard.hdl.qformat import CURRENT_A
 from jointguard.sim.robot import example_robot_data_dir, load_robot, robot_from_urdf
+from configs import config_for
 
 PERIOD = 1e-3
 
@@ -71,16 +72,14 @@ def compare(program, steps):
                                                        ("euler", "stribeck", "stiction", 100),
                                                        ("exact", "stribeck", "stiction", 50)])
 def test_paper_2r_matches_bit_exact(integration, kind, rest, count):
-    program = compile_observer(load_robot("paper-2r"), PERIOD, integration=integration, friction_kind=kind,
-                               rest_friction=rest, contact_threshold_nm=5.0, collision_threshold_nm=40.0)
+    program = compile_observer(load_robot("paper-2r"), config_for(load_robot("paper-2r"), PERIOD, integration=integration, friction_kind=kind, rest_friction=rest, contact_threshold_nm=5.0, collision_threshold_nm=40.0))
     mismatches, info = compare(program, random_steps(program, count, seed=1))
     assert mismatches == 0
     assert info["cycles"][0] <= 2500           # >= 20 kHz at 50 MHz
 
 
 def test_ur5_matches_bit_exact():
-    program = compile_observer(load_robot("ur5"), PERIOD, friction_kind="stribeck", rest_friction="stiction",
-                               contact_threshold_nm=20.0, collision_threshold_nm=200.0)
+    program = compile_observer(load_robot("ur5"), config_for(load_robot("ur5"), PERIOD, friction_kind="stribeck", rest_friction="stiction", contact_threshold_nm=20.0, collision_threshold_nm=200.0))
     mismatches, info = compare(program, random_steps(program, 6, seed=2))
     assert mismatches == 0
     assert info["cycles"][0] <= 5000           # >= 10 kHz at 50 MHz
@@ -89,13 +88,13 @@ def test_ur5_matches_bit_exact():
 def test_unseen_urdf_arm_panda():
     """A URDF arm never used in development compiles and matches with no code change."""
     robot = robot_from_urdf(example_robot_data_dir() / "panda_description/urdf/panda.urdf")
-    program = compile_observer(robot, PERIOD, integration="euler")
+    program = compile_observer(robot, config_for(robot, PERIOD, integration="euler"))
     mismatches, _ = compare(program, random_steps(program, 3, seed=3, writes=False))
     assert mismatches == 0
 
 
 def test_register_write_refused_and_state_unchanged():
-    program = compile_observer(load_robot("paper-2r"), PERIOD)
+    program = compile_observer(load_robot("paper-2r"), config_for(load_robot("paper-2r"), PERIOD))
     spec = program.param("collision_threshold_nm", 1)
     steps = [EngineStep((100, -50), (1000, 2000), (300, -300), writes=((spec.address, spec.max_code + 1),)),
              EngineStep((100, -50), (1000, 2000), (300, -300)),
@@ -115,8 +114,7 @@ def test_register_write_refused_and_state_unchanged():
 def test_stop_within_100_cycles_of_the_crossing(kind, rest):
     """torque_enable falls within 100 cycles (2 µs at 50 MHz) of the residual that crosses the
     collision threshold being written, with no CPU in the path."""
-    program = compile_observer(load_robot("paper-2r"), PERIOD, friction_kind=kind, rest_friction=rest,
-                               contact_threshold_nm=0.5, collision_threshold_nm=1.0)
+    program = compile_observer(load_robot("paper-2r"), config_for(load_robot("paper-2r"), PERIOD, friction_kind=kind, rest_friction=rest, contact_threshold_nm=0.5, collision_threshold_nm=1.0))
     dut = ObserverEngine(program)
     threshold = program.param("collision_threshold_nm", 1)
     limit = threshold.fmt.to_float(threshold.init_code)
@@ -162,8 +160,7 @@ def test_stop_within_100_cycles_of_the_crossing(kind, rest):
                          [("paper-2r", 5.0, 40.0, 100_000, 10), ("ur5", 20.0, 200.0, 10_000, 11)])
 def test_long_run(name, contact_nm, collision_nm, updates, seed):
     """Random inputs through the engine in the Amaranth simulator: 0 mismatches."""
-    program = compile_observer(load_robot(name), PERIOD, integration="euler",
-                               contact_threshold_nm=contact_nm, collision_threshold_nm=collision_nm)
+    program = compile_observer(load_robot(name), config_for(load_robot(name), PERIOD, integration="euler", contact_threshold_nm=contact_nm, collision_threshold_nm=collision_nm))
     mismatches, _ = compare(program, random_steps(program, updates, seed=seed))
     assert mismatches == 0
 
@@ -171,7 +168,7 @@ def test_long_run(name, contact_nm, collision_nm, updates, seed):
 @pytest.mark.parametrize("name,count", [("paper-2r", 30), ("ur5", 4)])
 def test_gravity_outputs_match_bit_exact(name, count):
     """The engine's ``gravity`` outputs equal the bit-exact model's at ``done``."""
-    program = compile_observer(load_robot(name), PERIOD, friction_kind="stribeck", rest_friction="stiction")
+    program = compile_observer(load_robot(name), config_for(load_robot(name), PERIOD, friction_kind="stribeck", rest_friction="stiction"))
     steps = random_steps(program, count, seed=4, writes=False)
     dut = ObserverEngine(program)
     n = program.n_dof

@@ -94,3 +94,29 @@ def test_broken_toml_is_named(tmp_path):
 def test_unphysical_inertia_rejected():
     with pytest.raises(RobotDescriptionError, match="triangle inequality"):
         Inertial(1.0, np.zeros(3), np.diag([1.0, 1.0, 3.0])).validated("link")
+
+
+def test_readers_are_re_exported_from_sim_robot():
+    import jointguard.sim.robot as robot_module
+    from jointguard.sim import robot_dh, robot_toml, robot_urdf
+    from jointguard.sim.robot import robot_from_toml
+    assert robot_from_dh is robot_dh.robot_from_dh
+    assert robot_from_urdf is robot_urdf.robot_from_urdf
+    assert robot_from_toml is robot_toml.robot_from_toml
+    assert {"robot_from_dh", "robot_from_urdf", "robot_from_toml"} <= set(dir(robot_module))
+    with pytest.raises(AttributeError, match="no attribute 'robot_from_sdf'"):
+        robot_module.robot_from_sdf
+
+
+def test_observer_options_are_validated_and_summarised():
+    from dataclasses import replace
+    paper = load_robot("paper-2r")
+    tuned = replace(paper, observer_options={"integration": "euler", "update_hz": 2000}).validated()
+    assert tuned.observer_options == {"integration": "euler", "update_hz": 2000.0}
+    summary = tuned.summary()["observer"]
+    assert summary["integration"] == "euler" and summary["update_hz"] == 2000.0
+    assert summary["gain_per_s"] == paper.observer_gain_per_s
+    with pytest.raises(RobotDescriptionError, match="robot 'paper-2r': observer option word_width = 64; expected"):
+        replace(paper, observer_options={"word_width": 64}).validated()
+    with pytest.raises(RobotDescriptionError, match="'gain_per_s' is not an observer option; expected one of"):
+        replace(paper, observer_options={"gain_per_s": 10.0}).validated()

@@ -1,0 +1,654 @@
+"""The FPGA's CAN node: a CANopen device (CiA 301 + CiA 402) at the frame level, host of the top's register bus.
+
+Owns :class:`CanNode`: RX and TX frame FIFOs, NMT, the heartbeat producer and the heartbeat
+consumer of the master (its loss drives the top's ``fault`` input), the expedited SDO server
+over the register bus, SYNC-triggered TPDOs, the collision event TPDO, EMCY, segment and CSP
+RPDOs and the CiA 402 power state machine — all generated from one
+``protocol.dictionary.DeviceProfile`` (objects, PDO layouts, COB-IDs, codes: none is written
+here).  ``host_tools.bitexact_node.BitExactNode`` is its bit-exact model; its module docstring
+states the semantics both implement.  It must not hold observer or control logic (the top
+does) nor bit timing.
+
+Where it sits
+-------------
+::
+
+    CAN transceiver ── bit-level controller (e.g. an SJA1000-compatible core, or the ECP5's
+                       CAN IP: bit timing, stuffing, CRC, ACK, arbitration, error counters)
+                    ── rx / tx frame streams (:data:`CanFrame`)  ← this component's ports
+                    ── CanNode ── RegisterBus ── hdl.top.JointGuardTop
+
+``rx`` carries every frame the controller received (11-bit ID; data frames only — remote and
+extended frames are the controller's to filter); ``rx.ready`` is always 1 and a frame that finds
+the RX FIFO full is dropped (EMCY 0x8110).  ``tx`` offers the next frame to send; the collision
+event frame has its own slot that wins over the TX FIFO (its latency does not depend on queued
+telemetry): it is offered one clock after the top's ``contact_event``/``collision_event`` pulse.
+Error-passive and bus-off (EMCY 0x8120/0x8140) come from the bit-level controller's status,
+which this interface does not carry.
+
+Timing: a received frame is handled in a few to a few hundred clocks (a SYNC of the UR5 reads
+about 30 registers, ~5 clocks each), far less than one frame time at 1 Mbit/s (>= 55 µs).
+"""
+
+from __future__ import annotations
+
+import itertools
+
+from amaranth.hdl import Cat, Const, Module, Mux, Signal, signed
+from amaranth.lib import data, fifo, stream, wiring
+from amaranth.lib.wiring import In, Out
+
+from jointguard.protocol.busload import CLASSICAL_BIT_RATE, LOAD_LIMIT_PERCENT, classical_frame_bits
+from jointguard.protocol.dictionary import CONSTANT, LOCAL, REGISTER, DeviceProfile
+from jointguard.protocol.messages import (COB_ID_INVALID, EMCY_BASE, HEARTBEAT_BASE, MODE_CSP, MODE_SEGMENTS,
+                                          NMT_COB_ID, SDO_RX_BASE, SDO_TX_BASE, STATE_STATUS_BITS,
+                                          STATUSWORD_BITS, SYNC_COB_ID, Cia402State, EmcyCode, NmtCommand,
+                                          NmtState, SdoAbort, cia402_transition, decode_controlword)
+from jointguard.protocol.registers import Status
+
+from .regbus import RegisterBus
+
+__all__ = ["CanFrame", "CanNode", "EMCY_ORDER"]
+
+#: A classical CAN frame: 11-bit ID, DLC 0..8, data byte k in bits 8k .. 8k+7.
+CanFrame = data.StructLayout({"id": 11, "dlc": 4, "data": 64})
+#: Pending EMCYs in the order they are sent (the model's ``EMCY_ORDER``): heartbeat lost,
+#: recovered (error reset), RX overrun, ADC saturated, stuck, missing.
+EMCY_ORDER = ("lost", "recovered", "overrun", "sensor0", "sensor1", "sensor2")
+_SENSOR_CODES = (EmcyCode.ADC_SATURATED, EmcyCode.ADC_STUCK, EmcyCode.ADC_MISSING)
+_ABORTS = {Status.BAD_ADDRESS: SdoAbort.NO_OBJECT, Status.OUT_OF_RANGE: SdoAbort.VALUE_RANGE,
+           Status.READ_ONLY: SdoAbort.READ_ONLY, Status.BUSY: SdoAbort.DEVICE_STATE}
+
+
+class CanNode(wiring.Component):
+    """The CAN node of one robot's FPGA (module docstring).
+
+    Parameters
+    ----------
+    profile : the node's :class:`DeviceProfile` (node-ID, objects, PDOs).
+    clock_hz : the clock (Hz), a multiple of 1000: the millisecond timers.
+    rx_depth, tx_depth : frame FIFO depths.
+
+    Interface attributes
+    --------------------
+    rx : In(stream.Signature(:data:`CanFrame`)); tx : Out(stream.Signature(:data:`CanFrame`))
+        Frames from / to the bit-level controller.
+    bus : Out(:data:`~jointguard.hdl.regbus.RegisterBus`)
+        The top's host port.
+    fault : Out(1)
+        To the top's ``fault``: heartbeat lost, or CiA 402 quick stop / fault reaction / fault.
+    contact, collision : In(n); contact_event, collision_event, update_done : In(1)
+        The top's latched flags and their rising pulses; the end of an update.
+    reaction : In(3); reaction_level : In(2); timestamp : In(32); sensor_flags : In(4) array of n
+        The top's reaction status, cycle counter and the last sample's flags (``SampleFlags``).
+    nmt_state : Out(7); cia402_state : Out(3)
+        The node's states (``NmtState``, ``Cia402State``).
+    """
+
+    def __init__(self, profile: DeviceProfile, clock_hz: int, rx_depth: int = 16, tx_depth: int = 16):
+        self.check_parameters(profile, clock_hz, rx_depth, tx_depth)
+        self.profile, self.clock_hz = profile, int(clock_hz)
+        self.rx_depth, self.tx_depth = rx_depth, tx_depth
+        n = profile.n_joints
+        super().__init__({
+            "rx": In(stream.Signature(CanFrame)),
+            "tx": Out(stream.Signature(CanFrame)),
+            "bus": Out(RegisterBus),
+            "fault": Out(1),
+            "contact": In(n), "collision": In(n),
+            "contact_event": In(1), "collision_event": In(1), "update_done": In(1),
+            "reaction": In(3), "reaction_level": In(2), "timestamp": In(32),
+            "sensor_flags": In(4).array(n),
+            "nmt_state": Out(7), "cia402_state": Out(3),
+        })
+
+    @staticmethod
+    def check_parameters(profile, clock_hz, rx_depth, tx_depth) -> None:
+        if not (isinstance(clock_hz, int) and clock_hz >= 1000 and clock_hz % 1000 == 0):
+            raise ValueError(f"clock_hz = {clock_hz!r}; expected a positive multiple of 1000 Hz (millisecond timers)")
+        for name, depth in (("rx_depth", rx_depth), ("tx_depth", tx_depth)):
+            if not (isinstance(depth, int) and 2 <= depth <= 256):
+                raise ValueError(f"{name} = {depth!r}; expected 2 .. 256 frames")
+        if CLASSICAL_BIT_RATE % profile.update_hz:
+            raise ValueError(f"update rate {profile.update_hz} Hz; expected a divisor of {CLASSICAL_BIT_RATE}")
+
+    # ------------------------------------------------------------------ elaboration
+    def elaborate(self, platform):
+        m = Module()
+        p = self.profile
+        n, node_id = p.n_joints, p.node_id
+        rmap = p.register_map
+        m.submodules.rx_fifo = rx_fifo = fifo.SyncFIFOBuffered(width=CanFrame.size, depth=self.rx_depth)
+        m.submodules.tx_fifo = tx_fifo = fifo.SyncFIFOBuffered(width=CanFrame.size, depth=self.tx_depth)
+
+        # ---------------------------------------------------------------- RX: always taken, dropped when full
+        overrun = Signal()
+        m.d.comb += [self.rx.ready.eq(1), rx_fifo.w_data.eq(self.rx.payload), rx_fifo.w_en.eq(self.rx.valid)]
+        m.d.comb += overrun.eq(self.rx.valid & ~rx_fifo.w_rdy)
+        frame = Signal(CanFrame)
+        byte = [frame.data[8 * k:8 * k + 8] for k in range(8)]
+
+        # ---------------------------------------------------------------- local storage
+        locals_ = [e for e in p.objects.values() if e.where == LOCAL]
+        store = {}
+        defaults = {}
+        for e in locals_:
+            key = e.key
+            if key in ("error_register", "cycle_period_us", "statusword", "mode_display"):
+                continue
+            if key.endswith("_cob_id"):
+                defaults[key] = int(not e.default & COB_ID_INVALID)
+                store[key] = Signal(1, name=key + "_valid", init=defaults[key])
+            elif key.endswith("_transmission"):
+                defaults[key] = e.default.bit_length() - 1
+                store[key] = Signal(3, name=key + "_log2", init=defaults[key])
+            else:
+                defaults[key] = e.default
+                store[key] = Signal(signed(e.bits) if e.signed else e.bits, name=key, init=e.default)
+        nmt = Signal(7, init=NmtState.PRE_OPERATIONAL)
+        cia = Signal(3, init=Cia402State.SWITCH_ON_DISABLED)
+        lost = Signal()
+        monitoring = Signal()
+        hb_count = Signal(16)
+        consumer_count = Signal(16)
+        hb_due = Signal()
+        sync_count = Signal(7)
+        pending = {name: Signal(name=f"emcy_{name}") for name in EMCY_ORDER}
+        reported = [Signal(n, name=f"reported{k}") for k in range(3)]
+        m.d.comb += [self.nmt_state.eq(nmt), self.cia402_state.eq(cia)]
+        fault_states = Cat(*(cia == s for s in (Cia402State.QUICK_STOP_ACTIVE, Cia402State.FAULT_REACTION_ACTIVE,
+                                                  Cia402State.FAULT))).any()
+        m.d.comb += self.fault.eq(lost | fault_states)
+        master = store["consumer_heartbeat"][16:23]
+        timeout = store["consumer_heartbeat"][:16]
+        any_reported = Cat(*reported).any()
+        error_register = Signal(8)
+        m.d.comb += error_register.eq(Cat(lost | any_reported, Const(0, 3), lost, Const(0, 2), any_reported))
+        state_bits = Signal(7)
+        with m.Switch(cia):
+            for s in Cia402State:
+                with m.Case(s):
+                    m.d.comb += state_bits.eq(STATE_STATUS_BITS[s])
+        statusword = Signal(16)
+        m.d.comb += statusword.eq(state_bits | (1 << STATUSWORD_BITS["remote"])
+                                  | (self.contact.any() << STATUSWORD_BITS["warning"])
+                                  | ((self.reaction != 0) << STATUSWORD_BITS["reaction_active"])
+                                  | (self.reaction_level << STATUSWORD_BITS["reaction_level"]))
+        us_per_update = 1_000_000 // p.update_hz
+        cycle_period = Signal(32)
+        m.d.comb += cycle_period.eq(store["sync_period_updates"] * us_per_update)
+
+        def local_value(key):
+            """The 32-bit raw value of a local object (zero-extended or sign-extended as stored)."""
+            if key == "error_register":
+                return error_register
+            if key == "cycle_period_us":
+                return cycle_period
+            if key == "statusword":
+                return statusword
+            if key == "mode_display":
+                return store["mode"]
+            if key.endswith("_cob_id"):
+                fixed = p.objects[_key_object(p, key)].default & ~COB_ID_INVALID
+                return Const(fixed, 32) | (~store[key] << 31)
+            if key.endswith("_transmission"):
+                return Const(1, 8) << store[key]
+            return store[key]
+
+        # ---------------------------------------------------------------- millisecond timers
+        prescale = Signal(range(self.clock_hz // 1000))
+        ms_tick = Signal()
+        m.d.comb += ms_tick.eq(prescale == self.clock_hz // 1000 - 1)
+        m.d.sync += prescale.eq(Mux(ms_tick, 0, prescale + 1))
+        producer = store["producer_heartbeat"]
+        enter_fra = Signal()
+        with m.If(ms_tick):
+            with m.If(producer == 0):
+                m.d.sync += hb_count.eq(0)
+            with m.Elif(hb_count + 1 >= producer):
+                m.d.sync += [hb_count.eq(0), hb_due.eq(1)]
+            with m.Else():
+                m.d.sync += hb_count.eq(hb_count + 1)
+            with m.If((timeout != 0) & monitoring & ~lost):
+                with m.If(consumer_count + 1 >= timeout):
+                    m.d.sync += [lost.eq(1), pending["lost"].eq(1)]
+                    m.d.comb += enter_fra.eq(1)
+                with m.Else():
+                    m.d.sync += consumer_count.eq(consumer_count + 1)
+        with m.If(overrun):
+            m.d.sync += pending["overrun"].eq(1)
+
+        # ---------------------------------------------------------------- the top's update: FRA → fault, sensor EMCYs
+        with m.If(self.update_done):
+            with m.If(cia == Cia402State.FAULT_REACTION_ACTIVE):
+                m.d.sync += cia.eq(Cia402State.FAULT)
+            for k in range(3):
+                mask = Cat(*(self.sensor_flags[j][k] for j in range(n)))
+                with m.If((mask & ~reported[k]).any()):
+                    m.d.sync += [reported[k].eq(reported[k] | mask), pending[f"sensor{k}"].eq(1)]
+        with m.If(enter_fra & (cia != Cia402State.FAULT) & (cia != Cia402State.FAULT_REACTION_ACTIVE)):
+            m.d.sync += cia.eq(Cia402State.FAULT_REACTION_ACTIVE)
+
+        # ---------------------------------------------------------------- collision event slot
+        event = p.event_tpdo
+        prev_contact, prev_collision = Signal(n), Signal(n)
+        m.d.sync += [prev_contact.eq(self.contact), prev_collision.eq(self.collision)]
+        risen = Signal(n)
+        m.d.comb += risen.eq(Mux(self.collision_event, self.collision & ~prev_collision, self.contact & ~prev_contact))
+        first = Signal(8)
+        for j in reversed(range(n)):
+            first_next = Signal(8, name=f"first_{j}")
+            m.d.comb += first_next.eq(Mux(risen[j], j, first if j < n - 1 else 0))
+            first = first_next
+        ev_pending = Signal()
+        ev_frame = Signal(CanFrame)
+        event_valid = store[f"tpdo{event.number}_cob_id"]
+        ev_fields = {key: Signal(store[key].shape(), name="new_" + key)
+                     for key in ("event_mask", "event_level", "event_joint", "event_timestamp")}
+        m.d.comb += [ev_fields["event_mask"].eq(Mux(self.collision_event, self.collision, self.contact)),
+                     ev_fields["event_level"].eq(Mux(self.collision_event, 2, 1)), ev_fields["event_joint"].eq(first),
+                     ev_fields["event_timestamp"].eq(self.timestamp)]
+        tx_taken_event = Signal()
+        with m.If(self.contact_event | self.collision_event):
+            m.d.sync += [store[key].eq(value) for key, value in ev_fields.items()]
+            payload = Cat(*(ev_fields[p.entry(i, s).key][:8 * size] for (i, s), size in zip(event.entries, event.sizes)))
+            m.d.sync += [ev_frame.id.eq(event.cob_id), ev_frame.dlc.eq(event.dlc), ev_frame.data.eq(payload)]
+            with m.If((nmt == NmtState.OPERATIONAL) & event_valid):
+                m.d.sync += ev_pending.eq(1)
+        with m.Elif(tx_taken_event):
+            m.d.sync += ev_pending.eq(0)
+        # TX: the event slot first, then the FIFO
+        m.d.comb += [self.tx.valid.eq(ev_pending | tx_fifo.r_rdy),
+                     self.tx.payload.eq(Mux(ev_pending, ev_frame, tx_fifo.r_data)),
+                     tx_taken_event.eq(ev_pending & self.tx.ready),
+                     tx_fifo.r_en.eq(~ev_pending & self.tx.ready)]
+
+        # ---------------------------------------------------------------- object lookup (SDO)
+        index = Cat(byte[1], byte[2])
+        sub = byte[3]
+        command = byte[0]
+        ccs = command[5:8]
+        objects = list(p.objects.values())
+        local_keys = sorted({e.key for e in objects if e.where == LOCAL})
+        local_id_of = {key: k for k, key in enumerate(local_keys)}
+        writable_locals = {e.key for e in objects if e.where == LOCAL and e.writable}
+        found, known = Signal(), Signal()
+        o_where = Signal(2)               # 0 register, 1 local, 2 constant
+        o_address = Signal(16)
+        o_size = Signal(3)
+        o_signed, o_readable, o_writable = Signal(), Signal(), Signal()
+        o_low, o_high = Signal(signed(34)), Signal(signed(34))
+        o_local = Signal(range(max(2, len(local_keys))))
+        o_const = Signal(32)
+        with m.Switch(Cat(sub, index)):
+            for e in objects:
+                with m.Case(e.index << 8 | e.subindex):
+                    m.d.comb += [found.eq(1), o_size.eq(e.size), o_signed.eq(e.signed), o_readable.eq(e.readable),
+                                 o_writable.eq(e.writable), o_low.eq(e.low), o_high.eq(e.high)]
+                    if e.where == REGISTER:
+                        m.d.comb += [o_where.eq(0), o_address.eq(e.address)]
+                    elif e.where == LOCAL:
+                        m.d.comb += [o_where.eq(1), o_local.eq(local_id_of[e.key])]
+                    else:
+                        m.d.comb += [o_where.eq(2), o_const.eq(e.default & 0xFFFFFFFF)]
+        with m.Switch(index):
+            for i in sorted({e.index for e in objects}):
+                with m.Case(i):
+                    m.d.comb += known.eq(1)
+        # registered lookup results
+        r_where, r_address, r_size = Signal(2), Signal(16), Signal(3)
+        r_signed, r_local, r_const = Signal(), Signal.like(o_local), Signal(32)
+        raw = Signal(signed(34))           # the download's value, extended by the object's type
+        raw_ext = Signal(signed(34))
+        with m.Switch(o_size):
+            for size in (1, 2, 4):
+                with m.Case(size):
+                    bits = Cat(*byte[4:4 + size])
+                    m.d.comb += raw_ext.eq(Mux(o_signed, bits.as_signed(), bits.as_unsigned()))
+        # local value mux
+        lv = Signal(32)
+        with m.Switch(r_local):
+            for key, k in local_id_of.items():
+                with m.Case(k):
+                    m.d.comb += lv.eq(local_value(key))
+
+        # ---------------------------------------------------------------- TX FIFO writer
+        out_id, out_dlc, out_data = Signal(11), Signal(4), Signal(64)
+        m.d.comb += tx_fifo.w_data.eq(Cat(out_id, out_dlc, out_data))
+        abort_code = Signal(32)
+        answer = Signal(32)                 # upload value
+        bus = self.bus
+        bus_address, bus_data = Signal(16), Signal(32)
+        m.d.comb += [bus.address.eq(bus_address), bus.write_data.eq(bus_data)]
+        bus_status, bus_read = Signal(3), Signal(32)
+
+        # load check proposal
+        t_sync = [t for t in p.tpdos if t.synchronous]
+        prop = {key: Signal.like(store[key], name="prop_" + key) for key in
+                ["sync_period_updates"] + [f"tpdo{t.number}_transmission" for t in t_sync]
+                + [f"tpdo{t.number}_cob_id" for t in t_sync] + [f"rpdo{r.number}_cob_id" for r in p.csp_rpdos]}
+        scaled = 0
+        for t in t_sync:
+            cost = Const(classical_frame_bits(t.dlc) * 128, 16)
+            scaled = scaled + Mux(prop[f"tpdo{t.number}_cob_id"], cost >> prop[f"tpdo{t.number}_transmission"], 0)
+        for r in p.csp_rpdos:
+            scaled = scaled + Mux(prop[f"rpdo{r.number}_cob_id"], classical_frame_bits(r.dlc) * 128, 0)
+        scaled = scaled + classical_frame_bits(0) * 128
+        period_bits = prop["sync_period_updates"] * (CLASSICAL_BIT_RATE // p.update_hz)
+        fits = Signal()
+        m.d.comb += fits.eq(10 * scaled <= (LOAD_LIMIT_PERCENT // 10) * 128 * period_bits)
+        pending_key = Signal.like(r_local)   # the local object of a load-checked write
+        pdo_data = Signal(64)
+
+        # CiA 402 transition table: (state, controlword bits 0-3 and 7, previous bit 7)
+        cw_next = Signal(3)
+        previous_cw7 = store["controlword"][7]
+        with m.Switch(Cat(cia, raw[0:4], raw[7], previous_cw7)):
+            for s, low, b7, prev7 in itertools.product(range(8), range(16), range(2), range(2)):
+                word = low | b7 << 7
+                nxt = cia402_transition(s, decode_controlword(word), prev7 << 7, word)
+                if nxt != s:
+                    with m.Case(s | low << 3 | b7 << 7 | prev7 << 8):
+                        m.d.comb += cw_next.eq(nxt)
+            with m.Default():
+                m.d.comb += cw_next.eq(cia)
+
+        def push(state_next, can_id, dlc, payload):
+            """In the current state: write a frame to the TX FIFO when it has room, then go on."""
+            m.d.comb += [out_id.eq(can_id), out_dlc.eq(dlc), out_data.eq(payload), tx_fifo.w_en.eq(1)]
+            with m.If(tx_fifo.w_rdy):
+                m.next = state_next
+
+        def bus_op(name, address, write_data, after, on_ack=None):
+            """States ``name`` (the strobe) and ``name_WAIT`` (until ``ack``) of one bus request."""
+            with m.State(name):
+                m.d.comb += [bus_address.eq(address), bus_data.eq(write_data if write_data is not None else 0)]
+                m.d.comb += (bus.write if write_data is not None else bus.read).eq(1)
+                m.next = name + "_WAIT"
+            with m.State(name + "_WAIT"):
+                m.d.comb += [bus_address.eq(address), bus_data.eq(write_data if write_data is not None else 0)]
+                with m.If(bus.ack):
+                    m.d.sync += [bus_status.eq(bus.status), bus_read.eq(bus.read_data)]
+                    if on_ack is not None:
+                        on_ack()
+                    m.next = after
+
+        csp_ok = (store["mode"] == MODE_CSP) & (cia == Cia402State.OPERATION_ENABLED)
+
+        with m.FSM(name="node"):
+            with m.State("BOOT"):
+                push("IDLE", HEARTBEAT_BASE + node_id, 1, NmtState.BOOT_UP)
+            with m.State("IDLE"):
+                with m.If(hb_due):
+                    m.next = "HEARTBEAT"
+                with m.Elif((nmt != NmtState.STOPPED) & Cat(*pending.values()).any()):
+                    m.next = "EMCY"
+                with m.Elif(rx_fifo.r_rdy):
+                    m.d.comb += rx_fifo.r_en.eq(1)
+                    m.d.sync += frame.eq(rx_fifo.r_data)
+                    m.next = "DISPATCH"
+            with m.State("HEARTBEAT"):
+                push("IDLE", HEARTBEAT_BASE + node_id, 1, nmt)
+                with m.If(tx_fifo.w_rdy):
+                    m.d.sync += hb_due.eq(0)
+            with m.State("EMCY"):
+                code = Signal(16)
+                vendor = Signal(40)
+                chosen = Signal(len(EMCY_ORDER))
+                # the first pending in EMCY_ORDER
+                with m.If(pending["lost"]):
+                    m.d.comb += [code.eq(EmcyCode.HEARTBEAT_LOST), vendor.eq(master), chosen.eq(1 << 0)]
+                with m.Elif(pending["recovered"]):
+                    m.d.comb += [code.eq(EmcyCode.ERROR_RESET), chosen.eq(1 << 1)]
+                with m.Elif(pending["overrun"]):
+                    m.d.comb += [code.eq(EmcyCode.CAN_OVERRUN), chosen.eq(1 << 2)]
+                for k in range(3):
+                    with m.Elif(pending[f"sensor{k}"]):
+                        m.d.comb += [code.eq(_SENSOR_CODES[k]), vendor.eq(reported[k]), chosen.eq(1 << (3 + k))]
+                push("IDLE", EMCY_BASE + node_id, 8, Cat(code, error_register, vendor))
+                with m.If(tx_fifo.w_rdy):
+                    m.d.sync += store["error_code"].eq(code)
+                    for k, name in enumerate(EMCY_ORDER):
+                        with m.If(chosen[k]):
+                            m.d.sync += pending[name].eq(0)
+            with m.State("DISPATCH"):
+                m.next = "IDLE"
+                with m.If(frame.id == NMT_COB_ID):
+                    with m.If((frame.dlc >= 2) & ((byte[1] == 0) | (byte[1] == node_id))):
+                        with m.Switch(byte[0]):
+                            with m.Case(NmtCommand.START):
+                                with m.If(nmt != NmtState.OPERATIONAL):
+                                    m.d.sync += sync_count.eq(0)
+                                m.d.sync += nmt.eq(NmtState.OPERATIONAL)
+                            with m.Case(NmtCommand.STOP):
+                                m.d.sync += nmt.eq(NmtState.STOPPED)
+                            with m.Case(NmtCommand.ENTER_PRE_OPERATIONAL):
+                                m.d.sync += nmt.eq(NmtState.PRE_OPERATIONAL)
+                            with m.Case(NmtCommand.RESET_NODE, NmtCommand.RESET_COMMUNICATION):
+                                m.next = "RESET"
+                with m.Elif((frame.id == HEARTBEAT_BASE + master) & (master != 0) & (frame.dlc >= 1)):
+                    m.d.sync += [monitoring.eq(1), consumer_count.eq(0)]
+                    with m.If(lost):
+                        m.d.sync += [lost.eq(0), pending["recovered"].eq(1)]
+                with m.Elif(nmt == NmtState.STOPPED):
+                    pass
+                with m.Elif(frame.id == SDO_RX_BASE + node_id):
+                    with m.If(frame.dlc == 8):
+                        m.next = "SDO"
+                with m.Elif(nmt != NmtState.OPERATIONAL):
+                    pass
+                with m.Elif(frame.id == SYNC_COB_ID):
+                    m.d.sync += sync_count.eq(sync_count + 1)
+                    m.next = "SYNC"
+                for r in p.rpdos:
+                    with m.Elif((frame.id == r.cob_id) & store[f"rpdo{r.number}_cob_id"] & (frame.dlc >= r.dlc)):
+                        if r.synchronous:
+                            for (i, s), offset, size in zip(r.entries, r.offsets(), r.sizes):
+                                m.d.sync += store[p.entry(i, s).key].eq(Cat(*byte[offset:offset + size]))
+                        else:
+                            with m.If((cia == Cia402State.OPERATION_ENABLED) & (store["mode"] == MODE_SEGMENTS)):
+                                m.next = f"RPDO{r.number}_0"
+            with m.State("RESET"):
+                for key, sig in store.items():
+                    m.d.sync += sig.eq(defaults[key])
+                m.d.sync += [nmt.eq(NmtState.PRE_OPERATIONAL), cia.eq(Cia402State.SWITCH_ON_DISABLED), lost.eq(0),
+                             monitoring.eq(0), hb_count.eq(0), consumer_count.eq(0), sync_count.eq(0), hb_due.eq(0)]
+                m.d.sync += [s.eq(0) for s in pending.values()] + [s.eq(0) for s in reported]
+                m.next = "BOOT"
+
+            # ------------------------------------------------------------ SDO
+            with m.State("SDO"):
+                m.d.sync += [r_where.eq(o_where), r_address.eq(o_address), r_size.eq(o_size), r_signed.eq(o_signed),
+                             r_local.eq(o_local), r_const.eq(o_const), raw.eq(raw_ext), pending_key.eq(o_local)]
+                m.next = "SDO_ABORT"
+                with m.If(ccs == 4):
+                    m.next = "IDLE"
+                with m.Elif(~((ccs == 1) | (ccs == 2)) | ((ccs == 1) & ~command[1])):
+                    m.d.sync += abort_code.eq(SdoAbort.BAD_COMMAND)
+                with m.Elif(~found):
+                    m.d.sync += abort_code.eq(Mux(known, SdoAbort.NO_SUBINDEX, SdoAbort.NO_OBJECT))
+                with m.Elif(ccs == 2):
+                    with m.If(~o_readable):
+                        m.d.sync += abort_code.eq(SdoAbort.WRITE_ONLY)
+                    with m.Elif(o_where == 0):
+                        m.next = "SDO_READ"
+                    with m.Else():
+                        m.next = "SDO_UPLOAD_LOCAL"
+                with m.Elif(~o_writable):
+                    m.d.sync += abort_code.eq(SdoAbort.READ_ONLY)
+                with m.Elif(command[0] & (4 - command[2:4] != o_size)):
+                    m.d.sync += abort_code.eq(SdoAbort.LENGTH_MISMATCH)
+                with m.Elif(raw_ext > o_high):
+                    m.d.sync += abort_code.eq(SdoAbort.VALUE_TOO_HIGH)
+                with m.Elif(raw_ext < o_low):
+                    m.d.sync += abort_code.eq(SdoAbort.VALUE_TOO_LOW)
+                with m.Elif(o_where == 0):
+                    m.next = "SDO_WRITE"
+                with m.Else():
+                    m.next = "SDO_LOCAL"
+            bus_op("SDO_READ", r_address, None, "SDO_UPLOAD",
+                   lambda: m.d.sync.__iadd__(answer.eq(bus.read_data)))
+            with m.State("SDO_UPLOAD_LOCAL"):
+                m.d.sync += answer.eq(Mux(r_where == 2, r_const, lv))
+                m.next = "SDO_UPLOAD"
+            with m.State("SDO_UPLOAD"):
+                masked = Signal(32)
+                with m.Switch(r_size):
+                    for size in (1, 2, 4):
+                        with m.Case(size):
+                            m.d.comb += masked.eq(answer[:8 * size])
+                upload_command = Signal(8)
+                with m.Switch(r_size):
+                    for size in (1, 2, 4):
+                        with m.Case(size):
+                            m.d.comb += upload_command.eq(0x43 | (4 - size) << 2)
+                push("IDLE", SDO_TX_BASE + node_id, 8, Cat(upload_command, byte[1], byte[2], byte[3], masked))
+            bus_op("SDO_WRITE", r_address, raw[:32], "SDO_WRITE_DONE")
+            with m.State("SDO_WRITE_DONE"):
+                with m.Switch(bus_status):
+                    with m.Case(Status.OK):
+                        if "clear_flags" in {reg.name for reg in rmap}:
+                            with m.If(r_address == rmap["clear_flags"].address):
+                                m.d.sync += [s.eq(0) for s in reported]
+                        m.next = "SDO_OK"
+                    for status, code in _ABORTS.items():
+                        with m.Case(status):
+                            m.d.sync += abort_code.eq(code)
+                            m.next = "SDO_ABORT"
+                    with m.Default():
+                        m.d.sync += abort_code.eq(SdoAbort.VALUE_RANGE)
+                        m.next = "SDO_ABORT"
+            with m.State("SDO_LOCAL"):
+                m.next = "SDO_OK"
+                with m.Switch(r_local):
+                    for key, k in local_id_of.items():
+                        if key not in writable_locals:
+                            continue
+                        with m.Case(k):
+                            self._local_write(m, p, key, store, prop, raw, cw_next, cia, lost, hb_count, monitoring,
+                                              consumer_count, abort_code)
+            with m.State("LOAD_CHECK"):
+                with m.If(fits):
+                    with m.Switch(pending_key):
+                        for key in prop:
+                            with m.Case(local_id_of[key]):
+                                m.d.sync += store[key].eq(prop[key])
+                    m.next = "SDO_OK"
+                with m.Else():
+                    m.d.sync += abort_code.eq(SdoAbort.VALUE_RANGE)
+                    m.next = "SDO_ABORT"
+            bus_op("FAULT_RESET", rmap["reaction_reset"].address, Const(1, 32), "SDO_OK")
+            with m.State("SDO_OK"):
+                push("IDLE", SDO_TX_BASE + node_id, 8, Cat(Const(0x60, 8), byte[1], byte[2], byte[3], Const(0, 32)))
+            with m.State("SDO_ABORT"):
+                push("IDLE", SDO_TX_BASE + node_id, 8, Cat(Const(0x80, 8), byte[1], byte[2], byte[3], abort_code))
+
+            # ------------------------------------------------------------ SYNC: CSP segments, then the TPDOs
+            first_tpdo = f"TPDO{t_sync[0].number}" if t_sync else "IDLE"
+            with m.State("SYNC"):
+                with m.If(csp_ok):
+                    m.next = "CSP0_T"
+                with m.Else():
+                    m.next = first_tpdo
+            for j in range(n):
+                nxt = f"CSP{j + 1}_T" if j + 1 < n else first_tpdo
+                bus_op(f"CSP{j}_T", rmap["segment_target", j].address, store[f"csp_target{j}"].as_unsigned(),
+                       f"CSP{j}_D")
+                bus_op(f"CSP{j}_D", rmap["segment_duration", j].address, store["sync_period_updates"], nxt)
+            for k, t in enumerate(t_sync):
+                after = f"TPDO{t_sync[k + 1].number}" if k + 1 < len(t_sync) else "IDLE"
+                name = f"TPDO{t.number}"
+                divider_mask = (Const(1, 8) << store[f"tpdo{t.number}_transmission"]) - 1
+                with m.State(name):
+                    m.d.sync += pdo_data.eq(0)
+                    with m.If(store[f"tpdo{t.number}_cob_id"] & ((sync_count & divider_mask[:7]) == 0)):
+                        m.next = f"{name}_E0"
+                    with m.Else():
+                        m.next = after
+                for e, ((i, s), offset, size) in enumerate(zip(t.entries, t.offsets(), t.sizes)):
+                    entry = p.entry(i, s)
+                    target = pdo_data[8 * offset:8 * (offset + size)]
+                    nxt = f"{name}_E{e + 1}" if e + 1 < len(t.entries) else f"{name}_PUSH"
+                    if entry.where == REGISTER:
+                        bus_op(f"{name}_E{e}", entry.address, None, nxt,
+                               lambda target=target: m.d.sync.__iadd__(target.eq(bus.read_data)))
+                    else:
+                        with m.State(f"{name}_E{e}"):
+                            value = local_value(entry.key) if entry.where == LOCAL else Const(entry.default, 32)
+                            m.d.sync += target.eq(value)
+                            m.next = nxt
+                with m.State(f"{name}_PUSH"):
+                    push(after, t.cob_id, t.dlc, pdo_data)
+
+            # ------------------------------------------------------------ segment RPDOs
+            for r in p.rpdos:
+                if r.synchronous:
+                    continue
+                for e, ((i, s), offset, size) in enumerate(zip(r.entries, r.offsets(), r.sizes)):
+                    entry = p.entry(i, s)
+                    value = Cat(*byte[offset:offset + size])
+                    value = value.as_signed() if entry.signed else value
+                    nxt = f"RPDO{r.number}_{e + 1}" if e + 1 < len(r.entries) else "IDLE"
+                    bus_op(f"RPDO{r.number}_{e}", entry.address, value.as_unsigned() if entry.signed else value, nxt)
+        return m
+
+    def _local_write(self, m, p, key, store, prop, raw, cw_next, cia, lost, hb_count, monitoring, consumer_count,
+                     abort_code):
+        """SDO_LOCAL for the object ``key`` (range already checked): store it, or go to the
+        load check / the fault reset write."""
+        if key in prop:
+            for other, sig in prop.items():
+                m.d.sync += sig.eq(store[other])
+            if key.endswith("_cob_id"):
+                fixed = p.objects[_key_object(p, key)].default & ~COB_ID_INVALID
+                with m.If((raw[:32] & ~COB_ID_INVALID) != fixed):
+                    m.d.sync += abort_code.eq(SdoAbort.VALUE_RANGE)
+                    m.next = "SDO_ABORT"
+                with m.Else():
+                    m.d.sync += prop[key].eq(~raw[31])
+                    m.next = "LOAD_CHECK"
+            elif key.endswith("_transmission"):
+                with m.If((raw[:8] & (raw[:8] - 1)) != 0):
+                    m.d.sync += abort_code.eq(SdoAbort.VALUE_RANGE)
+                    m.next = "SDO_ABORT"
+                with m.Else():
+                    log2 = Signal(3, name=f"{key}_new_log2")
+                    for b in range(8):
+                        with m.If(raw[b]):
+                            m.d.comb += log2.eq(b)
+                    m.d.sync += prop[key].eq(log2)
+                    m.next = "LOAD_CHECK"
+            else:
+                m.d.sync += prop[key].eq(raw)
+                m.next = "LOAD_CHECK"
+            return
+        if key.endswith("_cob_id"):                      # event TPDO, segment RPDOs: no load check
+            fixed = p.objects[_key_object(p, key)].default & ~COB_ID_INVALID
+            with m.If((raw[:32] & ~COB_ID_INVALID) != fixed):
+                m.d.sync += abort_code.eq(SdoAbort.VALUE_RANGE)
+                m.next = "SDO_ABORT"
+            with m.Else():
+                m.d.sync += store[key].eq(~raw[31])
+            return
+        if key == "controlword":
+            m.d.sync += store[key].eq(raw)
+            with m.If((cia == Cia402State.FAULT) & (cw_next == Cia402State.SWITCH_ON_DISABLED)):
+                with m.If(~lost):
+                    m.d.sync += cia.eq(cw_next)
+                    m.next = "FAULT_RESET"
+            with m.Else():
+                m.d.sync += cia.eq(cw_next)
+            return
+        m.d.sync += store[key].eq(raw)
+        if key == "producer_heartbeat":
+            m.d.sync += hb_count.eq(0)
+        elif key == "consumer_heartbeat":
+            m.d.sync += [monitoring.eq(0), consumer_count.eq(0)]
+
+
+def _key_object(profile, key):
+    for k, e in profile.objects.items():
+        if e.key == key:
+            return k
+    raise KeyError(key)
+

@@ -1,0 +1,170 @@
+"""Bit-exact model of the FPGA top: its register bus and its update path, from the same register map.
+
+Owns :class:`BitExactTop`, the Python-integer reading of ``hdl.top.JointGuardTop``: the bus's
+semantics (``write(address, word) -> Status``, ``read(address) -> (Status, word)``) decoded from
+the same ``protocol.registers.RegisterMap`` the gateware is generated from, and the update path
+(a front-end sample → homing offset → :class:`~jointguard.host_tools.bitexact.BitExactObserver`
+→ :class:`~jointguard.host_tools.bitexact_control.BitExactJointControl` → current commands,
+flags, reaction, drive enable).  The sensor front end is not modelled: its registers are held
+(so that they read back as the gateware's) and each update takes the sample the front end
+produced.  Bus requests are applied between updates.  It must not define a register, a format or
+an arithmetic step of its own (the map, ``hdl``, and the two models do).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from jointguard.hdl.joint_control import ControlConfig
+from jointguard.hdl.qformat import POSITION_COUNTS
+from jointguard.hdl.top import REFUSAL_STATUS, telemetry_shift
+from jointguard.protocol.registers import RegisterMap, Status
+
+from .bitexact import BitExactObserver
+from .bitexact_control import BitExactJointControl
+from .compiler import ObserverProgram
+
+__all__ = ["BitExactTop", "TopOutputs"]
+
+_FRONTEND = ("adc_offset", "adc_gain", "filter_length", "index_mode", "stuck_limit")
+_HELD = ("home_offset", "segment_target")
+
+
+@dataclass(frozen=True)
+class TopOutputs:
+    """One update's outputs, as the top's ports show them at ``update_done``: current commands
+    (CURRENT_A codes), latched flag masks (bit j = joint j), reaction and its level,
+    ``drive_enable``, and the engine's residual and gravity codes (program formats)."""
+
+    current_command: tuple
+    contact: int
+    collision: int
+    reaction: int
+    reaction_level: int
+    drive_enable: bool
+    residual_codes: tuple
+    gravity_codes: tuple
+
+
+class BitExactTop:
+    """The top's integer model (module docstring).
+
+    Parameters
+    ----------
+    program, control : the compiled observer and the controller's constants (as the top's).
+    register_map : the map the top was built from.
+    """
+
+    def __init__(self, program: ObserverProgram, control: ControlConfig, register_map: RegisterMap):
+        if register_map.n_joints != program.n_dof or control.n != program.n_dof:
+            raise ValueError(f"joints: program {program.n_dof}, control {control.n}, map {register_map.n_joints}")
+        self.program, self.config, self.map = program, control, register_map
+        self.n = program.n_dof
+        self.observer = BitExactObserver(program)
+        self.control = BitExactJointControl(control)
+        self.held = {(r.name, r.joint): r.reset_code for r in register_map if r.name in _FRONTEND + _HELD}
+        self._params = {(p.name, p.joint): p.address for p in program.params}
+        self._shift = telemetry_shift(program.word_width)
+        self.fault = False
+        self.timestamp = 0                  # not modelled (the top's free-running counter)
+        n = self.n
+        self.sample = {"position": [0] * n, "velocity": [0] * n, "current": [0] * n, "sensor_flags": [0] * n}
+        self.cycles = 0
+
+    # ----------------------------------------------------------------- bus
+    def write(self, address: int, word: int) -> Status:
+        """A bus write of the 32-bit ``word``; refused writes change nothing."""
+        reg = self.map.at(address)
+        if reg is None:
+            return Status.BAD_ADDRESS
+        if not reg.writable:
+            return Status.READ_ONLY
+        code = reg.code_of(word)
+        if not reg.min_code <= code <= reg.max_code:
+            return Status.OUT_OF_RANGE
+        key = (reg.name, reg.joint)
+        if key in self.held:
+            self.held[key] = code
+        elif reg.group == "observer":
+            assert self.observer.write_register(self._params[key], code)
+        elif reg.group == "control":
+            assert self.control.write_register(self.config.register_address(*key), reg.word_of(code))
+        elif reg.name == "clear_flags":
+            self.observer.clear()
+        elif reg.name == "reaction_reset":
+            self.control.reaction_reset()
+        elif reg.name == "observer_restart":
+            self.observer.restart()
+        elif reg.name == "segment_duration":
+            target = self.held["segment_target", reg.joint]
+            return REFUSAL_STATUS[self.control.push_segment(reg.joint, target, code)]
+        else:
+            raise AssertionError(f"register {reg.name}: no write route")
+        return Status.OK
+
+    def read(self, address: int) -> tuple[Status, int]:
+        """A bus read: ``(status, 32-bit word)``; a ``wo`` register reads 0."""
+        reg = self.map.at(address)
+        if reg is None:
+            return Status.BAD_ADDRESS, 0
+        if not reg.readable:
+            return Status.OK, 0
+        return Status.OK, reg.word_of(self._value(reg))
+
+    def _value(self, reg) -> int:
+        key, j = (reg.name, reg.joint), reg.joint
+        obs, ctl = self.observer, self.control
+        if key in self.held:
+            return self.held[key]
+        if reg.group == "observer":
+            return obs.params[self._params[key]]
+        if reg.group == "control":
+            return ctl.read_register(self.config.register_address(*key))
+        if reg.name in self.sample:
+            return self.sample[reg.name][j]
+        masks = self._masks()
+        values = {
+            "residual": lambda: obs.residual_codes[j] >> self._shift,
+            "gravity": lambda: obs.gravity_codes[j] >> self._shift,
+            "current_command": lambda: ctl.current_command[j],
+            "segment_status": lambda: ctl.trajectory.status,
+            "contact_mask": lambda: masks[0], "collision_mask": lambda: masks[1],
+            "reaction": lambda: ctl.reaction, "reaction_level": lambda: ctl.reaction_level,
+            "drive_enable": lambda: int(self.drive_enable), "cycles_per_update": lambda: self.cycles,
+            "timestamp": lambda: self.timestamp,
+        }
+        if reg.name in values:
+            return values[reg.name]()
+        if reg.access == "ro":
+            return reg.reset_code                       # the constants: program hash, joints, device id
+        raise AssertionError(f"register {reg.name}: no read route")
+
+    def _masks(self) -> tuple[int, int]:
+        flags = self.observer.flags
+        contact = sum(((flags >> (2 * i)) & 1) << i for i in range(self.n))
+        collision = sum(((flags >> (2 * i + 1)) & 1) << i for i in range(self.n))
+        return contact, collision
+
+    @property
+    def drive_enable(self) -> bool:
+        return self.control.drive_enable(*self._masks(), self.fault)
+
+    # ----------------------------------------------------------------- update
+    def update(self, current_codes, position_counts, velocity_codes, sensor_flags=None) -> TopOutputs:
+        """One update from a front-end sample: currents (CURRENT_A), encoder positions (counts,
+        before the homing offset), velocities (VELOCITY_CPS), sensor flags (4-bit codes); the
+        ``fault`` attribute is the fault input's level."""
+        n = self.n
+        homed = [POSITION_COUNTS.wrap(int(q) + self.held["home_offset", j]) for j, q in enumerate(position_counts)]
+        current, velocity = [int(c) for c in current_codes], [int(v) for v in velocity_codes]
+        self.sample = {"position": homed, "velocity": velocity, "current": current,
+                       "sensor_flags": [int(f) for f in (sensor_flags if sensor_flags is not None else [0] * n)]}
+        out = self.observer.update(current, homed, velocity)
+        contact, collision = self._masks()
+        commands = self.control.update(homed, velocity, list(out.gravity_codes), list(out.residual_codes), contact,
+                                       collision, self.fault)
+        self.cycles = self.program.cycles_per_update()
+        return TopOutputs(current_command=tuple(commands), contact=contact, collision=collision,
+                          reaction=self.control.reaction, reaction_level=self.control.reaction_level,
+                          drive_enable=self.drive_enable, residual_codes=tuple(out.residual_codes),
+                          gravity_codes=tuple(out.gravity_codes))
