@@ -227,11 +227,10 @@ class ClosedLoop:
         columns["contact_flag"][k] = out.contact
         columns["collision_flag"][k] = out.collision
         columns["stop"][k] = out.stop
-        for _ in range(self.substeps):
-            plant.step(command)
-            self.velocity.track(plant.q, plant.t_s)
-            if self.record_analog:
-                self.q_steps.append(plant.q)
+        q_steps, t_steps = plant.advance(command, self.substeps)
+        self.velocity.track_steps(q_steps, t_steps)
+        if self.record_analog:
+            self.q_steps.extend(q_steps.tolist())
         # The Hall filter (80 kHz) and its noise are advanced exactly over the whole period:
         # with a 2 µs time constant the sampled value is the same as stepping at 10 kHz.
         self.sensors.hall.zero_offset_v = plant.hall_voltage_offset_v()

@@ -10,6 +10,7 @@ position).  They must not integrate the robot (``sim.plant``) or detect anything
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -34,6 +35,9 @@ class PlaneContact:
     damping_n_s_m: float = 0.0
     peak_force_n: float = 0.0
     first_contact_s: float | None = None
+    #: Whether :meth:`force_n` changes the contact's state even without penetration (the plant
+    #: then calls it at every step once the contact began; otherwise only while δ > 0).
+    acts_apart: ClassVar[bool] = False
 
     def __post_init__(self):
         self.normal = np.asarray(self.normal, dtype=float) / np.linalg.norm(self.normal)
@@ -128,6 +132,7 @@ class BodyRegion(PlaneContact):
     permissible_force_n: float = 140.0
     _body_m: float = 0.0
     _body_m_s: float = 0.0
+    acts_apart: ClassVar[bool] = True          # the body moves back on its support spring
 
     def force_n(self, t_s, position_m, velocity_m_s, dt_s):
         depth = -float(self.normal @ (position_m - self.plane_point_m)) - self._body_m

@@ -245,6 +245,20 @@ class Dynamics:
         With ``raw`` the function returns one flat list of floats: position, then the Jacobian
         row by row.
         """
+        outputs = self._point_nodes(link_index, point_m)
+        fn = self.graph.compile(outputs, [[v.name for v in self.q_vars]], f"point_kinematics_{link_index}")
+        if raw:
+            return fn
+        n = self.n
+
+        def evaluate(q: list[float]):
+            out = fn(q)
+            return np.array(out[:3]), np.array(out[3:]).reshape(3, n)
+
+        return evaluate
+
+    def _point_nodes(self, link_index: int, point_m) -> list[Node]:
+        """Position (3) then Jacobian rows (3 x n) of a point on a link, as graph nodes."""
         if not 0 <= link_index < self.n:
             raise ValueError(f"link_index {link_index}; expected 0..{self.n - 1}")
         g = self.graph
@@ -263,17 +277,27 @@ class Dynamics:
         point = [g.const(float(x)) for x in np.asarray(point_m, dtype=float)]
         world = [pos[r] + _dot(rot[r], point) for r in range(3)]
         columns = [g.jvp(world, {self.q_vars[j]: g.one}) for j in range(self.n)]
-        outputs = world + [columns[j][r] for r in range(3) for j in range(self.n)]
-        fn = g.compile(outputs, [[v.name for v in self.q_vars]], f"point_kinematics_{link_index}")
-        if raw:
-            return fn
-        n = self.n
+        return world + [columns[j][r] for r in range(3) for j in range(self.n)]
 
-        def evaluate(q: list[float]):
-            out = fn(q)
-            return np.array(out[:3]), np.array(out[3:]).reshape(3, n)
+    def kernel_source(self, contact_point=None, layout: str = "array") -> str:
+        """Source of the plant's dynamics for ``sim.kernels`` (one source: the traced DAG).
 
-        return evaluate
+        Defines ``plant_terms(q, qd, out)`` (upper triangle of M row by row, then h = C q̇ + g;
+        the outputs of :meth:`plant_terms`) and, for ``contact_point = (link_index, point_m)``,
+        ``contact_kinematics(q, out)`` (position, then Jacobian rows: ``point_kinematics(raw=True)``),
+        decorated with ``@jit``.  ``layout="batch"`` gives the same functions over ``(B, n)``
+        inputs and ``(B, m)`` outputs (``Graph.source``), for evaluating many states in one call.
+        """
+        g, n = self.graph, self.n
+        names_q = [v.name for v in self.q_vars]
+        names_qd = [v.name for v in self.qd_vars]
+        upper = [self.mass_nodes[i][j] for i, j in self._upper_index]
+        parts = ["@jit\n" + g.source(upper + self.bias_nodes, [names_q, names_qd], "plant_terms", layout)]
+        if contact_point is not None:
+            link, point = contact_point
+            parts.append("@jit\n" + g.source(self._point_nodes(int(link), point), [names_q],
+                                                "contact_kinematics", layout))
+        return "\n\n".join(parts)
 
     def frames(self, q) -> list[np.ndarray]:
         """Base-frame 4x4 transform of each joint's child-link frame."""

@@ -9,6 +9,13 @@ The true friction deliberately differs from the observer's model, as on a real r
 Stribeck curve with its own coefficients (scaled from the robot's nominal ones), plus a
 position-dependent ripple of the strain-wave gear, plus stiction (Karnopp: inside a small
 velocity band the joint sticks while the applied torque stays below the break-away torque).
+
+Speed: the integration runs in one compiled kernel per robot (``sim.kernels``): the dynamics
+come from the traced Lagrangian (``Dynamics.kernel_source``) and the step loop is
+:data:`_INTEGRATOR_SOURCE`, so a control period's ten steps are one call.  A contact model is
+Python (``sim.contact``, with its own state): the kernel stops at the first step where the
+contact point penetrates its plane, the plant evaluates the contact force for that step in
+Python and lets the kernel integrate that one step with it.
 """
 
 from __future__ import annotations
@@ -18,9 +25,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .contact import PlaneContact, SensorOffset, TorqueLoss
+from . import kernels
+from .contact import PlaneContact, SensorOffset, Sheet, TorqueLoss
 from .dynamics import Dynamics
 from .friction import FrictionModel
+from .kernels import jit
 from .robot import Robot
 
 __all__ = ["Plant", "PlantConfig"]
@@ -48,13 +57,141 @@ class PlantConfig:
     stick_band_rad_s: float = 2e-3
 
 
+
+# ----------------------------------------------------------------------------- compiled helpers
+# One definition each, used by the generated integrator (below) and by the Python side.
+
+@jit
+def _joint_friction(v, q, applied, band, break_away, coulomb, static, stribeck, ripple, viscous):
+    """True friction of one joint (N·m) and whether it sticks (``Plant.joint_friction_nm``)."""
+    if abs(v) <= band:
+        if abs(applied) < break_away:
+            return applied, True
+        return (math.copysign(break_away, applied) if break_away > 0 else 0.0), False
+    sign = 1.0 if v > 0 else -1.0
+    ratio = v / stribeck
+    level = coulomb + (static - coulomb) * math.exp(-(ratio * ratio))
+    return (level + ripple * math.sin(2.0 * q)) * sign + viscous * v, False
+
+
+@jit
+def _solve_mass(upper, rhs, out, lower):
+    """``out = M⁻¹ rhs``, M given by its upper triangle row by row; closed form up to 2 DOF,
+    else Cholesky (M is symmetric positive definite) with ``lower`` (n, n) as scratch."""
+    n = rhs.shape[0]
+    if n == 1:
+        out[0] = rhs[0] / upper[0]
+        return
+    if n == 2:
+        m11, m12, m22 = upper[0], upper[1], upper[2]
+        det = m11 * m22 - m12 * m12
+        out[0] = (m22 * rhs[0] - m12 * rhs[1]) / det
+        out[1] = (m11 * rhs[1] - m12 * rhs[0]) / det
+        return
+    k = 0
+    for i in range(n):
+        for j in range(i, n):
+            lower[j, i] = upper[k]
+            k += 1
+    for j in range(n):
+        total = lower[j, j]
+        for k in range(j):
+            total -= lower[j, k] * lower[j, k]
+        diagonal = math.sqrt(total)
+        lower[j, j] = diagonal
+        for i in range(j + 1, n):
+            total = lower[i, j]
+            for k in range(j):
+                total -= lower[i, k] * lower[j, k]
+            lower[i, j] = total / diagonal
+    for i in range(n):
+        total = rhs[i]
+        for k in range(i):
+            total -= lower[i, k] * out[k]
+        out[i] = total / lower[i, i]
+    for i in range(n - 1, -1, -1):
+        total = out[i]
+        for k in range(i + 1, n):
+            total -= lower[k, i] * out[k]
+        out[i] = total / lower[i, i]
+
+
+#: The step loop, compiled per robot together with its ``plant_terms`` and
+#: ``contact_kinematics`` (``Dynamics.kernel_source``).  Semi-implicit Euler; see Plant.step.
+_INTEGRATOR_SOURCE = '''
+@jit
+def integrate(state, command, tau_ext, steps, dt, alpha, kt, friction, faults, contact, q_steps, t_steps,
+              scratch, lower):
+    """Advance ``state`` (rows q, qd, current; row 3: [t]) by up to ``steps`` steps.
+
+    Writes q (rad) and t (s) after each step into ``q_steps`` and ``t_steps``.  Returns the
+    steps done: fewer when ``contact[0]`` is set and the contact point
+    (``contact[1:4]`` plane point, ``contact[4:7]`` normal) penetrates the plane at the start of
+    a step; that step is left undone for the Python contact model.
+    """
+    n = state.shape[1]
+    q, qd, current = state[0], state[1], state[2]
+    m = n * (n + 1) // 2
+    flat = scratch[0]
+    net = scratch[1, :n]
+    qdd = scratch[2, :n]
+    gain = scratch[3, :n]
+    stuck = scratch[4, :n]
+    t = state[3, 0]
+    for s in range(steps):
+        if contact[0] != 0.0:
+            contact_kinematics(q, flat)
+            depth = -(contact[4] * (flat[0] - contact[1]) + contact[5] * (flat[1] - contact[2])
+                      + contact[6] * (flat[2] - contact[3]))
+            if depth > 0.0:
+                state[3, 0] = t
+                return s
+        for j in range(n):
+            current[j] = current[j] + alpha * (command[j] - current[j])
+            gain[j] = 1.0
+        for f in range(faults.shape[0]):
+            if t >= faults[f, 2]:
+                gain[int(faults[f, 0])] = faults[f, 1]
+        plant_terms(q, qd, flat)
+        for j in range(n):
+            applied = kt[j] * current[j] * gain[j] + tau_ext[j] - flat[m + j]
+            fr, st = _joint_friction(qd[j], q[j], applied, friction[0, j], friction[1, j], friction[2, j],
+                                     friction[3, j], friction[4, j], friction[5, j], friction[6, j])
+            net[j] = applied - fr
+            stuck[j] = 1.0 if st else 0.0
+        _solve_mass(flat, net, qdd, lower)
+        for j in range(n):
+            qd[j] = 0.0 if stuck[j] != 0.0 else qd[j] + qdd[j] * dt
+            q[j] = q[j] + qd[j] * dt
+            q_steps[s, j] = q[j]
+        t = t + dt
+        t_steps[s] = t
+    state[3, 0] = t
+    return steps
+'''
+
+
+def _integrator(dynamics: Dynamics, contact: PlaneContact | None):
+    """The compiled ``integrate`` (and the dynamics functions) of one robot and contact point."""
+    point = (contact.link_index, contact.point_m) if contact is not None else None
+    body = dynamics.kernel_source(point)
+    if point is None:
+        # never called (contact[0] == 0), but the integrator names it
+        body += "\n\n@jit\ndef contact_kinematics(q, out):\n    pass\n"
+    source = ("# Generated by jointguard.sim.plant from the traced Lagrangian (sim.dynamics); do not edit.\n"
+              "import math\n\nfrom jointguard.sim.kernels import jit\n"
+              "from jointguard.sim.plant import _joint_friction, _solve_mass\n\n"
+              "_sin, _cos = math.sin, math.cos\n\n\n" + body + "\n\n" + _INTEGRATOR_SOURCE)
+    return kernels.load_module(f"plant_{dynamics.n}dof", source, depends_on=(__file__, kernels.__file__))
+
+
 class Plant:
-    """Integrates the true arm.  ``step(current_command_a)`` advances one step.
+    """Integrates the true arm.  ``step(current_command_a)`` advances one step, ``advance`` several.
 
     Attributes
     ----------
     t_s : simulated time (s).
-    q, qd : true joint positions (rad) and velocities (rad/s).
+    q, qd : true joint positions (rad) and velocities (rad/s), lists of floats.
     current_a : actual motor currents (A), after the drives' current loops.
     tau_ext_nm : external joint torque of the last step (N·m), Jᵀ F of the contact.
     contact_force_n : magnitude of the contact force of the last step (N).
@@ -64,17 +201,12 @@ class Plant:
                  contact: PlaneContact | None = None, faults: tuple = ()):
         self.robot, self.dynamics, self.config = robot, dynamics, config
         n = self.n = robot.n_dof
-        self.t_s = 0.0
-        self.q = [float(x) for x in q0]
-        self.qd = [0.0] * n
+        # rows: q (rad), qd (rad/s), motor current (A), [t (s), 0...]: the kernel's state
+        self._state = np.zeros((4, n))
+        self._state[0] = [float(x) for x in q0]
         self.tau_ext_nm = np.zeros(n)
         self.contact_force_n = 0.0
         self.contact = contact
-        self._contact_kinematics = (dynamics.point_kinematics(contact.link_index, contact.point_m, raw=True)
-                                    if contact is not None else None)
-        if contact is not None:
-            self._plane = contact.plane_point_m.tolist()
-            self._normal = contact.normal.tolist()
         self.faults = tuple(faults)
         s_static, s_coulomb, s_viscous = config.friction_scale
         nominal = FrictionModel.from_robot(robot, "stribeck")
@@ -82,21 +214,48 @@ class Plant:
                                                   scale_viscous=s_viscous),
                                 zero_velocity_band_rad_s=np.full(n, config.stick_band_rad_s))
         self._alpha = 1.0 - math.exp(-2 * math.pi * config.current_bandwidth_hz * config.step_s)
-        # Per-joint parameters as Python floats for the hot path.
         fr = self.friction
         self._ripple = (config.ripple_fraction * fr.coulomb_nm).tolist()
-        self._coulomb, self._static = fr.coulomb_nm.tolist(), fr.static_nm.tolist()
-        self._viscous, self._stribeck = fr.viscous_nm_s_rad.tolist(), fr.stribeck_velocity_rad_s.tolist()
-        self._band, self._break_away = fr.zero_velocity_band_rad_s.tolist(), fr.break_away_nm.tolist()
-        self._kt_list = robot.torque_per_amp().tolist()
-        self._limit_list = [j.current_limit_a for j in robot.joints]
-        self._gain_list = [1.0] * n
-        self._n_upper = n * (n + 1) // 2
-        self._current = [0.0] * n
+        # the kernel's friction table, one row per _joint_friction parameter
+        self._friction_table = np.array([fr.zero_velocity_band_rad_s, fr.break_away_nm, fr.coulomb_nm,
+                                         fr.static_nm, fr.stribeck_velocity_rad_s, self._ripple,
+                                         fr.viscous_nm_s_rad], dtype=float)
+        self._kt = robot.torque_per_amp().astype(float)
+        self._limit = np.array([j.current_limit_a for j in robot.joints], dtype=float)
+        losses = [f for f in self.faults if isinstance(f, TorqueLoss)]
+        self._faults = np.array([[f.joint, 1.0 - f.alpha, f.onset_s] for f in losses], dtype=float).reshape(-1, 3)
+        self._contact = np.zeros(7)
+        if contact is not None:
+            self._contact[1:4] = contact.plane_point_m
+            self._contact[4:7] = contact.normal
+        self._kernel = _integrator(dynamics, contact)
+        self._no_torque = np.zeros(n)
+        self._scratch = np.zeros((5, max(n * (n + 1) // 2 + n, 3 + 3 * n)))
+        self._lower = np.zeros((n, n))
+
+    @property
+    def t_s(self) -> float:
+        return float(self._state[3, 0])
+
+    @property
+    def q(self) -> list:
+        return self._state[0].tolist()
+
+    @q.setter
+    def q(self, value) -> None:
+        self._state[0] = value
+
+    @property
+    def qd(self) -> list:
+        return self._state[1].tolist()
+
+    @qd.setter
+    def qd(self, value) -> None:
+        self._state[1] = value
 
     def motor_angle_rad(self) -> np.ndarray:
         """Motor shaft angles (rad): the encoder's input, q · n."""
-        return np.asarray(self.q) * np.array([j.gear_ratio for j in self.robot.joints])
+        return self._state[0] * np.array([j.gear_ratio for j in self.robot.joints])
 
     def hall_voltage_offset_v(self) -> np.ndarray:
         """Fault offsets added to the Hall sensors' outputs at the current time (V)."""
@@ -107,84 +266,88 @@ class Plant:
         return out
 
     def step(self, current_command_a) -> None:
-        """Advance one step with the drives commanded to ``current_command_a`` (A).
+        """Advance one step with the drives commanded to ``current_command_a`` (A)."""
+        self.advance(current_command_a, 1)
 
-        The hot path of every simulation, so it works on Python floats: per-joint loops over a
-        handful of joints beat numpy's per-call overhead by ~5x here.  The friction is the
-        same function as ``FrictionModel.stiction_torque`` of :attr:`friction` (checked in
-        tests/test_plant.py) plus the gear ripple.
+    def advance(self, current_command_a, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Advance ``steps`` steps with the drives commanded to ``current_command_a`` (A), held.
+
+        Each step: the current loops (first order) track the clamped command; a torque-loss
+        fault scales the motor torque from its onset; the contact, if the point penetrates its
+        plane (or a contact that keeps state apart from it, once touched), gives τ_ext = Jᵀ F;
+        friction (:meth:`joint_friction_nm`) balances or opposes the applied torque; then
+        q̈ = M⁻¹(τ_m + τ_ext − C q̇ − g − τ_f), q̇ += q̈·dt (0 for a sticking joint), q += q̇·dt.
+
+        Returns the joint angles after each step, shape ``(steps, n)`` (rad), and the times
+        after each step, shape ``(steps,)`` (s).
         """
-        dt, n = self.config.step_s, self.n
-        t = self.t_s
-        command = [min(max(float(c), -lim), lim) for c, lim in zip(current_command_a, self._limit_list)]
-        alpha = self._alpha
-        current = [i + alpha * (c - i) for i, c in zip(self._current, command)]
-        self._current = current
-        gain = list(self._gain_list)
-        for fault in self.faults:
-            if isinstance(fault, TorqueLoss) and t >= fault.onset_s:
-                gain[fault.joint] = 1.0 - fault.alpha
-        q, qd = self.q, self.qd
-        flat = self.dynamics._plant_fn(q, qd)
-        bias = flat[self._n_upper:]
-        tau_ext = [0.0] * n
+        n, dt = self.n, self.config.step_s
+        command = np.minimum(np.maximum(np.asarray(current_command_a, dtype=float), -self._limit), self._limit)
+        q_steps, t_steps = np.empty((steps, n)), np.empty(steps)
+        contact = self.contact
+        done = 0
+        while done < steps:
+            # "free": the kernel runs to the end (no contact, or a torn sheet: it pushes no more);
+            # "watch": the kernel stops where the point penetrates; a contact that keeps state
+            # apart from its plane (a body region) is evaluated in Python every step once touched.
+            if contact is None or (isinstance(contact, Sheet) and contact.torn):
+                self._contact[0] = 0.0
+            elif contact.acts_apart and contact.first_contact_s is not None:
+                self._contact[0] = -1.0
+            else:
+                self._contact[0] = 1.0
+            if self._contact[0] >= 0.0:
+                ran = self._kernel.integrate(self._state, command, self._no_torque, steps - done, dt, self._alpha,
+                                             self._kt, self._friction_table, self._faults, self._contact,
+                                             q_steps[done:], t_steps[done:], self._scratch, self._lower)
+                if ran:
+                    self.tau_ext_nm = np.zeros(n)
+                    self.contact_force_n = 0.0
+                done += ran
+                if done == steps:
+                    break
+            self._contact_step(command, q_steps[done:done + 1], t_steps[done:done + 1])
+            done += 1
+        return q_steps, t_steps
+
+    def _contact_step(self, command: np.ndarray, q_steps: np.ndarray, t_steps: np.ndarray) -> None:
+        """One step with the contact model in Python (it keeps its own state)."""
+        contact, dt, n = self.contact, self.config.step_s, self.n
+        flat_k = self._scratch[0]
+        self._kernel.contact_kinematics(self._state[0], flat_k)
+        position, jac = flat_k[:3].copy(), flat_k[3: 3 + 3 * n].reshape(3, n).copy()
+        normal, plane = contact.normal, contact.plane_point_m
+        # the integrator's expression, term for term
+        depth = -(normal[0] * (position[0] - plane[0]) + normal[1] * (position[1] - plane[1])
+                  + normal[2] * (position[2] - plane[2]))
+        tau_ext = self._no_torque
         self.contact_force_n = 0.0
-        if self.contact is not None:
-            flat_k = self._contact_kinematics(q)
-            normal, plane = self._normal, self._plane
-            depth = -sum(normal[r] * (flat_k[r] - plane[r]) for r in range(3))
-            if self.contact.first_contact_s is not None or depth > 0.0:
-                position, jac = np.array(flat_k[:3]), np.array(flat_k[3:]).reshape(3, n)
-                force = self.contact.force_n(t, position, jac @ np.asarray(qd), dt)
-                self.contact_force_n = float(np.linalg.norm(force))
-                if self.contact_force_n:
-                    tau_ext = (jac.T @ force).tolist()
+        if contact.first_contact_s is not None or depth > 0.0:
+            force = contact.force_n(self.t_s, position, jac @ self._state[1], dt)
+            self.contact_force_n = float(np.linalg.norm(force))
+            if self.contact_force_n:
+                tau_ext = jac.T @ force
         self.tau_ext_nm = np.array(tau_ext)
-        net = [0.0] * n
-        stuck = [False] * n
-        for j in range(n):
-            applied = self._kt_list[j] * current[j] * gain[j] + tau_ext[j] - bias[j]
-            friction, stuck[j] = self.joint_friction_nm(j, qd[j], q[j], applied)
-            net[j] = applied - friction
-        qdd = self._solve(flat, net)
-        new_qd = [0.0 if stuck[j] else qd[j] + qdd[j] * dt for j in range(n)]
-        self.qd = new_qd
-        self.q = [q[j] + new_qd[j] * dt for j in range(n)]
-        self.t_s = t + dt
+        self._contact[0] = 0.0
+        self._kernel.integrate(self._state, command, np.ascontiguousarray(tau_ext, dtype=float), 1, dt, self._alpha,
+                               self._kt, self._friction_table, self._faults, self._contact, q_steps, t_steps,
+                               self._scratch, self._lower)
 
     def joint_friction_nm(self, j: int, velocity_rad_s: float, q_rad: float, applied_nm: float):
         """True friction of joint ``j`` (N·m) and whether it sticks, for the net applied torque.
 
         ``FrictionModel.stiction_torque`` of :attr:`friction` (Stribeck + viscous, Karnopp
-        stiction) written on floats, plus the gear ripple ``ripple·sin(2q)·sgn(v)``.
+        stiction) written on floats, plus the gear ripple ``ripple·sin(2q)·sgn(v)``; the
+        integrator's own function.
         """
-        v = velocity_rad_s
-        if abs(v) <= self._band[j]:
-            limit = self._break_away[j]
-            if abs(applied_nm) < limit:
-                return applied_nm, True
-            return (math.copysign(limit, applied_nm) if limit > 0 else 0.0), False
-        sign = 1.0 if v > 0 else -1.0
-        coulomb = self._coulomb[j]
-        level = coulomb + (self._static[j] - coulomb) * math.exp(-(v / self._stribeck[j]) ** 2)
-        return (level + self._ripple[j] * math.sin(2.0 * q_rad)) * sign + self._viscous[j] * v, False
-
-    def _solve(self, flat: list, rhs: list) -> list:
-        """M⁻¹ rhs with M from the plant function's upper triangle (closed form up to 2 DOF)."""
-        n = self.n
-        if n == 1:
-            return [rhs[0] / flat[0]]
-        if n == 2:
-            m11, m12, m22 = flat[0], flat[1], flat[2]
-            det = m11 * m22 - m12 * m12
-            return [(m22 * rhs[0] - m12 * rhs[1]) / det, (m11 * rhs[1] - m12 * rhs[0]) / det]
-        mass = self.dynamics._square(flat[: self._n_upper])
-        return np.linalg.solve(mass, np.asarray(rhs)).tolist()
+        table = self._friction_table[:, j]
+        friction, stuck = _joint_friction(float(velocity_rad_s), float(q_rad), float(applied_nm), *table.tolist())
+        return float(friction), bool(stuck)
 
     @property
     def current_a(self) -> np.ndarray:
-        return np.array(self._current)
+        return self._state[2].copy()
 
     @current_a.setter
     def current_a(self, value) -> None:
-        self._current = [float(x) for x in value]
+        self._state[2] = [float(x) for x in value]

@@ -24,6 +24,8 @@ import math
 
 import numpy as np
 
+from .kernels import jit
+
 __all__ = ["HallCurrentSensor", "Adc", "CurrentDecoder", "EncoderQuantizer", "VelocityEstimator", "EdgeTimedVelocity",
            "JointSensors", "make_rng"]
 
@@ -488,44 +490,37 @@ class EdgeTimedVelocity:
     def reset(self, q_rad, t_s: float) -> None:
         """At rest at ``q_rad`` (rad), time ``t_s`` (s)."""
         q = _vector(q_rad, self.n, "joint angle (rad)").tolist()
-        self._x = [qj * c for qj, c in zip(q, self._cpr)]           # position in counts (float)
-        self._count = [math.floor(x + _COUNT_NUDGE) for x in self._x]
-        self._t = float(t_s)
-        self._edge_count = list(self._count)
-        self._edge_t = [float(t_s)] * self.n
-        self._sample_count = list(self._count)
+        x = [qj * c for qj, c in zip(q, self._cpr)]
+        self._x = np.array(x)                                       # position in counts (float)
+        self._count = np.array([math.floor(v + _COUNT_NUDGE) for v in x], dtype=np.int64)
+        self._t = np.array([float(t_s)])
+        self._edge_count = self._count.astype(float)                # position of the last edge, counts
+        self._edge_t = np.full(self.n, float(t_s))
+        self._sample_count = self._edge_count.tolist()
         self._sample_t = [float(t_s)] * self.n
         self.velocity_rad_s = np.zeros(self.n)
+        self._cpr_array = np.array(self._cpr)
 
     def track(self, q_rad: list, t_s: float) -> None:
         """The plant reached ``q_rad`` (list of floats, rad) at ``t_s`` (s)."""
-        tick = 1.0 / self.clock_hz
-        for j in range(self.n):
-            x = q_rad[j] * self._cpr[j]
-            count = math.floor(x + _COUNT_NUDGE)
-            if count != self._count[j]:
-                x0 = self._x[j]
-                # the last count boundary crossed: floor(x) = count means x >= count going up,
-                # x < count + 1 going down
-                boundary = float(count if count > self._count[j] else count + 1)
-                fraction = (boundary - x0) / (x - x0) if x != x0 else 1.0
-                edge = self._t + min(max(fraction, 0.0), 1.0) * (t_s - self._t)
-                self._edge_t[j] = math.floor(edge / tick) * tick
-                self._edge_count[j] = boundary        # position of the edge, in counts
-                self._count[j] = count
-            self._x[j] = x
-        self._t = t_s
+        self.track_steps(np.array([q_rad], dtype=float), np.array([t_s], dtype=float))
+
+    def track_steps(self, q_steps: np.ndarray, t_steps: np.ndarray) -> None:
+        """:meth:`track` for each row of ``q_steps`` (steps, n) (rad) at times ``t_steps`` (s), in one call."""
+        _track_edges(q_steps, t_steps, self._cpr_array, 1.0 / self.clock_hz, self._x, self._count, self._t,
+                     self._edge_t, self._edge_count)
 
     def sample(self, t_s: float) -> np.ndarray:
         """The estimate at sample time ``t_s`` (rad/s, shape (n,))."""
         out = self.velocity_rad_s.copy()
+        edge_t, edge_count = self._edge_t.tolist(), self._edge_count.tolist()
         for j in range(self.n):
-            if self._edge_t[j] > self._sample_t[j]:
-                dt = self._edge_t[j] - self._sample_t[j]
-                out[j] = (self._edge_count[j] - self._sample_count[j]) * self._rad[j] / dt
-                self._sample_t[j], self._sample_count[j] = self._edge_t[j], self._edge_count[j]
+            if edge_t[j] > self._sample_t[j]:
+                dt = edge_t[j] - self._sample_t[j]
+                out[j] = (edge_count[j] - self._sample_count[j]) * self._rad[j] / dt
+                self._sample_t[j], self._sample_count[j] = edge_t[j], edge_count[j]
             else:
-                since = t_s - self._edge_t[j]
+                since = t_s - edge_t[j]
                 bound = self._rad[j] / since if since > 0 else abs(out[j])
                 if since >= self.rest_after_s:
                     out[j] = 0.0
@@ -533,3 +528,30 @@ class EdgeTimedVelocity:
                     out[j] = math.copysign(bound, out[j])
         self.velocity_rad_s = out
         return out.copy()
+
+
+@jit
+def _track_edges(q_steps, t_steps, counts_per_rad, tick_s, x_state, count_state, t_state, edge_t, edge_count):
+    """EdgeTimedVelocity's edge tracking over plant steps (its state arrays updated in place).
+
+    For each step and joint: the count floor(q·counts_per_rad); on a change, the last count
+    boundary crossed is timed by linear interpolation within the step and quantized to the
+    timestamp clock (``tick_s``).
+    """
+    for s in range(q_steps.shape[0]):
+        t_s = t_steps[s]
+        for j in range(q_steps.shape[1]):
+            x = q_steps[s, j] * counts_per_rad[j]
+            count = math.floor(x + _COUNT_NUDGE)
+            if count != count_state[j]:
+                x0 = x_state[j]
+                # the last count boundary crossed: floor(x) = count means x >= count going up,
+                # x < count + 1 going down
+                boundary = float(count if count > count_state[j] else count + 1)
+                fraction = (boundary - x0) / (x - x0) if x != x0 else 1.0
+                edge = t_state[0] + min(max(fraction, 0.0), 1.0) * (t_s - t_state[0])
+                edge_t[j] = math.floor(edge / tick_s) * tick_s
+                edge_count[j] = boundary
+                count_state[j] = count
+            x_state[j] = x
+        t_state[0] = t_s

@@ -3,7 +3,8 @@
 Owns the small computer-algebra core shared by the dynamics (``sim.dynamics``) and the model
 compiler (``host_tools``): a hash-consed DAG of scalar operations (``add, sub, mul, neg, sin,
 cos``) over named variables and constants, with constant folding, exact symbolic
-differentiation (forward mode, reverse mode), and compilation to straight-line Python.
+differentiation (forward mode, reverse mode), and emission as straight-line Python source
+(a list-returning function, an array-writing kernel for numba, or a batch form over numpy arrays).
 It knows nothing about robots.
 
 Why a DAG and not numpy: the same traced expression of the Lagrangian yields the observer
@@ -273,20 +274,35 @@ class Graph:
             result[node.index] = v
         return [result[o.index] for o in outputs]
 
-    def compile(self, outputs: Sequence[Node], inputs: Sequence[Sequence[str]], name: str = "traced"):
-        """Straight-line Python for ``outputs`` as a function of input vectors.
+    #: Code layouts :meth:`source` emits.  ``list``: ``f(in0, ...) -> list`` (one float per
+    #: output).  ``array``: ``f(in0, ..., out)`` writes ``out[k]`` for 1-D input and output arrays,
+    #: the form numba compiles (``sim.kernels``).  ``batch``: the same code with every input and
+    #: output indexed ``[:, j]``, so one call evaluates a whole batch ``(B, n) -> (B, m)`` with
+    #: numpy (or with numba, over the same arrays).
+    LAYOUTS = ("list", "array", "batch")
+
+    def source(self, outputs: Sequence[Node], inputs: Sequence[Sequence[str]], name: str = "traced",
+               layout: str = "list") -> str:
+        """Straight-line Python source of ``outputs`` as a function of input vectors.
 
         ``inputs`` is a list of variable-name lists; the function takes one sequence per list
-        (e.g. ``f(q, qd)``) and returns a flat list of floats, one per output.
+        (e.g. ``f(q, qd)``).  Every layout (:data:`LAYOUTS`) performs the same floating-point
+        operations in the same order, so they agree to the last bit (sin and cos come from
+        ``math`` for the scalar layouts and from ``numpy`` for ``batch``, both the C library's).
+        The code needs ``_sin`` and ``_cos`` in its namespace.
         """
-        lines = [f"def {name}({', '.join(f'_in{k}' for k in range(len(inputs)))}):"]
+        if layout not in self.LAYOUTS:
+            raise ValueError(f"layout {layout!r}; expected one of {self.LAYOUTS}")
+        column = "[:, {}]" if layout == "batch" else "[{}]"
+        args = [f"_in{k}" for k in range(len(inputs))] + (["_out"] if layout != "list" else [])
+        lines = [f"def {name}({', '.join(args)}):"]
         where: dict[str, str] = {}
         for k, names in enumerate(inputs):
             for j, vname in enumerate(names):
-                where[vname] = f"_in{k}[{j}]"
+                where[vname] = f"_in{k}" + column.format(j)
         symbol: dict[int, str] = {}
         for node in self.ancestors(outputs):
-            op, args = node.op, node.args
+            op, args_ = node.op, node.args
             if op == "const":
                 symbol[node.index] = repr(node.value)
                 continue
@@ -295,7 +311,7 @@ class Graph:
                     raise ValueError(f"variable {node.name!r} is not among the inputs")
                 symbol[node.index] = where[node.name]
                 continue
-            s = [symbol[a.index] for a in args]
+            s = [symbol[a.index] for a in args_]
             if op == "add":
                 expr = f"{s[0]} + {s[1]}"
             elif op == "sub":
@@ -310,7 +326,21 @@ class Graph:
                 expr = f"_cos({s[0]})"
             lines.append(f"    t{node.index} = {expr}")
             symbol[node.index] = f"t{node.index}"
-        lines.append(f"    return [{', '.join(symbol[o.index] for o in outputs)}]")
+        if layout == "list":
+            lines.append(f"    return [{', '.join(symbol[o.index] for o in outputs)}]")
+        else:
+            for k, o in enumerate(outputs):
+                lines.append(f"    _out{column.format(k)} = {symbol[o.index]}")
+        return "\n".join(lines) + "\n"
+
+    def compile(self, outputs: Sequence[Node], inputs: Sequence[Sequence[str]], name: str = "traced"):
+        """Straight-line Python for ``outputs`` as a function of input vectors.
+
+        ``inputs`` is a list of variable-name lists; the function takes one sequence per list
+        (e.g. ``f(q, qd)``) and returns a flat list of floats, one per output (:meth:`source`,
+        layout ``list``).
+        """
         namespace = {"_sin": math.sin, "_cos": math.cos}
-        exec(compile("\n".join(lines), f"<{name}>", "exec"), namespace)  # noqa: S102 - our own generated code
+        code = self.source(outputs, inputs, name, "list")
+        exec(compile(code, f"<{name}>", "exec"), namespace)  # noqa: S102 - our own generated code
         return namespace[name]
