@@ -56,10 +56,13 @@ it with :meth:`FrictionModel.perturbed` (scaled coefficients, optionally another
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields, replace
 from typing import Sequence
 
 import numpy as np
+
+from .kernels import jit
 
 __all__ = ["FRICTION_KINDS", "REST_BEHAVIOURS", "FrictionModel"]
 
@@ -74,12 +77,58 @@ _NON_NEGATIVE = ("static_nm", "coulomb_nm", "viscous_nm_s_rad", "sigmoid_amplitu
 _POSITIVE = ("stribeck_velocity_rad_s", "sigmoid_steepness_s_rad")
 
 
-def _stable_logistic(x: np.ndarray) -> np.ndarray:
-    """1 / (1 + e^{−x}) without overflow warnings for large |x|."""
+@jit
+def _logistic(x):
+    """1 / (1 + e^{−x}) without overflow for large |x|."""
     # e^{−|x|} underflows to 0 for |x| > 745, which is the right limit; clip to keep it quiet.
-    x = np.asarray(x, dtype=float)
-    e = np.exp(-np.minimum(np.abs(x), 700.0))
-    return np.where(x >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+    e = math.exp(-min(abs(x), 700.0))
+    return 1.0 / (1.0 + e) if x >= 0 else e / (1.0 + e)
+
+
+@jit
+def _sgn(x):
+    return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
+
+
+@jit
+def _friction_kernel(kind, tanh_rest, sigmoid_viscous, stiction, table, v, applied, out, stuck):
+    """The models of this module on (m, n) arrays, into ``out`` (and ``stuck`` with ``stiction``).
+
+    ``kind`` indexes :data:`FRICTION_KINDS`; ``table`` rows are :data:`_ARRAY_FIELDS` then the
+    break-away torque.  One definition for every caller (observer, plant checks, batches).
+    """
+    for i in range(v.shape[0]):
+        for j in range(v.shape[1]):
+            static, coulomb, viscous_coefficient, stribeck = table[0, j], table[1, j], table[2, j], table[3, j]
+            amplitude, steepness, offset, band, limit = table[4, j], table[5, j], table[6, j], table[7, j], table[8, j]
+            x = v[i, j]
+            viscous = viscous_coefficient * x
+            if kind == 2:
+                curve = amplitude * (_logistic(steepness * (x + offset)) - _logistic(steepness * offset))
+                sliding = curve + viscous if sigmoid_viscous else curve
+            else:
+                if tanh_rest:
+                    # a zero band would divide by zero: the sign function there
+                    sign = math.tanh(x / band) if band > 0 else _sgn(x)
+                else:
+                    sign = 0.0 if abs(x) <= band else _sgn(x)
+                if kind == 0:
+                    sliding = coulomb * sign + viscous
+                else:
+                    ratio = x / stribeck
+                    decay = math.exp(-min(ratio * ratio, 700.0))
+                    sliding = (coulomb + (static - coulomb) * decay) * sign + viscous
+                if not tanh_rest and abs(x) <= band:
+                    sliding = 0.0
+            result = sliding
+            if stiction and abs(x) <= band:
+                push = applied[i, j]
+                if abs(push) < limit:
+                    result = push
+                    stuck[i, j] = True
+                elif limit > 0:
+                    result = limit * _sgn(push)
+            out[i, j] = result
 
 
 @dataclass(frozen=True)
@@ -207,17 +256,26 @@ class FrictionModel:
         v = np.asarray(velocity_rad_s, dtype=float)
         if v.ndim == 0 or v.shape[-1] != self.n:
             raise ValueError(f"joint velocity: shape {v.shape}; expected (..., {self.n})")
-        if not np.all(np.isfinite(v)):
+        if not np.isfinite(v).all():
             raise ValueError(f"joint velocity contains non-finite values: {v.tolist()}")
         return v
 
-    def _sign(self, v: np.ndarray) -> np.ndarray:
-        band = self.zero_velocity_band_rad_s
-        if self.rest == "tanh":
-            # A zero band would divide by zero: fall back to the sign function there.
-            safe = np.where(band > 0, band, 1.0)
-            return np.where(band > 0, np.tanh(v / safe), np.sign(v))
-        return np.where(np.abs(v) <= band, 0.0, np.sign(v))
+    def _table(self) -> np.ndarray:
+        """The coefficients as the kernel's (9, n) table (rows: :data:`_ARRAY_FIELDS`, break-away)."""
+        table = self.__dict__.get("_kernel_table")
+        if table is None:
+            table = np.array([getattr(self, name) for name in _ARRAY_FIELDS] + [self.break_away_nm])
+            object.__setattr__(self, "_kernel_table", table)     # a cache, not a field
+        return table
+
+    def _evaluate(self, v: np.ndarray, applied: np.ndarray | None):
+        flat_v = np.ascontiguousarray(v).reshape(-1, self.n)
+        out = np.empty_like(flat_v)
+        stuck = np.zeros(flat_v.shape, dtype=np.bool_)
+        flat_applied = flat_v if applied is None else np.ascontiguousarray(applied).reshape(-1, self.n)
+        _friction_kernel(FRICTION_KINDS.index(self.kind), self.rest == "tanh", self.sigmoid_viscous,
+                         applied is not None, self._table(), flat_v, flat_applied, out, stuck)
+        return out.reshape(v.shape), stuck.reshape(v.shape)
 
     def torque(self, velocity_rad_s) -> np.ndarray:
         """Friction torque τ_f(v) (N·m) without applied-torque knowledge: the observer's term.
@@ -234,21 +292,7 @@ class FrictionModel:
             viscous term included, for ``rest="zero"`` (paper and Stribeck; the sigmoid is
             continuous and 0 at v = 0 by construction, so it has no band).
         """
-        v = self._velocity(velocity_rad_s)
-        viscous = self.viscous_nm_s_rad * v
-        if self.kind == "sigmoid":
-            amp, alpha, phi = self.sigmoid_amplitude_nm, self.sigmoid_steepness_s_rad, self.sigmoid_offset_rad_s
-            curve = amp * (_stable_logistic(alpha * (v + phi)) - _stable_logistic(alpha * phi))
-            return curve + viscous if self.sigmoid_viscous else curve
-        sign = self._sign(v)
-        if self.kind == "paper":
-            sliding = self.coulomb_nm * sign + viscous
-        else:
-            decay = np.exp(-np.minimum((v / self.stribeck_velocity_rad_s) ** 2, 700.0))
-            sliding = (self.coulomb_nm + (self.static_nm - self.coulomb_nm) * decay) * sign + viscous
-        if self.rest == "zero":
-            return np.where(np.abs(v) <= self.zero_velocity_band_rad_s, 0.0, sliding)
-        return sliding
+        return self._evaluate(self._velocity(velocity_rad_s), None)[0]
 
     def stiction_torque(self, velocity_rad_s, applied_torque_nm) -> tuple[np.ndarray, np.ndarray]:
         """Friction with the stick/slip rule of eq. 16, for the plant.
@@ -275,15 +319,9 @@ class FrictionModel:
         applied = np.asarray(applied_torque_nm, dtype=float)
         if applied.shape != v.shape:
             raise ValueError(f"applied torque: shape {applied.shape}; expected {v.shape} (as the velocity)")
-        if not np.all(np.isfinite(applied)):
+        if not np.isfinite(applied).all():
             raise ValueError(f"applied torque contains non-finite values: {applied.tolist()}")
-        sliding = self.torque(v)
-        at_rest = np.abs(v) <= self.zero_velocity_band_rad_s
-        limit = self.break_away_nm
-        stuck = at_rest & (np.abs(applied) < limit)
-        breaking = at_rest & ~stuck & (limit > 0)
-        friction = np.where(stuck, applied, np.where(breaking, limit * np.sign(applied), sliding))
-        return friction, stuck
+        return self._evaluate(v, applied)
 
     def describe(self) -> dict:
         """JSON-friendly parameters (for logs and ``jointguard`` CLI output)."""

@@ -175,7 +175,7 @@ def _finite_vector(value, n: int, what: str) -> np.ndarray:
     arr = np.array(value, dtype=float)          # a copy: callers may reuse their buffers
     if arr.shape != (n,):
         raise ValueError(f"{what}: shape {arr.shape}; expected ({n},)")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{what} = {arr.tolist()}; expected finite numbers")
     return arr
 
@@ -484,7 +484,7 @@ class MomentumObserver:
         known_mean = tau_m + smooth_mean
         disturbance = (momentum - self._momentum) / self.sample_period_s - known_mean
         residual = self._weight_old * self._residual + self._weight_new * disturbance
-        if not np.all(np.isfinite(residual)):
+        if not np.isfinite(residual).all():
             raise ValueError(f"residual became non-finite ({residual.tolist()}); the inputs or the gain "
                              f"(discrete pole {self._weight_old.tolist()}) are out of range")
         comparison = self.friction is not None and self.friction_compensation == "comparison"

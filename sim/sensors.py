@@ -64,7 +64,7 @@ def _vector(value, n: int, what: str) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.shape != (n,):
         raise ValueError(f"{what}: shape {arr.shape}; expected ({n},)")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{what} = {arr.tolist()}; expected finite numbers")
     return arr
 
@@ -82,7 +82,7 @@ def _integer_vector(value, n: int, what: str) -> np.ndarray:
         raise ValueError(f"{what}: shape {arr.shape}; expected ({n},)")
     if arr.dtype.kind in "iu":
         return arr.astype(np.int64)
-    if arr.dtype.kind == "f" and np.all(np.isfinite(arr)) and np.all(arr == np.round(arr)):
+    if arr.dtype.kind == "f" and np.isfinite(arr).all() and (arr == np.round(arr)).all():
         return arr.astype(np.int64)
     raise ValueError(f"{what} = {arr.tolist()}; expected integers")
 
@@ -130,6 +130,7 @@ class HallCurrentSensor:
         self.zero_offset_v = _per_joint(zero_offset_v, n, "Hall zero_offset_v")
         self.sensitivity_scale = _per_joint(sensitivity_scale, n, "Hall sensitivity_scale", positive=True)
         self._time_constant_s = 1.0 / (2.0 * math.pi * self.bandwidth_hz)
+        self._step_terms: dict = {}
         self._rng = make_rng(seed)
         self.reset()
 
@@ -156,10 +157,14 @@ class HallCurrentSensor:
         """Advance filter and noise by ``dt_s`` (s) with ``current_a`` (A) held over the step."""
         current = _vector(current_a, self.n, "motor current (A)")
         dt = _period(dt_s)
-        decay = np.exp(-dt / self._time_constant_s)
+        step = self._step_terms.get(dt)
+        if step is None:
+            # (decay, noise scale) of a step; the same step repeats every sample
+            decay = np.exp(-dt / self._time_constant_s)
+            step = self._step_terms[dt] = (decay, self.noise_v_rms * np.sqrt(1.0 - decay * decay))
+        decay, noise_scale = step
         self.filtered_current_a = current + (self.filtered_current_a - current) * decay
-        self._noise_v = (self._noise_v * decay
-                         + self.noise_v_rms * np.sqrt(1.0 - decay * decay) * self._rng.standard_normal(self.n))
+        self._noise_v = self._noise_v * decay + noise_scale * self._rng.standard_normal(self.n)
 
     def sample(self, current_a, dt_s: float) -> np.ndarray:
         """:meth:`advance`, then the output voltage (V), shape (n,)."""
@@ -250,7 +255,7 @@ class CurrentDecoder:
         """Codes as int64 (n,), or ValueError naming the bad value and the allowed range."""
         arr = _integer_vector(codes, self.n, "current ADC codes")
         bad = (arr < 0) | (arr > self.max_code)
-        if np.any(bad):
+        if bad.any():
             raise ValueError(f"current ADC codes {arr.tolist()}: joint(s) {np.flatnonzero(bad).tolist()} "
                              f"outside 0 … {self.max_code.tolist()}")
         return arr

@@ -95,12 +95,17 @@ class RandomExcitation:
         self.amp = amp * scale[:, None]
         self.phase = phase
         self.ramp_s = ramp_s
+        # time-independent factors of sample(), computed once
+        self._offset = (self.amp * np.sin(self.phase)).sum(axis=1)
+        self._amp_omega = self.amp * self.omega
+        self._amp_omega2 = self.amp * self.omega ** 2
 
     def sample(self, t: float):
         arg = self.omega[None, :] * t + self.phase
-        pos = (self.amp * np.sin(arg)).sum(axis=1) - (self.amp * np.sin(self.phase)).sum(axis=1)
-        vel = (self.amp * self.omega * np.cos(arg)).sum(axis=1)
-        acc = -(self.amp * self.omega ** 2 * np.sin(arg)).sum(axis=1)
+        sin_arg = np.sin(arg)
+        pos = (self.amp * sin_arg).sum(axis=1) - self._offset
+        vel = (self._amp_omega * np.cos(arg)).sum(axis=1)
+        acc = -(self._amp_omega2 * sin_arg).sum(axis=1)
         if t < self.ramp_s:
             s = t / self.ramp_s
             w, dw, ddw = s ** 3 * (10 - 15 * s + 6 * s * s), 30 * s * s * (1 - s) ** 2 / self.ramp_s, \
