@@ -1,28 +1,93 @@
 """Closed-loop simulation speed: simulated seconds per wall-clock second (10 kHz plant, 1 kHz control).
 
-Run: ``python benchmarks/bench_simulation.py [--duration S]``.  Prints one line per robot.
+Run: ``python benchmarks/bench_simulation.py [--duration S] [--repeat N] [--baseline REV]``.
+
+Prints, per robot (paper-2r, ur5), the real-time factor of ``simulate`` (``free`` scenario, float
+observer, no reaction), best of ``--repeat`` runs after one warm-up run (the warm-up loads or
+compiles the numba kernels; its time is printed as "first run").  Pin it to one core for the
+issue-12 figure: ``taskset -c 0 python benchmarks/bench_simulation.py``.
+
+``--baseline REV`` also runs the same measurement on the code of git revision ``REV`` (e.g. the
+commit before the compiled plant, ``8b66834``), extracted to a temporary directory, and prints
+both ("before" / "after").
 """
 
 import argparse
+import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
-from jointguard.sim.closed_loop import SimulationSettings, simulate
-from jointguard.sim.robot import load_robot
+ROBOTS = ("paper-2r", "ur5")
+_PACKAGES = {"jointguard": "jointguard", "jointguard/hdl": "hdl", "jointguard/daemon": "daemon",
+             "jointguard/protocol": "protocol", "jointguard/host_tools": "host_tools", "jointguard/sim": "sim"}
+
+
+def measure(duration_s: float, repeat: int) -> dict:
+    """{robot: (first-run wall s, best real-time factor)} for this interpreter's ``jointguard``."""
+    from jointguard.sim.closed_loop import SimulationSettings, simulate
+    from jointguard.sim.robot import load_robot
+    out = {}
+    for name in ROBOTS:
+        robot = load_robot(name)
+        settings = SimulationSettings.for_robot(robot, scenario="free", reaction="none", duration_s=duration_s)
+        start = time.perf_counter()
+        simulate(settings)
+        first = time.perf_counter() - start
+        best = float("inf")
+        for _ in range(repeat):
+            start = time.perf_counter()
+            simulate(settings)
+            best = min(best, time.perf_counter() - start)
+        out[name] = (first, duration_s / best)
+    return out
+
+
+def _baseline(rev: str, duration_s: float, repeat: int) -> dict:
+    """``measure`` on the code of ``rev``, in a subprocess with that tree as ``jointguard``."""
+    root = Path(subprocess.run(["git", "rev-parse", "--show-toplevel"], capture_output=True, text=True,
+                               check=True, cwd=Path(__file__).parent).stdout.strip())
+    with tempfile.TemporaryDirectory() as tmp:
+        tree = Path(tmp) / "tree"
+        tree.mkdir()
+        archive = subprocess.run(["git", "archive", rev], capture_output=True, check=True, cwd=root).stdout
+        subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
+        site = Path(tmp) / "site"
+        (site / "jointguard").mkdir(parents=True)
+        for target, folder in _PACKAGES.items():
+            if target == "jointguard":
+                for item in (tree / folder).iterdir():
+                    (site / target / item.name).symlink_to(item)
+            else:
+                (site / target).symlink_to(tree / folder)
+        env = dict(os.environ, PYTHONPATH=str(site))
+        code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import bench_simulation as b; "
+                f"print(repr(b.measure({duration_s!r}, {repeat!r})))")
+        result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp)
+        if result.returncode:
+            raise SystemExit(f"baseline {rev} failed:\n{result.stderr}")
+        return eval(result.stdout.strip().splitlines()[-1])  # noqa: S307 - our own repr of a dict
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--duration", type=float, default=3.0, help="simulated seconds per robot")
+    parser.add_argument("--duration", type=float, default=3.0, help="simulated seconds per run")
+    parser.add_argument("--repeat", type=int, default=3, help="timed runs per robot (best is printed)")
+    parser.add_argument("--baseline", metavar="REV", help="also measure git revision REV (before)")
     args = parser.parse_args()
-    for name in ("paper-2r", "ur5"):
-        robot = load_robot(name)
-        settings = SimulationSettings.for_robot(robot, scenario="free", reaction="none", duration_s=args.duration)
-        start = time.perf_counter()
-        simulate(settings)
-        wall = time.perf_counter() - start
-        plant_steps = args.duration / settings.plant.step_s
-        print(f"{name:9s} {args.duration / wall:6.2f} simulated s per wall s "
-              f"({plant_steps / wall:8.0f} plant steps/s at {1 / settings.plant.step_s:.0f} Hz, float observer)")
+    before = _baseline(args.baseline, args.duration, args.repeat) if args.baseline else None
+    after = measure(args.duration, args.repeat)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    print(f"simulate, scenario free, float observer, {args.duration:g} s simulated, best of {args.repeat}, "
+          f"{cores} core(s) allowed")
+    for name in ROBOTS:
+        first, factor = after[name]
+        line = f"{name:9s} after {factor:6.2f}x real time (first run {first:5.2f} s)"
+        if before:
+            line += f"   before {before[name][1]:6.2f}x   speed-up {factor / before[name][1]:5.2f}"
+        print(line)
 
 
 if __name__ == "__main__":

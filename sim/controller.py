@@ -90,4 +90,5 @@ class JointController:
             else:
                 mass, bias = dyn.plant_terms(list(q_meas), list(qd_est))
                 tau = mass @ (qdd_d + self.kp * error + self.kd * derror) + bias
-        return np.clip(tau / self._kt, -self._limit, self._limit)
+        # np.minimum/np.maximum: np.clip's own overhead is most of this line's cost
+        return np.minimum(np.maximum(tau / self._kt, -self._limit), self._limit)

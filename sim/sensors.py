@@ -208,7 +208,7 @@ class Adc:
         """ADC codes (int64, shape (n,)) for input voltages (V); out-of-range inputs clamp."""
         volts = _vector(voltage_v, self.n, "ADC input voltage (V)")
         raw = np.floor(volts / self.lsb_v)
-        return np.clip(raw, 0, self.max_code).astype(np.int64)
+        return np.minimum(np.maximum(raw, 0), self.max_code).astype(np.int64)
 
 
 class CurrentDecoder:
