@@ -101,3 +101,49 @@ def test_euler_and_exact_agree_at_small_kt(paper):
     assert exact["detected"] and euler["detected"]
     assert abs(exact["detection_delay_ms"] - euler["detection_delay_ms"]) <= 1.0
     assert np.allclose(exact["max_abs_residual_before_onset_nm"], euler["max_abs_residual_before_onset_nm"], atol=0.05)
+
+
+# Recorded with the per-step Python plant of commit 8b66834 (before the compiled plant, issue 12):
+# summaries and unrounded residual figures of two runs.  The compiled plant must reproduce them
+# to float rounding: the same summary, residuals within 1e-9 relative.
+_RECORDED = {
+    ("paper-2r", "paper-sheet"): {
+        "summary": {"collision_onset_s": 2.0067999999998105, "detected": True, "detection_time_s": 2.019,
+                    "detection_delay_ms": 12.2, "isolated_link": 2, "diagnosis": "collision", "fault_actuator": None,
+                    "peak_contact_force_n": 9.04, "sheet_torn": False,
+                    "max_abs_residual_before_onset_nm": [0.2552, 0.1874], "false_alarms": 0, "duration_s": 4.5},
+        "peak_abs_residual_nm": [3.761941412987468, 1.3703332817106206],
+        "sum_abs_residual_nm": [604.4711638639595, 147.0496600355322],
+        "residual_at_detection_nm": [-0.5333793902133792, -0.1963996459181254],
+        "q_final_rad": [-0.018364732910079215, 0.14132902760784088],
+    },
+    ("ur5", "stiff-hit"): {
+        "summary": {"collision_onset_s": 2.005999999999809, "detected": True, "detection_time_s": 2.011,
+                    "detection_delay_ms": 5.0, "isolated_link": 4, "diagnosis": "collision", "fault_actuator": None,
+                    "peak_contact_force_n": 157.316, "sheet_torn": None,
+                    "max_abs_residual_before_onset_nm": [1.1795, 1.2966, 1.1707, 0.3678, 0.2866, 0.2684],
+                    "false_alarms": 0, "duration_s": 4.5},
+        "peak_abs_residual_nm": [45.516554301067686, 23.826109059396416, 6.697377346447121, 1.554583775234226,
+                                 0.28655173272870227, 0.2683567852986263],
+        "sum_abs_residual_nm": [2692.6820061063036, 1351.0366967624864, 925.1312840382683, 286.9346766687889,
+                                167.5087651964931, 184.09500478739167],
+        "residual_at_detection_nm": [-3.943999058060758, -1.504613149767769, 0.4637565309488964,
+                                     -0.13809712757697346, -0.10298513997357168, -0.08661210893436042],
+        "q_final_rad": [0.38412482116027297, -1.0597245647931752, 1.1977069649495609, -1.6477845324628508,
+                        -1.3807979536291082, 0.1944387830840792],
+    },
+}
+
+
+@pytest.mark.parametrize("robot_name, scenario", list(_RECORDED))
+def test_compiled_plant_reproduces_the_recorded_runs(robot_name, scenario):
+    recorded = _RECORDED[(robot_name, scenario)]
+    result = simulate(SimulationSettings.for_robot(load_robot(robot_name), scenario=scenario))
+    for key, value in recorded["summary"].items():
+        assert result.summary[key] == value, key
+    residual = result.series["residual_nm"]
+    detected = int(np.argmax(result.series["stop"]))
+    np.testing.assert_allclose(np.abs(residual).max(axis=0), recorded["peak_abs_residual_nm"], rtol=1e-9)
+    np.testing.assert_allclose(np.abs(residual).sum(axis=0), recorded["sum_abs_residual_nm"], rtol=1e-9)
+    np.testing.assert_allclose(residual[detected], recorded["residual_at_detection_nm"], rtol=1e-9)
+    np.testing.assert_allclose(result.series["q_true_rad"][-1], recorded["q_final_rad"], rtol=1e-9, atol=1e-12)

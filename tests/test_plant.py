@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from jointguard.sim.contact import Sheet, TorqueLoss
+from jointguard.sim.contact import BodyRegion, Sheet, TorqueLoss
 from jointguard.sim.dynamics import Dynamics
 from jointguard.sim.plant import Plant, PlantConfig
 from jointguard.sim.robot import load_robot
@@ -99,3 +99,99 @@ def test_sheet_tears_above_breaking_force(paper):
     assert np.all(sheet.force_n(0.1, np.array([0.45, 0.02, 0.0]), np.zeros(3), 1e-4) == 0)
     assert sheet.torn and sheet.torn_at_s == 0.1
     assert np.all(sheet.force_n(0.2, np.array([0.45, 0.001, 0.0]), np.zeros(3), 1e-4) == 0)
+
+
+def _reference_step(plant, q, qd, current, t, command, contact=None):
+    """One plant step by the per-step numpy algorithm the compiled integrator replaced (8b66834):
+    M and h from the graph's pure-Python evaluation, friction from ``FrictionModel.stiction_torque``
+    plus the ripple, ``np.linalg.solve``.  Returns (q, qd, current, t, tau_ext)."""
+    robot, dyn, config = plant.robot, plant.dynamics, plant.config
+    n, dt = robot.n_dof, config.step_s
+    limit = np.array([j.current_limit_a for j in robot.joints])
+    command = np.clip(np.asarray(command, dtype=float), -limit, limit)
+    current = current + plant._alpha * (command - current)
+    gain = np.ones(n)
+    for fault in plant.faults:
+        if isinstance(fault, TorqueLoss) and t >= fault.onset_s:
+            gain[fault.joint] = 1.0 - fault.alpha
+    values = {**{f"q{i}": q[i] for i in range(n)}, **{f"qd{i}": qd[i] for i in range(n)}}
+    mass = np.array(dyn.graph.evaluate([dyn.mass_nodes[i][j] for i in range(n) for j in range(n)], values)).reshape(n, n)
+    bias = np.array(dyn.graph.evaluate(dyn.bias_nodes, values))
+    tau_ext = np.zeros(n)
+    if contact is not None:
+        position, jac = dyn.point_kinematics(contact.link_index, contact.point_m)(list(q))
+        depth = -float(contact.normal @ (position - contact.plane_point_m))
+        if contact.first_contact_s is not None or depth > 0.0:
+            tau_ext = jac.T @ contact.force_n(t, position, jac @ qd, dt)
+    applied = robot.torque_per_amp() * current * gain + tau_ext - bias
+    friction, stuck = plant.friction.stiction_torque(qd, applied)
+    sliding = np.abs(qd) > plant.friction.zero_velocity_band_rad_s
+    friction = friction + np.where(sliding, np.array(plant._ripple) * np.sin(2 * q) * np.sign(qd), 0.0)
+    qdd = np.linalg.solve(mass, applied - friction)
+    qd = np.where(stuck, 0.0, qd + qdd * dt)
+    return q + qd * dt, qd, current, t + dt, tau_ext
+
+
+@pytest.mark.parametrize("name", ["paper-2r", "ur5"])
+def test_compiled_steps_match_the_reference_algorithm(name):
+    """advance(10) = ten reference steps within float rounding, through stiction, slip and a fault."""
+    robot = load_robot(name)
+    dyn = Dynamics(robot)
+    n = robot.n_dof
+    rng = np.random.default_rng(3)
+    q0 = rng.uniform(-1, 1, n)
+    plant = Plant(robot, dyn, q0, faults=(TorqueLoss(n - 1, 0.4, 0.0105),))
+    q, qd, current, t = q0.copy(), np.zeros(n), np.zeros(n), 0.0
+    limit = np.array([j.current_limit_a for j in robot.joints])
+    for tick in range(40):
+        command = rng.uniform(-1.2, 1.2, n) * limit           # beyond the limit now and then: clamped
+        q_steps, t_steps = plant.advance(command, 10)
+        for s in range(10):
+            q, qd, current, t, _ = _reference_step(plant, q, qd, current, t, command)
+            np.testing.assert_allclose(q_steps[s], q, rtol=1e-12, atol=1e-12)
+            assert t_steps[s] == t
+        np.testing.assert_allclose(plant.qd, qd, rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(plant.current_a, current, rtol=1e-15)
+    assert np.any(np.abs(qd) > 0.1)                           # it moved
+
+
+@pytest.mark.parametrize("kind", ["sheet", "hand"])
+def test_contact_steps_match_the_reference_algorithm(paper, kind):
+    """A sheet (force only while penetrated) or a hand (a mass that keeps moving after the touch)
+    in the path: the kernel hands those steps to the Python contact model."""
+    robot, dyn = paper
+    point = np.array([0.15, 0.0, 0.0])
+    q0, command = np.array([0.3, 0.2]), np.array([2.0, 1.0])
+    free = Plant(robot, dyn, q0)
+    free.advance(command, 1000)                               # where the point is after 0.1 s: the plane
+    position, jac = dyn.point_kinematics(1, point)(free.q)
+    velocity = jac @ np.array(free.qd)
+
+    def sheet():
+        common = dict(link_index=1, point_m=point, plane_point_m=position, normal=-velocity / np.linalg.norm(velocity))
+        if kind == "hand":
+            return BodyRegion(stiffness_n_m=75_000.0, damping_n_s_m=20.0, body_mass_kg=0.6, **common)
+        return Sheet(stiffness_n_m=2000.0, damping_n_s_m=2.0, breaking_force_n=15.0, **common)
+
+    plant, reference = Plant(robot, dyn, q0, contact=sheet()), sheet()
+    q, qd, current, t = q0.copy(), np.zeros(2), np.zeros(2), 0.0
+    peak = 0.0
+    for _ in range(160):
+        q_steps, _ = plant.advance(command, 10)
+        for s in range(10):
+            q, qd, current, t, tau_ext = _reference_step(plant, q, qd, current, t, command, reference)
+            np.testing.assert_allclose(q_steps[s], q, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(plant.tau_ext_nm, tau_ext, rtol=1e-9, atol=1e-12)
+        peak = max(peak, plant.contact_force_n)
+    assert reference.first_contact_s is not None and plant.contact.first_contact_s == reference.first_contact_s
+    assert plant.contact.peak_force_n == pytest.approx(reference.peak_force_n, rel=1e-9)
+    assert peak > 1.0
+
+
+def test_step_is_advance_by_one(paper):
+    robot, dyn = paper
+    one, many = Plant(robot, dyn, [0.4, -0.2]), Plant(robot, dyn, [0.4, -0.2])
+    for _ in range(10):
+        one.step([1.0, -0.5])
+    many.advance([1.0, -0.5], 10)
+    assert one.q == many.q and one.qd == many.qd and one.t_s == many.t_s
