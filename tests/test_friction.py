@@ -184,3 +184,50 @@ def test_invalid_velocity_shape_or_nan():
         f.torque([np.nan, 0.2])
     with pytest.raises(ValueError, match="applied torque"):
         f.stiction_torque([0.0, 0.0], [1.0])
+
+
+def _numpy_reference(f, v, applied):
+    """The models written with numpy ufuncs (the implementation the compiled kernel replaced)."""
+    band = f.zero_velocity_band_rad_s
+    viscous = f.viscous_nm_s_rad * v
+    if f.kind == "sigmoid":
+        def logistic(x):
+            e = np.exp(-np.minimum(np.abs(x), 700.0))
+            return np.where(x >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+        curve = f.sigmoid_amplitude_nm * (logistic(f.sigmoid_steepness_s_rad * (v + f.sigmoid_offset_rad_s))
+                                          - logistic(f.sigmoid_steepness_s_rad * f.sigmoid_offset_rad_s))
+        sliding = curve + viscous if f.sigmoid_viscous else curve
+    else:
+        if f.rest == "tanh":
+            sign = np.where(band > 0, np.tanh(v / np.where(band > 0, band, 1.0)), np.sign(v))
+        else:
+            sign = np.where(np.abs(v) <= band, 0.0, np.sign(v))
+        if f.kind == "paper":
+            sliding = f.coulomb_nm * sign + viscous
+        else:
+            decay = np.exp(-np.minimum((v / f.stribeck_velocity_rad_s) ** 2, 700.0))
+            sliding = (f.coulomb_nm + (f.static_nm - f.coulomb_nm) * decay) * sign + viscous
+        if f.rest == "zero":
+            sliding = np.where(np.abs(v) <= band, 0.0, sliding)
+    at_rest = np.abs(v) <= band
+    limit = f.break_away_nm
+    stuck = at_rest & (np.abs(applied) < limit)
+    breaking = at_rest & ~stuck & (limit > 0)
+    return sliding, np.where(stuck, applied, np.where(breaking, limit * np.sign(applied), sliding)), stuck
+
+
+@pytest.mark.parametrize("kind", ["paper", "stribeck", "sigmoid"])
+@pytest.mark.parametrize("rest", ["zero", "tanh"])
+def test_compiled_models_match_the_numpy_formulas(kind, rest):
+    f = model(kind).perturbed(rest=rest, sigmoid_offset_shift_rad_s=0.01)
+    rng = np.random.default_rng(2)
+    v = rng.normal(scale=0.5, size=(3, 200, 2))
+    v[:, :40] = rng.choice([0.0, 1e-4, -1e-4, 5e-4], size=(3, 40, 2))     # inside and at the band
+    applied = rng.uniform(-3, 3, size=v.shape)
+    applied[0, :5] = 0.0
+    sliding, friction, stuck = _numpy_reference(f, v, applied)
+    np.testing.assert_allclose(f.torque(v), sliding, rtol=1e-14, atol=1e-15)
+    got, got_stuck = f.stiction_torque(v, applied)
+    np.testing.assert_allclose(got, friction, rtol=1e-14, atol=1e-15)
+    np.testing.assert_array_equal(got_stuck, stuck)
+    assert got.shape == v.shape and got_stuck.dtype == bool

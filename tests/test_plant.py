@@ -101,6 +101,16 @@ def test_sheet_tears_above_breaking_force(paper):
     assert np.all(sheet.force_n(0.2, np.array([0.45, 0.001, 0.0]), np.zeros(3), 1e-4) == 0)
 
 
+_KINEMATICS = {}
+
+
+def _kinematics(dyn, contact):
+    key = (id(dyn), contact.link_index, tuple(contact.point_m))
+    if key not in _KINEMATICS:
+        _KINEMATICS[key] = dyn.point_kinematics(contact.link_index, contact.point_m)
+    return _KINEMATICS[key]
+
+
 def _reference_step(plant, q, qd, current, t, command, contact=None):
     """One plant step by the per-step numpy algorithm the compiled integrator replaced (8b66834):
     M and h from the graph's pure-Python evaluation, friction from ``FrictionModel.stiction_torque``
@@ -119,7 +129,7 @@ def _reference_step(plant, q, qd, current, t, command, contact=None):
     bias = np.array(dyn.graph.evaluate(dyn.bias_nodes, values))
     tau_ext = np.zeros(n)
     if contact is not None:
-        position, jac = dyn.point_kinematics(contact.link_index, contact.point_m)(list(q))
+        position, jac = _kinematics(dyn, contact)(list(q))
         depth = -float(contact.normal @ (position - contact.plane_point_m))
         if contact.first_contact_s is not None or depth > 0.0:
             tau_ext = jac.T @ contact.force_n(t, position, jac @ qd, dt)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from jointguard.sim.robot import load_robot
-from jointguard.sim.sensors import (Adc, CurrentDecoder, EncoderQuantizer, HallCurrentSensor, JointSensors,
-                                    VelocityEstimator)
+from jointguard.sim.sensors import (Adc, CurrentDecoder, EdgeTimedVelocity, EncoderQuantizer, HallCurrentSensor,
+                                    JointSensors, VelocityEstimator)
 
 
 @pytest.fixture(scope="module")
@@ -195,3 +195,49 @@ def test_joint_sensors_chain_is_deterministic(robot):
         np.testing.assert_array_equal(ca, cb)
         np.testing.assert_array_equal(pa, pb)
     assert any(not np.array_equal(x[0], y[0]) for x, y in zip(a, run(6)))
+
+
+def test_edge_timed_velocity_measures_a_constant_speed(robot):
+    """Constant speed: the M/T estimate is the speed, to the 50 MHz timestamps' resolution."""
+    velocity = EdgeTimedVelocity.from_robot(robot)
+    speed = np.array([0.3, -0.05])                                   # rad/s
+    q0 = np.array([0.1, 0.2])
+    velocity.reset(q0, 0.0)
+    estimates = []
+    for k in range(1, 21):                                           # 1 kHz samples, 10 kHz plant steps
+        times = (k - 1) * 1e-3 + np.arange(1, 11) * 1e-4
+        velocity.track_steps(q0 + times[:, None] * speed, times)
+        estimates.append(velocity.sample(k * 1e-3))
+    # after the first sample (which starts from rest) every estimate is the speed
+    np.testing.assert_allclose(np.array(estimates[2:]), np.tile(speed, (18, 1)), rtol=2e-4)
+
+
+def test_edge_timed_velocity_steps_in_one_call_equal_step_by_step(robot):
+    rng = np.random.default_rng(8)
+    batched, single = EdgeTimedVelocity.from_robot(robot), EdgeTimedVelocity.from_robot(robot)
+    q = np.array([0.4, -0.3])
+    for estimator in (batched, single):
+        estimator.reset(q, 0.0)
+    t = 0.0
+    for k in range(1, 51):
+        steps = q + np.cumsum(rng.normal(scale=2e-5, size=(10, 2)), axis=0)   # wanders, reverses
+        times = t + np.arange(1, 11) * 1e-4
+        batched.track_steps(steps, times)
+        for row, t_s in zip(steps, times):
+            single.track(row.tolist(), float(t_s))
+        q, t = steps[-1], times[-1]
+        np.testing.assert_array_equal(batched.sample(k * 1e-3), single.sample(k * 1e-3))
+    assert np.any(batched.velocity_rad_s != 0)
+
+
+def test_edge_timed_velocity_reads_zero_at_rest(robot):
+    velocity = EdgeTimedVelocity.from_robot(robot)
+    velocity.reset([0.0, 0.0], 0.0)
+    times = np.arange(1, 11) * 1e-4
+    velocity.track_steps(times[:, None] * np.array([0.5, 0.5]), times)     # moves, then stops
+    assert np.all(velocity.sample(1e-3) > 0)
+    still = velocity._x / velocity._cpr_array
+    for k in range(2, 80):
+        velocity.track_steps(np.tile(still, (10, 1)), (k - 1) * 1e-3 + times)
+        out = velocity.sample(k * 1e-3)
+    np.testing.assert_array_equal(out, [0.0, 0.0])                    # rest_after_s = 50 ms

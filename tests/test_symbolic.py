@@ -34,3 +34,36 @@ def test_compile_rejects_unknown_variables():
     g = Graph()
     with pytest.raises(ValueError, match="not among the inputs"):
         g.compile([g.var("z") * 2.0], [["x"]])
+
+
+def test_source_layouts_agree_to_the_last_bit():
+    """list, array (numba's form) and batch (numpy over a leading axis) perform the same operations."""
+    import numpy as np
+
+    g = Graph()
+    x, y = g.var("x"), g.var("y")
+    outputs = [g.sin(x) * y * y + g.cos(x * y), g.const(2.5), x, y - g.cos(y) * x]
+    namespace = {"_sin": math.sin, "_cos": math.cos}
+    exec(g.source(outputs, [["x"], ["y"]], "as_list", "list"), namespace)
+    exec(g.source(outputs, [["x"], ["y"]], "as_array", "array"), namespace)
+    batch_namespace = {"_sin": np.sin, "_cos": np.cos}
+    exec(g.source(outputs, [["x"], ["y"]], "as_batch", "batch"), batch_namespace)
+    rng = np.random.default_rng(1)
+    xs, ys = rng.uniform(-3, 3, (50, 1)), rng.uniform(-3, 3, (50, 1))
+    batch = np.empty((50, len(outputs)))
+    batch_namespace["as_batch"](xs, ys, batch)
+    for k in range(50):
+        row = np.empty(len(outputs))
+        namespace["as_array"](xs[k], ys[k], row)
+        expected = namespace["as_list"](xs[k].tolist(), ys[k].tolist())
+        assert row.tolist() == expected
+        # numpy's sin/cos may differ from the C library's in the last bit
+        np.testing.assert_allclose(batch[k], expected, rtol=1e-15, atol=1e-15)
+    assert g.evaluate(outputs, {"x": float(xs[0, 0]), "y": float(ys[0, 0])}) == namespace["as_list"](
+        xs[0].tolist(), ys[0].tolist())
+
+
+def test_source_rejects_an_unknown_layout():
+    g = Graph()
+    with pytest.raises(ValueError, match="layout 'simd'; expected one of"):
+        g.source([g.var("x")], [["x"]], layout="simd")
