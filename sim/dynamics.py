@@ -94,6 +94,8 @@ class Dynamics:
         names_qd = [v.name for v in self.qd_vars]
         upper = [mass[i][j] for i in range(n) for j in range(i, n)]
         self._upper_index = [(i, j) for i in range(n) for j in range(i, n)]
+        position = {pair: k for k, pair in enumerate(self._upper_index)}
+        self._square_index = np.array([[position[min(i, j), max(i, j)] for j in range(n)] for i in range(n)])
         self._numeric = None          # the compiled numeric API (see _compiled)
         self._dmass_fn = None
 
@@ -200,14 +202,12 @@ class Dynamics:
         return out
 
     def _square(self, upper) -> np.ndarray:
-        out = np.empty((self.n, self.n))
-        for (i, j), value in zip(self._upper_index, upper):
-            out[i, j] = out[j, i] = value
-        return out
+        """The symmetric (n, n) matrix of an upper triangle stored row by row."""
+        return np.asarray(upper, dtype=float)[self._square_index]
 
     def mass_matrix(self, q) -> np.ndarray:
         """M(q) (kg·m²), reflected rotor inertia included."""
-        return self._square(self._upper(self._check(q, "q")).tolist())
+        return self._square(self._upper(self._check(q, "q")))
 
     def gravity(self, q) -> np.ndarray:
         """g(q) (N·m), so that M q̈ + C q̇ + g = τ."""
@@ -236,7 +236,7 @@ class Dynamics:
         """(M, h) in one evaluation."""
         out = self._plant_terms(self._check(q, "q"), self._check(qd, "qd"))
         k = len(self._upper_index)
-        return self._square(out[:k].tolist()), out[k:]
+        return self._square(out[:k]), out[k:]
 
     def forward_dynamics(self, q, qd, tau) -> np.ndarray:
         """q̈ = M⁻¹(τ − C q̇ − g)."""

@@ -68,6 +68,7 @@ __all__ = ["FRICTION_KINDS", "REST_BEHAVIOURS", "FrictionModel"]
 
 FRICTION_KINDS = ("paper", "stribeck", "sigmoid")
 REST_BEHAVIOURS = ("zero", "tanh")
+_KIND_CODES = {kind: code for code, kind in enumerate(FRICTION_KINDS)}      # the kernel's ``kind``
 
 _ARRAY_FIELDS = ("static_nm", "coulomb_nm", "viscous_nm_s_rad", "stribeck_velocity_rad_s",
                  "sigmoid_amplitude_nm", "sigmoid_steepness_s_rad", "sigmoid_offset_rad_s",
@@ -269,13 +270,17 @@ class FrictionModel:
         return table
 
     def _evaluate(self, v: np.ndarray, applied: np.ndarray | None):
-        flat_v = np.ascontiguousarray(v).reshape(-1, self.n)
-        out = np.empty_like(flat_v)
+        shape = v.shape
+        flat_v = v.reshape(-1, self.n) if v.flags.c_contiguous else np.ascontiguousarray(v).reshape(-1, self.n)
+        out = np.empty(flat_v.shape)
         stuck = np.zeros(flat_v.shape, dtype=np.bool_)
-        flat_applied = flat_v if applied is None else np.ascontiguousarray(applied).reshape(-1, self.n)
-        _friction_kernel(FRICTION_KINDS.index(self.kind), self.rest == "tanh", self.sigmoid_viscous,
+        if applied is None:
+            flat_applied = flat_v
+        else:
+            flat_applied = np.ascontiguousarray(applied).reshape(-1, self.n)
+        _friction_kernel(_KIND_CODES[self.kind], self.rest == "tanh", self.sigmoid_viscous,
                          applied is not None, self._table(), flat_v, flat_applied, out, stuck)
-        return out.reshape(v.shape), stuck.reshape(v.shape)
+        return out.reshape(shape), stuck.reshape(shape)
 
     def torque(self, velocity_rad_s) -> np.ndarray:
         """Friction torque τ_f(v) (N·m) without applied-torque knowledge: the observer's term.

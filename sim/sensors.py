@@ -262,7 +262,11 @@ class CurrentDecoder:
 
     def current(self, codes) -> np.ndarray:
         """Motor currents (A, shape (n,)) for ADC codes."""
-        arr = self.check_codes(codes)
+        if isinstance(codes, np.ndarray) and codes.dtype == np.int64 and codes.shape == (self.n,):
+            out = np.empty(self.n)
+            if _decode_codes(codes, self.max_code, self.gain * self.amps_per_code, self.zero_code, self.offset_a, out):
+                return out
+        arr = self.check_codes(codes)          # other types, or a bad code: the checked path (and its error)
         return self.gain * self.amps_per_code * (arr - self.zero_code) - self.offset_a
 
     def calibrated(self, zero_current_codes, reference_codes=None, reference_current_a=None) -> "CurrentDecoder":
@@ -447,7 +451,13 @@ class JointSensors:
 
     def read(self) -> tuple[np.ndarray, np.ndarray]:
         """(current ADC codes, encoder counts), both int64 (n,), as the FPGA samples them now."""
-        return self.adc.codes(self.hall.voltage_v), self.encoder.counts(self._q)
+        hall, codes, counts = self.hall, np.empty(self.n, dtype=np.int64), np.empty(self.n, dtype=np.int64)
+        offset = np.asarray(hall.zero_offset_v, dtype=float)
+        if offset.shape == (self.n,) and _read_codes_and_counts(
+                hall.zero_current_v, offset, hall.sensitivity_v_a * hall.sensitivity_scale, hall.filtered_current_a,
+                hall._noise_v, self.adc.lsb_v, self.adc.max_code, self._q, self.encoder._counts_per_rad, codes, counts):
+            return codes, counts
+        return self.adc.codes(hall.voltage_v), self.encoder.counts(self._q)   # non-finite: the checked path
 
     def sample(self, current_a, q_rad, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`advance` then :meth:`read`."""
@@ -560,3 +570,28 @@ def _track_edges(q_steps, t_steps, counts_per_rad, tick_s, x_state, count_state,
                 count_state[j] = count
             x_state[j] = x
         t_state[0] = t_s
+
+
+@jit
+def _decode_codes(codes, max_code, amps_per_code, zero_code, offset_a, out):
+    """CurrentDecoder.current for valid codes; False (out unspecified) if a code is out of range."""
+    for j in range(codes.shape[0]):
+        if codes[j] < 0 or codes[j] > max_code[j]:
+            return False
+        out[j] = amps_per_code[j] * (codes[j] - zero_code[j]) - offset_a[j]
+    return True
+
+
+@jit
+def _read_codes_and_counts(zero_v, offset_v, volts_per_amp, filtered_a, noise_v, lsb_v, max_code, q_rad,
+                           counts_per_rad, codes, counts):
+    """JointSensors.read: Hall voltage → ADC code, joint angle → encoder count, in one pass
+    (the operations of HallCurrentSensor.voltage_v, Adc.codes and EncoderQuantizer.counts, in
+    their order).  False if a voltage or an angle is not finite (the caller then raises)."""
+    for j in range(codes.shape[0]):
+        volts = zero_v[j] + offset_v[j] + volts_per_amp[j] * filtered_a[j] + noise_v[j]
+        if not (math.isfinite(volts) and math.isfinite(q_rad[j])):
+            return False
+        codes[j] = int(min(max(math.floor(volts / lsb_v[j]), 0), max_code[j]))
+        counts[j] = math.floor(q_rad[j] * counts_per_rad[j] + _COUNT_NUDGE)
+    return True

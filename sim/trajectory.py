@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .kernels import jit
 from .robot import Robot
 
 __all__ = ["Quintic", "Waypoints", "RandomExcitation", "Hold"]
@@ -101,14 +102,30 @@ class RandomExcitation:
         self._amp_omega2 = self.amp * self.omega ** 2
 
     def sample(self, t: float):
-        arg = self.omega[None, :] * t + self.phase
-        sin_arg = np.sin(arg)
-        pos = (self.amp * sin_arg).sum(axis=1) - self._offset
-        vel = (self._amp_omega * np.cos(arg)).sum(axis=1)
-        acc = -(self._amp_omega2 * sin_arg).sum(axis=1)
+        n = self.amp.shape[0]
+        pos, vel, acc = np.empty(n), np.empty(n), np.empty(n)
+        _harmonics(float(t), self.omega, self.phase, self.amp, self._amp_omega, self._amp_omega2, self._offset,
+                   pos, vel, acc)
         if t < self.ramp_s:
             s = t / self.ramp_s
             w, dw, ddw = s ** 3 * (10 - 15 * s + 6 * s * s), 30 * s * s * (1 - s) ** 2 / self.ramp_s, \
                 60 * s * (1 - s) * (1 - 2 * s) / self.ramp_s ** 2
             pos, vel, acc = w * pos, w * vel + dw * pos, w * acc + 2 * dw * vel + ddw * pos
         return self.centre + pos, vel, acc
+
+
+@jit
+def _harmonics(t, omega, phase, amp, amp_omega, amp_omega2, offset, pos, vel, acc):
+    """RandomExcitation's sums of sinusoids per joint: position (less its value at t = 0),
+    velocity and acceleration (rad, rad/s, rad/s²), summed harmonic by harmonic."""
+    for j in range(amp.shape[0]):
+        p, v, a = 0.0, 0.0, 0.0
+        for i in range(amp.shape[1]):
+            arg = omega[i] * t + phase[j, i]
+            s = math.sin(arg)
+            p += amp[j, i] * s
+            v += amp_omega[j, i] * math.cos(arg)
+            a += amp_omega2[j, i] * s
+        pos[j] = p - offset[j]
+        vel[j] = v
+        acc[j] = -a

@@ -35,3 +35,18 @@ def test_excitation_stays_inside_limits_and_is_consistent():
     assert q[0] == pytest.approx(centre) and qd[0] == pytest.approx([0, 0])
     # velocity is the derivative of position
     assert np.gradient(q, times, axis=0)[5:-5] == pytest.approx(qd[5:-5], abs=1e-3)
+
+
+def test_random_excitation_is_its_sum_of_sinusoids():
+    """The compiled sums equal the numpy formula (positions less their t = 0 value, derivatives)."""
+    robot = load_robot("ur5")
+    motion = RandomExcitation(robot, np.zeros(6), seed=4, ramp_s=0.5)
+    for t in np.linspace(0.6, 40.0, 300):
+        arg = motion.omega[None, :] * t + motion.phase
+        pos = (motion.amp * np.sin(arg)).sum(axis=1) - (motion.amp * np.sin(motion.phase)).sum(axis=1)
+        vel = (motion.amp * motion.omega * np.cos(arg)).sum(axis=1)
+        acc = -(motion.amp * motion.omega ** 2 * np.sin(arg)).sum(axis=1)
+        got = motion.sample(t)
+        np.testing.assert_allclose(got[0], pos, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(got[1], vel, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(got[2], acc, rtol=1e-13, atol=1e-15)
