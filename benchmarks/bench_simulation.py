@@ -3,8 +3,9 @@
 Run: ``python benchmarks/bench_simulation.py [--duration S] [--repeat N] [--baseline REV]``.
 
 Prints, per robot (paper-2r, ur5), the real-time factor of ``simulate`` (``free`` scenario, float
-observer, no reaction), best of ``--repeat`` runs after one warm-up run (the warm-up loads or
-compiles the numba kernels; its time is printed as "first run").  Pin it to one core for the
+observer, no reaction): simulated seconds per wall-clock second, and per CPU second of this
+process; best of ``--repeat`` runs after one warm-up run (the warm-up loads or compiles the numba
+kernels; its time is printed as "first run").  Pin it to one core for the
 issue-12 figure: ``taskset -c 0 python benchmarks/bench_simulation.py``.
 
 ``--baseline REV`` also runs the same measurement on the code of git revision ``REV`` (e.g. the
@@ -26,7 +27,9 @@ _PACKAGES = {"jointguard": "jointguard", "jointguard/hdl": "hdl", "jointguard/da
 
 
 def measure(duration_s: float, repeat: int) -> dict:
-    """{robot: (first-run wall s, best real-time factor)} for this interpreter's ``jointguard``."""
+    """{robot: (first-run wall s, best wall-clock real-time factor, best CPU-time real-time factor)}
+    for this interpreter's ``jointguard``.  On a shared machine the CPU-time figure (the process's
+    own CPU seconds) is the one that does not depend on what else runs."""
     from jointguard.sim.closed_loop import SimulationSettings, simulate
     from jointguard.sim.robot import load_robot
     out = {}
@@ -36,12 +39,13 @@ def measure(duration_s: float, repeat: int) -> dict:
         start = time.perf_counter()
         simulate(settings)
         first = time.perf_counter() - start
-        best = float("inf")
+        best = best_cpu = float("inf")
         for _ in range(repeat):
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             simulate(settings)
             best = min(best, time.perf_counter() - start)
-        out[name] = (first, duration_s / best)
+            best_cpu = min(best_cpu, time.process_time() - start_cpu)
+        out[name] = (first, duration_s / best, duration_s / best_cpu)
     return out
 
 
@@ -83,10 +87,12 @@ def main() -> None:
     print(f"simulate, scenario free, float observer, {args.duration:g} s simulated, best of {args.repeat}, "
           f"{cores} core(s) allowed")
     for name in ROBOTS:
-        first, factor = after[name]
-        line = f"{name:9s} after {factor:6.2f}x real time (first run {first:5.2f} s)"
+        first, factor, factor_cpu = after[name]
+        line = f"{name:9s} after {factor:6.2f}x real time ({factor_cpu:6.2f}x per CPU second; first run {first:5.2f} s)"
         if before:
-            line += f"   before {before[name][1]:6.2f}x   speed-up {factor / before[name][1]:5.2f}"
+            old_first, old_factor, old_cpu = before[name]
+            line += (f"   before {old_factor:6.2f}x ({old_cpu:6.2f}x per CPU second)"
+                     f"   speed-up {factor / old_factor:5.2f}")
         print(line)
 
 

@@ -401,8 +401,9 @@ class VelocityEstimator:
 
     def update(self, counts) -> np.ndarray:
         """Consume one sample of counts; return the velocity estimate (rad/s, shape (n,))."""
+        counts = _integer_vector(counts, self.n, "encoder counts")      # a new int64 array
         estimate = self.peek(counts)
-        self._previous_counts = _integer_vector(counts, self.n, "encoder counts").copy()
+        self._previous_counts = counts
         self.velocity_rad_s = estimate
         return estimate.copy()
 
