@@ -125,7 +125,8 @@ def _reference_step(plant, q, qd, current, t, command, contact=None):
         if isinstance(fault, TorqueLoss) and t >= fault.onset_s:
             gain[fault.joint] = 1.0 - fault.alpha
     values = {**{f"q{i}": q[i] for i in range(n)}, **{f"qd{i}": qd[i] for i in range(n)}}
-    mass = np.array(dyn.graph.evaluate([dyn.mass_nodes[i][j] for i in range(n) for j in range(n)], values)).reshape(n, n)
+    mass = np.array(dyn.graph.evaluate([dyn.mass_nodes[i][j] for i in range(n) for j in range(n)], values))
+    mass = mass.reshape(n, n)
     bias = np.array(dyn.graph.evaluate(dyn.bias_nodes, values))
     tau_ext = np.zeros(n)
     if contact is not None:
@@ -205,3 +206,33 @@ def test_step_is_advance_by_one(paper):
         one.step([1.0, -0.5])
     many.advance([1.0, -0.5], 10)
     assert one.q == many.q and one.qd == many.qd and one.t_s == many.t_s
+
+
+_INTERPRETED = """
+import numpy as np
+from jointguard.sim import kernels
+from jointguard.sim.dynamics import Dynamics
+from jointguard.sim.plant import Plant
+from jointguard.sim.robot import load_robot
+assert not kernels.JIT_ENABLED
+robot = load_robot("ur5")
+plant = Plant(robot, Dynamics(robot), [0.3, -1.0, 1.2, -0.5, 0.4, 0.1])
+for k in range(50):
+    plant.advance(np.full(6, 0.2 * np.sin(k)), 10)
+print(repr(plant.q + plant.qd))
+"""
+
+
+def test_interpreted_kernels_give_the_compiled_results():
+    """JOINTGUARD_NO_JIT=1 runs the same generated source as Python: the same numbers, bit for bit."""
+    import os
+    import subprocess
+    import sys
+
+    robot = load_robot("ur5")
+    plant = Plant(robot, Dynamics(robot), [0.3, -1.0, 1.2, -0.5, 0.4, 0.1])
+    for k in range(50):
+        plant.advance(np.full(6, 0.2 * np.sin(k)), 10)
+    result = subprocess.run([sys.executable, "-c", _INTERPRETED], capture_output=True, text=True, check=True,
+                            env={**os.environ, "JOINTGUARD_NO_JIT": "1"})
+    assert eval(result.stdout.strip()) == plant.q + plant.qd  # noqa: S307 - our own repr of floats
