@@ -26,6 +26,8 @@ import numpy as np
 
 from jointguard.board import FPGA_CLOCK_HZ, VELOCITY_TIMEOUT_S
 
+from .kernels import jit
+
 __all__ = ["HallCurrentSensor", "Adc", "CurrentDecoder", "EncoderQuantizer", "VelocityEstimator", "EdgeTimedVelocity",
            "JointSensors", "make_rng"]
 
@@ -64,7 +66,7 @@ def _vector(value, n: int, what: str) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.shape != (n,):
         raise ValueError(f"{what}: shape {arr.shape}; expected ({n},)")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{what} = {arr.tolist()}; expected finite numbers")
     return arr
 
@@ -82,7 +84,7 @@ def _integer_vector(value, n: int, what: str) -> np.ndarray:
         raise ValueError(f"{what}: shape {arr.shape}; expected ({n},)")
     if arr.dtype.kind in "iu":
         return arr.astype(np.int64)
-    if arr.dtype.kind == "f" and np.all(np.isfinite(arr)) and np.all(arr == np.round(arr)):
+    if arr.dtype.kind == "f" and np.isfinite(arr).all() and (arr == np.round(arr)).all():
         return arr.astype(np.int64)
     raise ValueError(f"{what} = {arr.tolist()}; expected integers")
 
@@ -130,6 +132,7 @@ class HallCurrentSensor:
         self.zero_offset_v = _per_joint(zero_offset_v, n, "Hall zero_offset_v")
         self.sensitivity_scale = _per_joint(sensitivity_scale, n, "Hall sensitivity_scale", positive=True)
         self._time_constant_s = 1.0 / (2.0 * math.pi * self.bandwidth_hz)
+        self._step_terms: dict = {}
         self._rng = make_rng(seed)
         self.reset()
 
@@ -156,10 +159,14 @@ class HallCurrentSensor:
         """Advance filter and noise by ``dt_s`` (s) with ``current_a`` (A) held over the step."""
         current = _vector(current_a, self.n, "motor current (A)")
         dt = _period(dt_s)
-        decay = np.exp(-dt / self._time_constant_s)
+        step = self._step_terms.get(dt)
+        if step is None:
+            # (decay, noise scale) of a step; the same step repeats every sample
+            decay = np.exp(-dt / self._time_constant_s)
+            step = self._step_terms[dt] = (decay, self.noise_v_rms * np.sqrt(1.0 - decay * decay))
+        decay, noise_scale = step
         self.filtered_current_a = current + (self.filtered_current_a - current) * decay
-        self._noise_v = (self._noise_v * decay
-                         + self.noise_v_rms * np.sqrt(1.0 - decay * decay) * self._rng.standard_normal(self.n))
+        self._noise_v = self._noise_v * decay + noise_scale * self._rng.standard_normal(self.n)
 
     def sample(self, current_a, dt_s: float) -> np.ndarray:
         """:meth:`advance`, then the output voltage (V), shape (n,)."""
@@ -203,7 +210,7 @@ class Adc:
         """ADC codes (int64, shape (n,)) for input voltages (V); out-of-range inputs clamp."""
         volts = _vector(voltage_v, self.n, "ADC input voltage (V)")
         raw = np.floor(volts / self.lsb_v)
-        return np.clip(raw, 0, self.max_code).astype(np.int64)
+        return np.minimum(np.maximum(raw, 0), self.max_code).astype(np.int64)
 
 
 class CurrentDecoder:
@@ -250,14 +257,18 @@ class CurrentDecoder:
         """Codes as int64 (n,), or ValueError naming the bad value and the allowed range."""
         arr = _integer_vector(codes, self.n, "current ADC codes")
         bad = (arr < 0) | (arr > self.max_code)
-        if np.any(bad):
+        if bad.any():
             raise ValueError(f"current ADC codes {arr.tolist()}: joint(s) {np.flatnonzero(bad).tolist()} "
                              f"outside 0 … {self.max_code.tolist()}")
         return arr
 
     def current(self, codes) -> np.ndarray:
         """Motor currents (A, shape (n,)) for ADC codes."""
-        arr = self.check_codes(codes)
+        if isinstance(codes, np.ndarray) and codes.dtype == np.int64 and codes.shape == (self.n,):
+            out = np.empty(self.n)
+            if _decode_codes(codes, self.max_code, self.gain * self.amps_per_code, self.zero_code, self.offset_a, out):
+                return out
+        arr = self.check_codes(codes)          # other types, or a bad code: the checked path (and its error)
         return self.gain * self.amps_per_code * (arr - self.zero_code) - self.offset_a
 
     def calibrated(self, zero_current_codes, reference_codes=None, reference_current_a=None) -> "CurrentDecoder":
@@ -392,8 +403,9 @@ class VelocityEstimator:
 
     def update(self, counts) -> np.ndarray:
         """Consume one sample of counts; return the velocity estimate (rad/s, shape (n,))."""
+        counts = _integer_vector(counts, self.n, "encoder counts")      # a new int64 array
         estimate = self.peek(counts)
-        self._previous_counts = _integer_vector(counts, self.n, "encoder counts").copy()
+        self._previous_counts = counts
         self.velocity_rad_s = estimate
         return estimate.copy()
 
@@ -442,7 +454,13 @@ class JointSensors:
 
     def read(self) -> tuple[np.ndarray, np.ndarray]:
         """(current ADC codes, encoder counts), both int64 (n,), as the FPGA samples them now."""
-        return self.adc.codes(self.hall.voltage_v), self.encoder.counts(self._q)
+        hall, codes, counts = self.hall, np.empty(self.n, dtype=np.int64), np.empty(self.n, dtype=np.int64)
+        offset = np.asarray(hall.zero_offset_v, dtype=float)
+        if offset.shape == (self.n,) and _read_codes_and_counts(
+                hall.zero_current_v, offset, hall.sensitivity_v_a * hall.sensitivity_scale, hall.filtered_current_a,
+                hall._noise_v, self.adc.lsb_v, self.adc.max_code, self._q, self.encoder._counts_per_rad, codes, counts):
+            return codes, counts
+        return self.adc.codes(hall.voltage_v), self.encoder.counts(self._q)   # non-finite: the checked path
 
     def sample(self, current_a, q_rad, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`advance` then :meth:`read`."""
@@ -490,44 +508,37 @@ class EdgeTimedVelocity:
     def reset(self, q_rad, t_s: float) -> None:
         """At rest at ``q_rad`` (rad), time ``t_s`` (s)."""
         q = _vector(q_rad, self.n, "joint angle (rad)").tolist()
-        self._x = [qj * c for qj, c in zip(q, self._cpr)]           # position in counts (float)
-        self._count = [math.floor(x + _COUNT_NUDGE) for x in self._x]
-        self._t = float(t_s)
-        self._edge_count = list(self._count)
-        self._edge_t = [float(t_s)] * self.n
-        self._sample_count = list(self._count)
+        x = [qj * c for qj, c in zip(q, self._cpr)]
+        self._x = np.array(x)                                       # position in counts (float)
+        self._count = np.array([math.floor(v + _COUNT_NUDGE) for v in x], dtype=np.int64)
+        self._t = np.array([float(t_s)])
+        self._edge_count = self._count.astype(float)                # position of the last edge, counts
+        self._edge_t = np.full(self.n, float(t_s))
+        self._sample_count = self._edge_count.tolist()
         self._sample_t = [float(t_s)] * self.n
         self.velocity_rad_s = np.zeros(self.n)
+        self._cpr_array = np.array(self._cpr)
 
     def track(self, q_rad: list, t_s: float) -> None:
         """The plant reached ``q_rad`` (list of floats, rad) at ``t_s`` (s)."""
-        tick = 1.0 / self.clock_hz
-        for j in range(self.n):
-            x = q_rad[j] * self._cpr[j]
-            count = math.floor(x + _COUNT_NUDGE)
-            if count != self._count[j]:
-                x0 = self._x[j]
-                # the last count boundary crossed: floor(x) = count means x >= count going up,
-                # x < count + 1 going down
-                boundary = float(count if count > self._count[j] else count + 1)
-                fraction = (boundary - x0) / (x - x0) if x != x0 else 1.0
-                edge = self._t + min(max(fraction, 0.0), 1.0) * (t_s - self._t)
-                self._edge_t[j] = math.floor(edge / tick) * tick
-                self._edge_count[j] = boundary        # position of the edge, in counts
-                self._count[j] = count
-            self._x[j] = x
-        self._t = t_s
+        self.track_steps(np.array([q_rad], dtype=float), np.array([t_s], dtype=float))
+
+    def track_steps(self, q_steps: np.ndarray, t_steps: np.ndarray) -> None:
+        """:meth:`track` for each row of ``q_steps`` (steps, n) (rad) at times ``t_steps`` (s), in one call."""
+        _track_edges(q_steps, t_steps, self._cpr_array, 1.0 / self.clock_hz, self._x, self._count, self._t,
+                     self._edge_t, self._edge_count)
 
     def sample(self, t_s: float) -> np.ndarray:
         """The estimate at sample time ``t_s`` (rad/s, shape (n,))."""
         out = self.velocity_rad_s.copy()
+        edge_t, edge_count = self._edge_t.tolist(), self._edge_count.tolist()
         for j in range(self.n):
-            if self._edge_t[j] > self._sample_t[j]:
-                dt = self._edge_t[j] - self._sample_t[j]
-                out[j] = (self._edge_count[j] - self._sample_count[j]) * self._rad[j] / dt
-                self._sample_t[j], self._sample_count[j] = self._edge_t[j], self._edge_count[j]
+            if edge_t[j] > self._sample_t[j]:
+                dt = edge_t[j] - self._sample_t[j]
+                out[j] = (edge_count[j] - self._sample_count[j]) * self._rad[j] / dt
+                self._sample_t[j], self._sample_count[j] = edge_t[j], edge_count[j]
             else:
-                since = t_s - self._edge_t[j]
+                since = t_s - edge_t[j]
                 bound = self._rad[j] / since if since > 0 else abs(out[j])
                 if since >= self.rest_after_s:
                     out[j] = 0.0
@@ -535,3 +546,55 @@ class EdgeTimedVelocity:
                     out[j] = math.copysign(bound, out[j])
         self.velocity_rad_s = out
         return out.copy()
+
+
+@jit
+def _track_edges(q_steps, t_steps, counts_per_rad, tick_s, x_state, count_state, t_state, edge_t, edge_count):
+    """EdgeTimedVelocity's edge tracking over plant steps (its state arrays updated in place).
+
+    For each step and joint: the count floor(q·counts_per_rad); on a change, the last count
+    boundary crossed is timed by linear interpolation within the step and quantized to the
+    timestamp clock (``tick_s``).
+    """
+    for s in range(q_steps.shape[0]):
+        t_s = t_steps[s]
+        for j in range(q_steps.shape[1]):
+            x = q_steps[s, j] * counts_per_rad[j]
+            count = math.floor(x + _COUNT_NUDGE)
+            if count != count_state[j]:
+                x0 = x_state[j]
+                # the last count boundary crossed: floor(x) = count means x >= count going up,
+                # x < count + 1 going down
+                boundary = float(count if count > count_state[j] else count + 1)
+                fraction = (boundary - x0) / (x - x0) if x != x0 else 1.0
+                edge = t_state[0] + min(max(fraction, 0.0), 1.0) * (t_s - t_state[0])
+                edge_t[j] = math.floor(edge / tick_s) * tick_s
+                edge_count[j] = boundary
+                count_state[j] = count
+            x_state[j] = x
+        t_state[0] = t_s
+
+
+@jit
+def _decode_codes(codes, max_code, amps_per_code, zero_code, offset_a, out):
+    """CurrentDecoder.current for valid codes; False (out unspecified) if a code is out of range."""
+    for j in range(codes.shape[0]):
+        if codes[j] < 0 or codes[j] > max_code[j]:
+            return False
+        out[j] = amps_per_code[j] * (codes[j] - zero_code[j]) - offset_a[j]
+    return True
+
+
+@jit
+def _read_codes_and_counts(zero_v, offset_v, volts_per_amp, filtered_a, noise_v, lsb_v, max_code, q_rad,
+                           counts_per_rad, codes, counts):
+    """JointSensors.read: Hall voltage → ADC code, joint angle → encoder count, in one pass
+    (the operations of HallCurrentSensor.voltage_v, Adc.codes and EncoderQuantizer.counts, in
+    their order).  False if a voltage or an angle is not finite (the caller then raises)."""
+    for j in range(codes.shape[0]):
+        volts = zero_v[j] + offset_v[j] + volts_per_amp[j] * filtered_a[j] + noise_v[j]
+        if not (math.isfinite(volts) and math.isfinite(q_rad[j])):
+            return False
+        codes[j] = int(min(max(math.floor(volts / lsb_v[j]), 0), max_code[j]))
+        counts[j] = math.floor(q_rad[j] * counts_per_rad[j] + _COUNT_NUDGE)
+    return True

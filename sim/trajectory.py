@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .kernels import jit
 from .robot import Robot
 
 __all__ = ["Quintic", "Waypoints", "RandomExcitation", "Hold"]
@@ -95,15 +96,36 @@ class RandomExcitation:
         self.amp = amp * scale[:, None]
         self.phase = phase
         self.ramp_s = ramp_s
+        # time-independent factors of sample(), computed once
+        self._offset = (self.amp * np.sin(self.phase)).sum(axis=1)
+        self._amp_omega = self.amp * self.omega
+        self._amp_omega2 = self.amp * self.omega ** 2
 
     def sample(self, t: float):
-        arg = self.omega[None, :] * t + self.phase
-        pos = (self.amp * np.sin(arg)).sum(axis=1) - (self.amp * np.sin(self.phase)).sum(axis=1)
-        vel = (self.amp * self.omega * np.cos(arg)).sum(axis=1)
-        acc = -(self.amp * self.omega ** 2 * np.sin(arg)).sum(axis=1)
+        n = self.amp.shape[0]
+        pos, vel, acc = np.empty(n), np.empty(n), np.empty(n)
+        _harmonics(float(t), self.omega, self.phase, self.amp, self._amp_omega, self._amp_omega2, self._offset,
+                   pos, vel, acc)
         if t < self.ramp_s:
             s = t / self.ramp_s
             w, dw, ddw = s ** 3 * (10 - 15 * s + 6 * s * s), 30 * s * s * (1 - s) ** 2 / self.ramp_s, \
                 60 * s * (1 - s) * (1 - 2 * s) / self.ramp_s ** 2
             pos, vel, acc = w * pos, w * vel + dw * pos, w * acc + 2 * dw * vel + ddw * pos
         return self.centre + pos, vel, acc
+
+
+@jit
+def _harmonics(t, omega, phase, amp, amp_omega, amp_omega2, offset, pos, vel, acc):
+    """RandomExcitation's sums of sinusoids per joint: position (less its value at t = 0),
+    velocity and acceleration (rad, rad/s, rad/s²), summed harmonic by harmonic."""
+    for j in range(amp.shape[0]):
+        p, v, a = 0.0, 0.0, 0.0
+        for i in range(amp.shape[1]):
+            arg = omega[i] * t + phase[j, i]
+            s = math.sin(arg)
+            p += amp[j, i] * s
+            v += amp_omega[j, i] * math.cos(arg)
+            a += amp_omega2[j, i] * s
+        pos[j] = p - offset[j]
+        vel[j] = v
+        acc[j] = -a
