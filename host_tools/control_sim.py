@@ -156,13 +156,14 @@ class ControlOutputs:
 
 
 def simulate_engine_and_control(program: ObserverProgram, config: ControlConfig, steps, *, hold_counts=None,
-                                on_update=None, vcd_path=None, dut=None):
+                                on_update=None, vcd_path=None, dut=None, simulator="amaranth", vcd_window=None):
     """Simulate engine + controller over ``steps`` (an iterable of :class:`ControlStep`; it may be
     a generator that produces each step from the previous update's outputs, see ``on_update``).
 
     ``hold_counts``: the controller's start pose (counts), taken before the first update (the
     bit-exact model's ``trajectory.abort(q0)``); None leaves the reset hold of 0.
     ``on_update(index, ControlOutputs)`` is called after each update, before the next step is drawn.
+    ``simulator``, ``vcd_window``: as ``host_tools.engine_sim.run_testbench``.
 
     Returns
     -------
@@ -230,7 +231,7 @@ def simulate_engine_and_control(program: ObserverProgram, config: ControlConfig,
             if on_update is not None:
                 on_update(len(outputs) - 1, out)
 
-    run_testbench(dut, bench, vcd_path=vcd_path)
+    run_testbench(dut, bench, vcd_path=vcd_path, simulator=simulator, vcd_window=vcd_window)
     return outputs, {"cycles": cycles, "control_cycles": control_cycles, "sim_cycles": clock["cycles"]}
 
 

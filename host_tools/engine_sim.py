@@ -11,8 +11,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from amaranth.sim import Simulator
-
 from jointguard.hdl.observer_engine import ObserverEngine
 
 from .bitexact import ObserverOutputs
@@ -34,16 +32,22 @@ class EngineStep:
     restart: bool = False
 
 
-def run_testbench(dut, bench, *, vcd_path=None) -> None:
+def run_testbench(dut, bench, *, vcd_path=None, simulator="amaranth", vcd_window=None) -> None:
     """Simulate ``dut`` with the async testbench ``bench`` (1 MHz simulated clock: cycles, not
-    time, matter here), writing a VCD to ``vcd_path`` if given."""
-    sim = Simulator(dut)
+    time, matter here), writing a VCD to ``vcd_path`` if given.  ``simulator``: ``"amaranth"``
+    or ``"cxxrtl"`` (``host_tools.cxxrtl``; the Amaranth simulator, with a warning, where no C++
+    compiler exists).  ``vcd_window = (start, stop)``: only those clock cycles in the VCD
+    (CXXRTL; the Amaranth simulator writes them all)."""
+    from .cxxrtl import CxxrtlSimulator, make_simulator
+
+    sim = make_simulator(dut, simulator)
     sim.add_clock(1e-6)
     sim.add_testbench(bench)
-    if vcd_path is not None:
-        with sim.write_vcd(str(vcd_path)):
-            sim.run()
-    else:
+    if vcd_path is None:
+        sim.run()
+        return
+    window = {"window": vcd_window} if isinstance(sim, CxxrtlSimulator) and vcd_window is not None else {}
+    with sim.write_vcd(str(vcd_path), **window):
         sim.run()
 
 
@@ -89,9 +93,11 @@ def read_engine_outputs(ctx, dut, program: ObserverProgram, prev_flags: int):
     return out, flags
 
 
-def simulate_engine(program: ObserverProgram, steps, *, vcd_path=None, on_update=None, engine=None):
+def simulate_engine(program: ObserverProgram, steps, *, vcd_path=None, on_update=None, engine=None,
+                    simulator="amaranth", vcd_window=None):
     """Simulate the engine over ``steps`` (an iterable of :class:`EngineStep` or of
-    ``(current_codes, position_counts, velocity_codes)``).
+    ``(current_codes, position_counts, velocity_codes)``); ``simulator``, ``vcd_window``: as
+    :func:`run_testbench`.
 
     Returns
     -------
@@ -132,5 +138,5 @@ def simulate_engine(program: ObserverProgram, steps, *, vcd_path=None, on_update
             if step.clear:
                 prev_flags = 0
 
-    run_testbench(dut, bench, vcd_path=vcd_path)
+    run_testbench(dut, bench, vcd_path=vcd_path, simulator=simulator, vcd_window=vcd_window)
     return outputs, {"cycles": cycles, "reg_status": statuses}
