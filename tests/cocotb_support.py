@@ -288,11 +288,13 @@ def run_cocotb(verilog_path, toplevel: str, test_module: str, stimulus: dict, wo
 
 
 # ------------------------------------------------------------------------------------ Amaranth twin
-def amaranth_pipeline(robot, program, stimulus: dict, updates: int) -> tuple[dict, float, int]:
-    """The same pipeline and stimulus in the Amaranth simulator, with ``sim.ad7476`` as the ADC
+def amaranth_pipeline(robot, program, stimulus: dict, updates: int, *,
+                      simulator: str = "amaranth") -> tuple[dict, float, int]:
+    """The same pipeline and stimulus in the Amaranth simulator (``simulator="cxxrtl"``: the
+    same testbench and processes on ``host_tools.cxxrtl``), with ``sim.ad7476`` as the ADC
     model and the encoder change list replayed by a process.  Returns the results (as the cocotb
     module writes them), the wall time of ``sim.run()`` (s) and the simulated cycles."""
-    from amaranth.sim import Simulator
+    from jointguard.host_tools.cxxrtl import make_simulator
 
     from jointguard.sim.ad7476 import Ad7476Model, ClockEdgeCounter
 
@@ -342,7 +344,7 @@ def amaranth_pipeline(robot, program, stimulus: dict, updates: int) -> tuple[dic
             results["torque_enable"].append(ctx.get(dut.torque_enable))
         cycles["last"] = timebase.edges
 
-    sim = Simulator(dut)
+    sim = make_simulator(dut, simulator)
     sim.add_clock(1 / clock)
     sim.add_process(timebase.process)
     for model in adcs:

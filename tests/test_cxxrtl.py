@@ -1,0 +1,359 @@
+"""Tests of host_tools/cxxrtl.py: the CXXRTL simulator against the Amaranth simulator and the bit-exact models.
+
+The same testbench coroutines run on both simulators: a small probe design (signed and wide
+ports, arrays, a struct port, every wait the interface offers, device-model-like processes)
+gives the same trace cycle for cycle; the observer engine (paper-2r with register writes and
+strobes, UR5, a recorded run around a collision), engine + joint control (the recorded
+paper-sheet run with its reaction) and the whole pipeline with the AD7476 and encoder device
+models give the Amaranth simulator's outputs and the bit-exact models', with 0 mismatches.
+Also: the fallback to Amaranth without a compiler, the model cache, the VCD window.
+Compiled models go to one temporary cache per session (each design compiles once, 5-30 s).
+"""
+
+import os
+import re
+import shutil
+
+import numpy as np
+import pytest
+from amaranth.hdl import Cat, Module, Signal, signed
+from amaranth.lib import data, wiring
+from amaranth.lib.wiring import In, Out
+from amaranth.sim import Simulator
+
+from cocotb_support import (SIM_CLOCK_HZ, amaranth_pipeline, count_mismatches, engine_stimulus, flag_plan,
+                            model_outputs, observer_program, pipeline_stimulus, record_run)
+from jointguard.host_tools import cxxrtl
+from jointguard.host_tools.compiler import compile_observer
+from jointguard.host_tools.control_sim import model_engine_and_control, simulate_engine_and_control
+from jointguard.host_tools.engine_sim import EngineStep, simulate_engine
+from jointguard.sim.robot import load_robot
+from test_control_sim import collision_window, record
+from test_observer_engine import model_outputs as engine_model_outputs
+from test_observer_engine import random_steps
+
+PERIOD = 1e-3
+
+
+def _compiler_present() -> bool:
+    try:
+        cxxrtl.find_compiler()
+    except cxxrtl.CompilerNotFound:
+        return False
+    return True
+
+
+pytestmark = pytest.mark.skipif(not _compiler_present(), reason="no C++ compiler (g++, c++ or $CXX)")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def model_cache(tmp_path_factory):
+    """One compiled-model cache for the session (the user's cache is left alone)."""
+    path = tmp_path_factory.mktemp("cxxrtl-cache")
+    saved = os.environ.get(cxxrtl.CACHE_ENV)
+    os.environ[cxxrtl.CACHE_ENV] = str(path)
+    yield path
+    if saved is None:
+        del os.environ[cxxrtl.CACHE_ENV]
+    else:
+        os.environ[cxxrtl.CACHE_ENV] = saved
+
+
+# ------------------------------------------------------------------------------------ a probe design
+class Probe(wiring.Component):
+    """Signed and wide values, an array, a struct, registers and combinational outputs."""
+
+    wide_in: In(signed(70))
+    small: In(signed(5)).array(3)
+    word: In(data.StructLayout({"x": 4, "y": signed(6)}))
+    enable: In(1)
+    count: Out(16)
+    wide_out: Out(signed(71))
+    total: Out(signed(8))
+    mixed: Out(signed(7))
+    count_bit3: Out(1)
+    wide_reg: Out(signed(70))
+    count_mix: Out(signed(20))
+
+    def elaborate(self, platform):
+        m = Module()
+        with m.If(self.enable):
+            m.d.sync += self.count.eq(self.count + 1)
+        m.d.sync += self.wide_reg.eq(self.wide_in + self.count)
+        m.d.comb += [self.wide_out.eq(self.wide_in * 2 + self.small[0]),
+                     self.total.eq(self.small[0] + self.small[1] + self.small[2]),
+                     self.mixed.eq(self.word.x + self.word.y),
+                     self.count_bit3.eq(self.count[3]),
+                     # combinational on a register and an input: stale values after an edge show here
+                     self.count_mix.eq(self.count * 3 - self.small[1] + (self.count > 10))]
+        return m
+
+
+def probe_trace(simulator: str, dut=None) -> list:
+    """The same testbench and process on ``simulator``: what they saw, in order."""
+    dut = dut if dut is not None else Probe()
+    trace = []
+
+    def look(ctx, label):
+        trace.append((label, ctx.get(dut.count), ctx.get(dut.wide_out), ctx.get(dut.total), ctx.get(dut.mixed),
+                      ctx.get(dut.wide_reg), ctx.get(dut.count_bit3), ctx.get(dut.word)["y"], ctx.get(dut.count_mix)))
+
+    async def toggler(ctx):
+        # a process: sets at every edge, seen by the registers at the next one
+        value = 0
+        async for _clk, _rst, count in ctx.tick().sample(dut.count):
+            value = (value + count) % 16 - 8
+            ctx.set(dut.small[2], value)
+
+    # (one signal per wait: Amaranth wakes a wait on several signals once per delta cycle in
+    # which one of them changes, CXXRTL once per settled change; see the module docstring)
+    async def count_watcher(ctx):
+        while True:
+            count, = await ctx.changed(dut.count)
+            trace.append(("count changed", count))
+
+    async def edge_watcher(ctx):
+        while True:
+            rose, count = await ctx.posedge(dut.count_bit3).sample(dut.count)
+            trace.append(("bit 3 rose", bool(rose), count))
+
+    async def bench(ctx):
+        ctx.set(dut.wide_in, -(1 << 68) + 12345)
+        ctx.set(dut.small[0], -16)
+        ctx.set(dut.small[1], 15)
+        ctx.set(dut.word, {"x": 15, "y": -32})
+        look(ctx, "comb before any edge")
+        ctx.set(dut.enable, 1)
+        await ctx.tick()
+        look(ctx, "tick")
+        _clk, _rst, before = await ctx.tick().sample(dut.count)
+        trace.append(("sampled", before))
+        look(ctx, "after sample")
+        values = await ctx.tick().sample(dut.count, dut.wide_reg).until(dut.count_bit3)
+        trace.append(("until", *values))
+        look(ctx, "after until")
+        await ctx.tick().repeat(5)
+        look(ctx, "after repeat")
+        ctx.set(dut.enable, 0)
+        ctx.set(dut.wide_in, (1 << 69) - 1)
+        look(ctx, "set then get")
+        for _ in range(3):
+            await ctx.tick()
+            look(ctx, "held")
+        ctx.set(dut.enable, 1)
+        await ctx.tick().until(dut.count == 20)
+        look(ctx, "until expression")
+        await ctx.tick().until(dut.count_bit3)
+        look(ctx, "until port")
+
+    sim = cxxrtl.make_simulator(dut, simulator)
+    sim.add_clock(1e-6)
+    sim.add_process(toggler)
+    sim.add_process(count_watcher)
+    sim.add_process(edge_watcher)
+    sim.add_testbench(bench)
+    sim.run()
+    return trace
+
+
+def test_probe_same_trace_cycle_for_cycle():
+    """Every kind of wait, signed and wide values, array members and a struct port: the
+    CXXRTL simulator sees what the Amaranth simulator sees, in the same order."""
+    amaranth = probe_trace("amaranth")
+    compiled = probe_trace("cxxrtl")
+    assert compiled == amaranth
+    labels = [entry[0] for entry in amaranth]
+    assert "count changed" in labels and labels.count("bit 3 rose") == 2 and labels[-1] == "until port"
+    first = amaranth[0]
+    assert first[2] == 2 * (-(1 << 68) + 12345) - 16 and first[3] == -1 and first[4] == 15 - 32
+
+
+def test_expressions_and_non_ports():
+    """``ctx.get`` of an expression of ports is evaluated as Amaranth would; a signal that is not
+    a port is refused with a message that says so."""
+    dut = Probe()
+    seen = {}
+
+    async def bench(ctx):
+        ctx.set(dut.small[0], -3)
+        ctx.set(dut.small[1], 7)
+        seen["expression"] = ctx.get(dut.small[0] * dut.small[1] - 1)
+        seen["compare"] = ctx.get(dut.small[0] < dut.small[1])
+        seen["concat"] = ctx.get(Cat(dut.small[0], dut.small[1]))
+        ctx.get(Signal(4, name="internal"))
+
+    sim = cxxrtl.CxxrtlSimulator(dut)
+    sim.add_clock(1e-6)
+    sim.add_testbench(bench)
+    with pytest.raises(ValueError, match=r"\(sig internal\) is not a port of Probe"):
+        sim.run()
+    assert seen == {"expression": -22, "compare": 1, "concat": (7 << 5) | (-3 & 31)}
+
+
+# ------------------------------------------------------------------------------------ the model cache
+def test_cache_hit_does_not_compile(tmp_path, monkeypatch):
+    """A second build of the same design comes from the cache: no Yosys, no compiler; a changed
+    design is a new entry."""
+    first = cxxrtl.build_model(Probe(), cache_dir=tmp_path)
+    assert not first.cached and first.library.exists() and first.build_s > 0
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the compiler was invoked on a cache hit")
+
+    monkeypatch.setattr(cxxrtl, "_compile", refuse)
+    second = cxxrtl.build_model(Probe(), cache_dir=tmp_path)
+    assert second.cached and second.key == first.key and second.library == first.library
+    assert second.build_s == 0.0
+
+    class Other(Probe):
+        def elaborate(self, platform):
+            m = super().elaborate(platform)
+            m.d.sync += self.wide_reg.eq(self.wide_in - 1)
+            return m
+    with pytest.raises(AssertionError, match="compiler was invoked"):
+        cxxrtl.build_model(Other(), cache_dir=tmp_path)
+
+
+def test_no_compiler_falls_back_to_amaranth(monkeypatch):
+    """CXX names a compiler that does not exist: one warning naming it, then the Amaranth
+    simulator, whose results are the bit-exact model's."""
+    monkeypatch.setenv("CXX", "/nonexistent/c++")
+    program = compile_observer(load_robot("paper-2r"), PERIOD)
+    steps = random_steps(program, 3, seed=4, writes=False)
+    with pytest.warns(RuntimeWarning, match=r"cxxrtl: C\+\+ compiler CXX='/nonexistent/c\+\+' not found; using "
+                                            r"the Amaranth simulator") as caught:
+        got, _ = simulate_engine(program, steps, simulator="cxxrtl")
+    assert len(caught) == 1 and "\n" not in str(caught[0].message)
+    want = engine_model_outputs(program, steps)
+    assert [g.residual_codes for g in got] == [w.residual_codes for w, _, _ in want]
+
+
+def test_unknown_simulator_is_refused():
+    with pytest.raises(ValueError, match="simulator 'verilator'; expected one of amaranth, cxxrtl"):
+        cxxrtl.make_simulator(None, "verilator")
+
+
+# ------------------------------------------------------------------------------------ the engine
+def _engine_mismatches(program, steps, got) -> int:
+    want = engine_model_outputs(program, steps)
+    return sum((g.residual_codes, g.contact, g.collision, g.torque_enable) !=
+               (w.residual_codes, w.contact, w.collision, w.torque_enable) for g, (w, _, _) in zip(got, want)) \
+        + abs(len(got) - len(want))
+
+
+@pytest.mark.parametrize("robot_name,count,amaranth_count", [("paper-2r", 300, 60), ("ur5", 60, 4)])
+def test_engine_matches_amaranth_and_bit_exact(robot_name, count, amaranth_count):
+    """Random inputs with register writes (accepted and refused), clears and restarts: CXXRTL's
+    outputs and register statuses equal the Amaranth simulator's and the bit-exact model's."""
+    program = compile_observer(load_robot(robot_name), PERIOD, friction_kind="stribeck", rest_friction="stiction",
+                               contact_threshold_nm=5.0, collision_threshold_nm=40.0)
+    steps = random_steps(program, count, seed=11)
+    got, info = simulate_engine(program, steps, simulator="cxxrtl")
+    assert _engine_mismatches(program, steps, got) == 0
+    assert all(c == program.cycles_per_update() for c in info["cycles"])
+    want = engine_model_outputs(program, steps)
+    assert [s for s in info["reg_status"]] != [(0, 0)] * count      # the writes did something
+    assert info["reg_status"][-1] == (want[-1][1], want[-1][2])
+    reference, ref_info = simulate_engine(program, steps[:amaranth_count])
+    assert got[:amaranth_count] == reference and info["reg_status"][:amaranth_count] == ref_info["reg_status"]
+
+
+@pytest.fixture(scope="module")
+def paper_2r_run():
+    robot = load_robot("paper-2r")
+    return robot, observer_program(robot), record_run(robot, 3000)     # the cocotb tests' run
+
+
+def test_engine_recorded_run_around_the_collision(paper_2r_run):
+    """The recorded paper-2r run around its collision (the cocotb test's window and strobes):
+    0 mismatches against the bit-exact model; the flags are released, then latch."""
+    robot, program, recording = paper_2r_run
+    start, updates, clear_at = 1700, 200, 60
+    window = slice(start, start + updates)
+    strobes = flag_plan(program, recording.current[window], recording.position[window],
+                        recording.velocity[window], clear_at)
+    stimulus = engine_stimulus(recording, updates, start=start, strobes=strobes)
+    steps = []
+    for k in range(updates):
+        writes = tuple((int(a), int(c)) for b, a, c in zip(stimulus["write_before"], stimulus["write_address"],
+                                                          stimulus["write_code"]) if b == k)
+        steps.append(EngineStep(tuple(int(x) for x in stimulus["current"][k]),
+                                tuple(int(x) for x in stimulus["position"][k]),
+                                tuple(int(x) for x in stimulus["velocity"][k]), writes=writes,
+                                clear=k in set(stimulus["clear_before"].tolist())))
+    got, _ = simulate_engine(program, steps, simulator="cxxrtl")
+    results = {"residual": np.array([g.residual_codes for g in got]),
+               "contact": np.array([sum(int(b) << j for j, b in enumerate(g.contact)) for g in got]),
+               "collision": np.array([sum(int(b) << j for j, b in enumerate(g.collision)) for g in got]),
+               "torque_enable": np.array([int(g.torque_enable) for g in got])}
+    want = model_outputs(program, recording.current[window], recording.position[window],
+                         recording.velocity[window], strobes)
+    assert count_mismatches(results, want) == 0
+    assert results["torque_enable"][clear_at] == 1 and (results["contact"][clear_at:] != 0).any()
+
+
+# ------------------------------------------------------------------------------------ engine + control
+@pytest.fixture(scope="module")
+def paper_sheet():
+    return record("paper-2r")
+
+
+def test_engine_and_control_around_the_collision(paper_sheet):
+    """Engine + joint control on 300 updates around the paper-sheet collision (restart, release,
+    segments re-offered, contact, collision, zero-g): the bit-exact models' commands; the
+    first updates of the run equal the Amaranth simulation's outputs, cycle counts included."""
+    rec = paper_sheet
+    steps, hold, offered = collision_window(rec)
+    expected = model_engine_and_control(rec.program, rec.config, steps, hold_counts=hold)
+    outputs, info = simulate_engine_and_control(rec.program, rec.config, steps, hold_counts=hold,
+                                                simulator="cxxrtl")
+    got = [o.current_codes for o in outputs]
+    assert sum(g != tuple(w) for g, w in zip(got, expected)) == 0 and len(got) == len(expected)
+    assert [o.segment_statuses for o in outputs][61] == (0, 0) and len(offered) == 2
+    assert outputs[-1].reaction != 0 and not outputs[-1].engine.torque_enable
+
+    start = list(rec.steps(0, 20))
+    mine = simulate_engine_and_control(rec.program, rec.config, start, hold_counts=rec.hold_counts,
+                                       simulator="cxxrtl")
+    theirs = simulate_engine_and_control(rec.program, rec.config, start, hold_counts=rec.hold_counts)
+    assert mine == theirs
+    assert np.array_equal(np.array([o.current_codes for o in mine[0]]), rec.command[:20])
+
+
+# ------------------------------------------------------------------------------------ the pipeline
+def test_pipeline_with_device_models(paper_2r_run):
+    """Front end + engine at 2 MHz with the AD7476 and encoder models as processes: the same
+    results as the Amaranth simulator (first updates) and 0 mismatches against the bit-exact
+    model fed with the engine's inputs."""
+    robot, program, recording = paper_2r_run
+    start, updates, clear_at = 1770, 40, 15
+    window = slice(start, start + updates)
+    relative = recording.position[window] - recording.position[start - 1]
+    strobes = flag_plan(program, recording.current[window], relative, recording.velocity[window], clear_at)
+    stimulus = pipeline_stimulus(recording, updates, SIM_CLOCK_HZ[robot.name], start=start, strobes=strobes)
+    got, _wall, cycles = amaranth_pipeline(robot, program, stimulus, updates, simulator="cxxrtl")
+    assert len(got["residual"]) == updates and cycles > updates * int(stimulus["period_cycles"])
+    want = model_outputs(program, got["current"], got["position"], got["velocity"], strobes)
+    assert count_mismatches(got, want) == 0
+    assert np.array_equal(got["current"], recording.current[window])
+    twin, _, twin_cycles = amaranth_pipeline(robot, program, stimulus, 4)
+    for key in twin:
+        assert np.array_equal(twin[key], got[key][:4]), key
+
+
+# ------------------------------------------------------------------------------------ VCD
+def test_vcd_window(tmp_path, paper_2r_run):
+    """A VCD of cycles 700-800 of an engine run: GTKWave's format, the ports in it, every time
+    stamp inside the window (1 µs clock: 10^6 ps per cycle)."""
+    _robot, program, _recording = paper_2r_run
+    steps = random_steps(program, 3, seed=5, writes=False)
+    path = tmp_path / "window.vcd"
+    got, _ = simulate_engine(program, steps, simulator="cxxrtl", vcd_path=path, vcd_window=(700, 800))
+    assert _engine_mismatches(program, steps, got) == 0
+    text = path.read_text()
+    assert "$timescale 1 ps $end" in text and "$enddefinitions" in text
+    for name in ("done", "residual__0", "update", "clk", "current__1"):
+        assert re.search(rf"^\$var (wire|reg) \d+ \S+ {re.escape(name)} \$end$", text, re.M), name
+    times = [int(t) for t in re.findall(r"^#(\d+)$", text, re.M)]
+    assert times and min(times) == 700 * 10 ** 6 and max(times) == 799 * 10 ** 6 + 5 * 10 ** 5
+    assert len(times) == 200
