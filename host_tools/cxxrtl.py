@@ -335,7 +335,7 @@ class _Port:
         return value
 
     def get(self, eval_outline) -> int:
-        value = self.raw(eval_outline)
+        value = self._word[0] if self._word is not None else self.raw(eval_outline)
         if self.signed and value >> (self.width - 1):
             value -= 1 << self.width
         return value
@@ -421,7 +421,8 @@ class _TickTrigger:
 
     def __await__(self):
         values = yield _Wait(ticks=1, sampled=self._sampled)
-        return (True, bool(self._sim._rst_value()), *values)
+        # rst_active: never (the domain's reset is not a port a testbench can drive here)
+        return (True, False, *values)
 
     def until(self, condition):
         shape = condition.shape() if isinstance(condition, ValueCastable) else None
@@ -574,13 +575,12 @@ class CxxrtlSimulator:
                     break
             else:
                 raise RuntimeError(f"port {names[0]!r} of the component is missing from the compiled model")
-        rst = self._model.objects("rst")
-        self._rst = _Port("rst", Signal(name="rst"), rst) if rst is not None else None
         self._period_s = None
         self._coroutines = []
         self._change_waiters = []
         self._last_change_values = {}
         self._vcd_file = None
+        self._until_objects = {}
 
     # ---- Amaranth's interface
     def add_clock(self, period, *, phase=None, domain="sync", if_exists=False) -> None:
@@ -645,6 +645,8 @@ class CxxrtlSimulator:
             for co in list(self._coroutines):
                 self._resume(co, None)
             self._check_changes()
+            if len(self._coroutines) == 1 and self._coroutines[0].testbench:
+                self._run_lone(self._coroutines[0])
             while any(co.testbench and not co.done for co in self._coroutines):
                 self._advance()
         finally:
@@ -665,10 +667,12 @@ class CxxrtlSimulator:
                              "simulator reaches the component's ports only")
         return port
 
-    def _rst_value(self) -> int:
-        return self._rst.get(self._lib.cxxrtl_outline_eval) if self._rst is not None else 0
-
     def _get(self, expr):
+        port = self._ports.get(id(expr))
+        if port is not None and port.signal is expr:
+            if self._glue.dirty:
+                self._lib.jg_settle(self._glue_ref)
+            return port.get(self._lib.cxxrtl_outline_eval)
         if isinstance(expr, ValueCastable):
             shape = expr.shape()
             raw = self._get_value(Value.cast(expr), raw=True)
@@ -840,13 +844,49 @@ class CxxrtlSimulator:
 
     def _until_object(self, condition):
         """The CXXRTL object of an ``until`` condition that is a whole port (else None)."""
-        value = Value.cast(condition)
-        if isinstance(value, Signal):
-            port = self._port(value)
-            if len(port.parts) == 1 and port.parts[0][2] == 0:
-                parts = self._model.objects(port.name)
-                return parts[0][1]
-        return None
+        key = id(condition)
+        if key not in self._until_objects:
+            found = None
+            value = Value.cast(condition)
+            if isinstance(value, Signal):
+                port = self._port(value)
+                if len(port.parts) == 1 and port.parts[0][2] == 0:
+                    found = self._model.objects(port.name)[0][1]
+            self._until_objects[key] = (found, condition)     # (the condition kept: its id stays unique)
+        return self._until_objects[key][0]
+
+    def _run_lone(self, co) -> None:
+        """The common case, one testbench and nothing else: its waits without the scheduler's
+        bookkeeping (the same semantics as :meth:`_advance`)."""
+        run, ref, glue = self._lib.jg_run, self._glue_ref, self._glue
+        send = co.coro.send
+        while True:
+            wait = co.wait
+            if wait is None or wait.changes is not None or wait.sampled:
+                return                               # the general scheduler takes over
+            until = None
+            if wait.until is not None:
+                until = self._until_object(wait.until)
+                if until is None:
+                    return
+            run(ref, wait.ticks, until)
+            if self._vcd_file is not None:
+                self._flush_vcd()
+            try:
+                wait = send(())
+            except StopIteration:
+                co.done, co.wait = True, None
+                return
+            if not isinstance(wait, _Wait):
+                co.wait = None
+                raise TypeError(f"a testbench awaited {wait!r}: the CXXRTL simulator understands ctx.tick(), "
+                                "ctx.changed(), ctx.posedge() and ctx.negedge() waits")
+            co.wait = wait
+            if wait.changes is not None:
+                if glue.dirty:
+                    self._lib.jg_settle(ref)
+                wait.oneshot_result = [port.raw(self._lib.cxxrtl_outline_eval) if port is not None else None
+                                       for _kind, port, _bit, _pol, _expr in wait.changes]
 
     def _flush_vcd_maybe(self) -> None:
         if self._vcd_file is not None:

@@ -34,7 +34,7 @@ from jointguard.sim.ad7476 import voltage_to_code
 from jointguard.sim.encoder_model import EncoderModel
 
 __all__ = ["Recording", "Strobes", "record_run", "flag_plan", "model_outputs", "count_mismatches",
-           "engine_stimulus", "pipeline_stimulus", "adc_code_at", "encoder_events", "write_engine",
+           "engine_stimulus", "engine_steps", "outputs_as_results", "pipeline_stimulus", "adc_code_at", "encoder_events", "write_engine",
            "write_pipeline", "run_cocotb", "amaranth_pipeline", "simulation_clock_hz", "icarus_available",
            "observer_program", "UPDATE_HZ", "SIM_CLOCK_HZ"]
 
@@ -176,6 +176,29 @@ def engine_stimulus(recording: Recording, updates: int | None = None, *, start: 
     return {"current": recording.current[window], "position": recording.position[window],
             "velocity": recording.velocity[window], "clock_period_ps": np.int64(ENGINE_CLOCK_PERIOD_PS),
             **(strobes or Strobes()).arrays()}
+
+
+def engine_steps(stimulus: dict) -> list:
+    """An engine stimulus (:func:`engine_stimulus`) as ``host_tools.engine_sim.EngineStep`` s, for
+    ``simulate_engine`` (the clears and register writes before their updates)."""
+    from jointguard.host_tools.engine_sim import EngineStep
+
+    clears = set(stimulus["clear_before"].tolist())
+    writes = {}
+    for before, address, code in zip(stimulus["write_before"].tolist(), stimulus["write_address"].tolist(),
+                                     stimulus["write_code"].tolist()):
+        writes.setdefault(before, []).append((address, code))
+    return [EngineStep(tuple(c), tuple(p), tuple(v), writes=tuple(writes.get(k, ())), clear=k in clears)
+            for k, (c, p, v) in enumerate(zip(stimulus["current"].tolist(), stimulus["position"].tolist(),
+                                              stimulus["velocity"].tolist()))]
+
+
+def outputs_as_results(outputs) -> dict:
+    """``simulate_engine``'s outputs in the form of :func:`model_outputs` (flags as bit masks)."""
+    return {"residual": np.array([o.residual_codes for o in outputs], dtype=np.int64),
+            "contact": np.array([sum(int(b) << j for j, b in enumerate(o.contact)) for o in outputs]),
+            "collision": np.array([sum(int(b) << j for j, b in enumerate(o.collision)) for o in outputs]),
+            "torque_enable": np.array([int(o.torque_enable) for o in outputs])}
 
 
 def pipeline_stimulus(recording: Recording, updates: int, clock_hz: int, *, start: int = 0,

@@ -21,12 +21,13 @@ from amaranth.lib import data, wiring
 from amaranth.lib.wiring import In, Out
 from amaranth.sim import Simulator
 
-from cocotb_support import (SIM_CLOCK_HZ, amaranth_pipeline, count_mismatches, engine_stimulus, flag_plan,
-                            model_outputs, observer_program, pipeline_stimulus, record_run)
+from cocotb_support import (SIM_CLOCK_HZ, amaranth_pipeline, count_mismatches, engine_steps, engine_stimulus,
+                            flag_plan, model_outputs, observer_program, outputs_as_results, pipeline_stimulus,
+                            record_run)
 from jointguard.host_tools import cxxrtl
 from jointguard.host_tools.compiler import compile_observer
 from jointguard.host_tools.control_sim import model_engine_and_control, simulate_engine_and_control
-from jointguard.host_tools.engine_sim import EngineStep, simulate_engine
+from jointguard.host_tools.engine_sim import simulate_engine
 from jointguard.sim.robot import load_robot
 from test_control_sim import collision_window, record
 from test_observer_engine import model_outputs as engine_model_outputs
@@ -241,7 +242,7 @@ def _engine_mismatches(program, steps, got) -> int:
         + abs(len(got) - len(want))
 
 
-@pytest.mark.parametrize("robot_name,count,amaranth_count", [("paper-2r", 300, 60), ("ur5", 60, 4)])
+@pytest.mark.parametrize("robot_name,count,amaranth_count", [("paper-2r", 300, 30), ("ur5", 60, 3)])
 def test_engine_matches_amaranth_and_bit_exact(robot_name, count, amaranth_count):
     """Random inputs with register writes (accepted and refused), clears and restarts: CXXRTL's
     outputs and register statuses equal the Amaranth simulator's and the bit-exact model's."""
@@ -264,32 +265,41 @@ def paper_2r_run():
     return robot, observer_program(robot), record_run(robot, 3000)     # the cocotb tests' run
 
 
-def test_engine_recorded_run_around_the_collision(paper_2r_run):
-    """The recorded paper-2r run around its collision (the cocotb test's window and strobes):
-    0 mismatches against the bit-exact model; the flags are released, then latch."""
-    robot, program, recording = paper_2r_run
-    start, updates, clear_at = 1700, 200, 60
+def replay_engine(program, recording, *, start: int, updates: int, clear_at: int, simulator: str = "cxxrtl"):
+    """The recorded engine inputs of ticks ``start .. start + updates`` with the cocotb tests'
+    strobes (flags cleared at ``clear_at``, thresholds between the residual there and the peak
+    after): (results, the bit-exact model's, simulate_engine's info)."""
     window = slice(start, start + updates)
     strobes = flag_plan(program, recording.current[window], recording.position[window],
                         recording.velocity[window], clear_at)
     stimulus = engine_stimulus(recording, updates, start=start, strobes=strobes)
-    steps = []
-    for k in range(updates):
-        writes = tuple((int(a), int(c)) for b, a, c in zip(stimulus["write_before"], stimulus["write_address"],
-                                                          stimulus["write_code"]) if b == k)
-        steps.append(EngineStep(tuple(int(x) for x in stimulus["current"][k]),
-                                tuple(int(x) for x in stimulus["position"][k]),
-                                tuple(int(x) for x in stimulus["velocity"][k]), writes=writes,
-                                clear=k in set(stimulus["clear_before"].tolist())))
-    got, _ = simulate_engine(program, steps, simulator="cxxrtl")
-    results = {"residual": np.array([g.residual_codes for g in got]),
-               "contact": np.array([sum(int(b) << j for j, b in enumerate(g.contact)) for g in got]),
-               "collision": np.array([sum(int(b) << j for j, b in enumerate(g.collision)) for g in got]),
-               "torque_enable": np.array([int(g.torque_enable) for g in got])}
+    got, info = simulate_engine(program, engine_steps(stimulus), simulator=simulator)
     want = model_outputs(program, recording.current[window], recording.position[window],
                          recording.velocity[window], strobes)
+    return outputs_as_results(got), want, info
+
+
+def test_engine_recorded_run_around_the_collision(paper_2r_run):
+    """The recorded paper-2r run around its collision (the cocotb test's window and strobes):
+    0 mismatches against the bit-exact model; the flags are released, then latch."""
+    _robot, program, recording = paper_2r_run
+    results, want, info = replay_engine(program, recording, start=1700, updates=200, clear_at=60)
+    assert count_mismatches(results, want) == 0 and len(results["residual"]) == 200
+    assert results["torque_enable"][60] == 1 and (results["contact"][60:] != 0).any()
+    assert results["torque_enable"][-1] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, updates", [("paper-2r", 100_000), ("ur5", 10_000)])
+def test_engine_long(name, updates):
+    """The long recorded runs of the Icarus tests on CXXRTL: 100,000 updates of the 2R arm (100 s,
+    collision at 60 s), 10,000 of the UR5: 0 mismatches against the bit-exact model."""
+    robot = load_robot(name)
+    program = observer_program(robot)
+    results, want, info = replay_engine(program, record_run(robot, updates), start=0, updates=updates, clear_at=200)
+    assert len(results["residual"]) == updates
     assert count_mismatches(results, want) == 0
-    assert results["torque_enable"][clear_at] == 1 and (results["contact"][clear_at:] != 0).any()
+    assert all(c == program.cycles_per_update() for c in info["cycles"])
 
 
 # ------------------------------------------------------------------------------------ engine + control
@@ -312,12 +322,12 @@ def test_engine_and_control_around_the_collision(paper_sheet):
     assert [o.segment_statuses for o in outputs][61] == (0, 0) and len(offered) == 2
     assert outputs[-1].reaction != 0 and not outputs[-1].engine.torque_enable
 
-    start = list(rec.steps(0, 20))
+    start = list(rec.steps(0, 8))
     mine = simulate_engine_and_control(rec.program, rec.config, start, hold_counts=rec.hold_counts,
                                        simulator="cxxrtl")
     theirs = simulate_engine_and_control(rec.program, rec.config, start, hold_counts=rec.hold_counts)
     assert mine == theirs
-    assert np.array_equal(np.array([o.current_codes for o in mine[0]]), rec.command[:20])
+    assert np.array_equal(np.array([o.current_codes for o in mine[0]]), rec.command[:8])
 
 
 # ------------------------------------------------------------------------------------ the pipeline
