@@ -17,13 +17,19 @@ Semantics reproduced (Amaranth 0.5): a testbench resumes after a clock edge once
 settled; ``ctx.set`` takes effect combinationally before the next ``ctx.get`` or edge; values a
 trigger samples (``.sample``, ``.until``'s condition) are those just before the edge; processes
 resume at the edge, before the testbenches, and what they set reaches the registers at the next
-edge.  One clock domain, ``sync``, rising edge, synchronous reset.  Only the component's ports
-can be read or driven: internal signals are not reachable (a clear error says so).
+edge; memory reads out of range give 0.  One clock domain, ``sync``, rising edge; its reset is
+not driven (``rst_active`` is always False).  Ports, slices of ports and expressions of them can
+be read, input ports and their slices driven; internal signals are not reachable (a clear error
+says so).  One difference: a wait on changes of several signals (``ctx.changed(a, b)``) wakes
+once per clock edge or ``set`` that changes any of them, where Amaranth wakes once per delta
+cycle (twice if ``a`` and ``b`` settle at different depths of logic); waits on one signal each
+behave the same.  No ``ctx.delay``.
 
-The compiled model runs whole waits in C (:func:`_GLUE`): ``await ctx.tick().until(done)`` of a
-lone testbench is one call, at the model's native speed.  A VCD of a window of cycles comes from
-CXXRTL's own VCD writer (``cxxrtl_vcd_*``).  It must not change the gateware; where no compiler
-exists, :func:`make_simulator` warns in one line and returns the Amaranth simulator.
+The compiled model runs whole waits in C (the ``jg_run`` clock loop compiled with each design):
+``await ctx.tick().until(done)`` of a lone testbench is one call, at the model's native speed.
+A VCD of a window of cycles comes from CXXRTL's own VCD writer (``cxxrtl_vcd_*``).  It must not
+change the gateware; where no compiler exists, :func:`make_simulator` warns in one line and
+returns the Amaranth simulator.
 """
 
 from __future__ import annotations
@@ -390,8 +396,13 @@ class _Model:
             return None
         return [(pointer[i], ctypes.addressof(pointer[i])) for i in range(count.value)]
 
+    def __del__(self):
+        self.close()
+
     def close(self) -> None:
-        if self.glue.vcd:
+        if getattr(self, "handle", None) is None:
+            return
+        if getattr(self, "glue", None) is not None and self.glue.vcd:
             self.lib.cxxrtl_vcd_destroy(self.glue.vcd)
             self.glue.vcd = None
         if self.handle:
@@ -604,10 +615,15 @@ class CxxrtlSimulator:
         return self._glue.cycle
 
     @contextlib.contextmanager
-    def write_vcd(self, vcd_file, *, window=None):
-        """Write a VCD of every named signal of the design to ``vcd_file`` (GTKWave, Surfer)
-        while :meth:`run` runs inside the ``with``; ``window = (start, stop)``: only clock cycles
-        ``start <= cycle < stop`` (counted from 0 at the first edge).  Time in ns."""
+    def write_vcd(self, vcd_file, gtkw_file=None, *, traces=(), window=None):
+        """Write a VCD of every named signal of the design (memories excepted) to ``vcd_file``
+        (GTKWave, Surfer) while :meth:`run` runs inside the ``with``; ``window = (start, stop)``:
+        only clock cycles ``start <= cycle < stop`` (counted from 0 at the first edge), each
+        sampled before its rising edge (clock low) and settled after it (clock high, half a
+        period later).  Time in ps.  ``traces`` is accepted for Amaranth's signature (every
+        signal is written anyway); no GTKWave save file."""
+        if gtkw_file is not None:
+            raise ValueError("gtkw_file: the CXXRTL simulator writes no GTKWave save file; open the VCD itself")
         if self._period_s is None:
             raise ValueError("add_clock() before write_vcd(): the VCD needs the clock period")
         start, stop = (0, 1 << 63) if window is None else (int(window[0]), int(window[1]))
@@ -657,6 +673,9 @@ class CxxrtlSimulator:
                     co.done = True
 
     def close(self) -> None:
+        """Free the model instance now (it is freed with the simulator otherwise); the
+        simulator cannot be used afterwards."""
+        self._ports.clear()
         self._model.close()
 
     # ---- values

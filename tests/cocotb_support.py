@@ -34,9 +34,9 @@ from jointguard.sim.ad7476 import voltage_to_code
 from jointguard.sim.encoder_model import EncoderModel
 
 __all__ = ["Recording", "Strobes", "record_run", "flag_plan", "model_outputs", "count_mismatches",
-           "engine_stimulus", "engine_steps", "outputs_as_results", "pipeline_stimulus", "adc_code_at", "encoder_events", "write_engine",
-           "write_pipeline", "run_cocotb", "amaranth_pipeline", "simulation_clock_hz", "icarus_available",
-           "observer_program", "UPDATE_HZ", "SIM_CLOCK_HZ"]
+           "engine_stimulus", "engine_steps", "outputs_as_results", "pipeline_stimulus", "adc_code_at",
+           "encoder_events", "write_engine", "write_pipeline", "run_cocotb", "amaranth_pipeline",
+           "simulation_clock_hz", "icarus_available", "observer_program", "UPDATE_HZ", "SIM_CLOCK_HZ"]
 
 TESTS_DIR = pathlib.Path(__file__).resolve().parent
 UPDATE_HZ = 1000.0

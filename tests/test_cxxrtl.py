@@ -253,7 +253,7 @@ def test_engine_matches_amaranth_and_bit_exact(robot_name, count, amaranth_count
     assert _engine_mismatches(program, steps, got) == 0
     assert all(c == program.cycles_per_update() for c in info["cycles"])
     want = engine_model_outputs(program, steps)
-    assert [s for s in info["reg_status"]] != [(0, 0)] * count      # the writes did something
+    assert any(s != (0, 0) for s in info["reg_status"])          # refused writes were seen
     assert info["reg_status"][-1] == (want[-1][1], want[-1][2])
     reference, ref_info = simulate_engine(program, steps[:amaranth_count])
     assert got[:amaranth_count] == reference and info["reg_status"][:amaranth_count] == ref_info["reg_status"]
