@@ -215,6 +215,14 @@ def test_cache_hit_does_not_compile(tmp_path, monkeypatch):
         cxxrtl.build_model(Other(), cache_dir=tmp_path)
 
 
+def test_cache_directory_from_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv(cxxrtl.CACHE_ENV, str(tmp_path / "mine"))
+    assert cxxrtl.default_cache_dir() == tmp_path / "mine"
+    monkeypatch.delenv(cxxrtl.CACHE_ENV)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cxxrtl.default_cache_dir() == tmp_path / "xdg" / "jointguard" / "cxxrtl"
+
+
 def test_no_compiler_falls_back_to_amaranth(monkeypatch):
     """CXX names a compiler that does not exist: one warning naming it, then the Amaranth
     simulator, whose results are the bit-exact model's."""
