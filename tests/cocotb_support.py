@@ -34,9 +34,9 @@ from jointguard.sim.ad7476 import voltage_to_code
 from jointguard.sim.encoder_model import EncoderModel
 
 __all__ = ["Recording", "Strobes", "record_run", "flag_plan", "model_outputs", "count_mismatches",
-           "engine_stimulus", "pipeline_stimulus", "adc_code_at", "encoder_events", "write_engine",
-           "write_pipeline", "run_cocotb", "amaranth_pipeline", "simulation_clock_hz", "icarus_available",
-           "observer_program", "UPDATE_HZ", "SIM_CLOCK_HZ"]
+           "engine_stimulus", "engine_steps", "outputs_as_results", "pipeline_stimulus", "adc_code_at",
+           "encoder_events", "write_engine", "write_pipeline", "run_cocotb", "amaranth_pipeline",
+           "simulation_clock_hz", "icarus_available", "observer_program", "UPDATE_HZ", "SIM_CLOCK_HZ"]
 
 TESTS_DIR = pathlib.Path(__file__).resolve().parent
 UPDATE_HZ = 1000.0
@@ -179,6 +179,29 @@ def engine_stimulus(recording: Recording, updates: int | None = None, *, start: 
             **(strobes or Strobes()).arrays()}
 
 
+def engine_steps(stimulus: dict) -> list:
+    """An engine stimulus (:func:`engine_stimulus`) as ``host_tools.engine_sim.EngineStep`` s, for
+    ``simulate_engine`` (the clears and register writes before their updates)."""
+    from jointguard.host_tools.engine_sim import EngineStep
+
+    clears = set(stimulus["clear_before"].tolist())
+    writes = {}
+    for before, address, code in zip(stimulus["write_before"].tolist(), stimulus["write_address"].tolist(),
+                                     stimulus["write_code"].tolist()):
+        writes.setdefault(before, []).append((address, code))
+    return [EngineStep(tuple(c), tuple(p), tuple(v), writes=tuple(writes.get(k, ())), clear=k in clears)
+            for k, (c, p, v) in enumerate(zip(stimulus["current"].tolist(), stimulus["position"].tolist(),
+                                              stimulus["velocity"].tolist()))]
+
+
+def outputs_as_results(outputs) -> dict:
+    """``simulate_engine``'s outputs in the form of :func:`model_outputs` (flags as bit masks)."""
+    return {"residual": np.array([o.residual_codes for o in outputs], dtype=np.int64),
+            "contact": np.array([sum(int(b) << j for j, b in enumerate(o.contact)) for o in outputs]),
+            "collision": np.array([sum(int(b) << j for j, b in enumerate(o.collision)) for o in outputs]),
+            "torque_enable": np.array([int(o.torque_enable) for o in outputs])}
+
+
 def pipeline_stimulus(recording: Recording, updates: int, clock_hz: int, *, start: int = 0,
                       strobes: Strobes | None = None) -> dict:
     """Device-model stimulus of ``updates`` hardware updates at ``clock_hz``, replaying the
@@ -289,11 +312,13 @@ def run_cocotb(verilog_path, toplevel: str, test_module: str, stimulus: dict, wo
 
 
 # ------------------------------------------------------------------------------------ Amaranth twin
-def amaranth_pipeline(robot, program, stimulus: dict, updates: int) -> tuple[dict, float, int]:
-    """The same pipeline and stimulus in the Amaranth simulator, with ``sim.ad7476`` as the ADC
+def amaranth_pipeline(robot, program, stimulus: dict, updates: int, *,
+                      simulator: str = "amaranth") -> tuple[dict, float, int]:
+    """The same pipeline and stimulus in the Amaranth simulator (``simulator="cxxrtl"``: the
+    same testbench and processes on ``host_tools.cxxrtl``), with ``sim.ad7476`` as the ADC
     model and the encoder change list replayed by a process.  Returns the results (as the cocotb
     module writes them), the wall time of ``sim.run()`` (s) and the simulated cycles."""
-    from amaranth.sim import Simulator
+    from jointguard.host_tools.cxxrtl import make_simulator
 
     from jointguard.sim.ad7476 import Ad7476Model, ClockEdgeCounter
 
@@ -343,7 +368,7 @@ def amaranth_pipeline(robot, program, stimulus: dict, updates: int) -> tuple[dic
             results["torque_enable"].append(ctx.get(dut.torque_enable))
         cycles["last"] = timebase.edges
 
-    sim = Simulator(dut)
+    sim = make_simulator(dut, simulator)
     sim.add_clock(1 / clock)
     sim.add_process(timebase.process)
     for model in adcs:
