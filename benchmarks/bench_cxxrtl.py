@@ -40,7 +40,8 @@ from cocotb_support import (SIM_CLOCK_HZ, amaranth_pipeline, count_mismatches, e
 from jointguard.hdl.observer_engine import ObserverEngine  # noqa: E402
 from jointguard.host_tools import cxxrtl  # noqa: E402
 from jointguard.host_tools.control_sim import (EngineWithControl, model_engine_and_control,  # noqa: E402
-                                               record_closed_loop, simulate_engine_and_control)
+                                               simulate_engine_and_control)
+from jointguard.host_tools.recording import record_closed_loop  # noqa: E402
 from jointguard.host_tools.engine_sim import simulate_engine  # noqa: E402
 from jointguard.sim.closed_loop import SimulationSettings  # noqa: E402
 from jointguard.sim.robot import load_robot  # noqa: E402
@@ -134,7 +135,7 @@ def _pipeline(amaranth_updates: int, cxxrtl_updates: int, recording) -> None:
     program = observer_program(robot)
     clock = SIM_CLOCK_HZ[robot.name]
     print(f"pipeline, {robot.name} at {clock / 1e6:g} MHz with device models (Python processes)")
-    from jointguard.hdl.export import robot_pipeline
+    from jointguard.host_tools.export import robot_pipeline
     _compile_times(lambda: robot_pipeline(robot, clock_hz=clock, update_hz=1000.0, program=program),
                    "CXXRTL model")
     start, updates = 1770, max(amaranth_updates, cxxrtl_updates)

@@ -39,7 +39,7 @@ from amaranth.lib import data, fifo, stream, wiring
 from amaranth.lib.wiring import In, Out
 
 from jointguard.protocol.busload import CLASSICAL_BIT_RATE, LOAD_LIMIT_PERCENT, classical_frame_bits
-from jointguard.protocol.dictionary import CONSTANT, LOCAL, REGISTER, DeviceProfile
+from jointguard.protocol.dictionary import LOCAL, REGISTER, DeviceProfile
 from jointguard.protocol.messages import (COB_ID_INVALID, EMCY_BASE, HEARTBEAT_BASE, MODE_CSP, MODE_SEGMENTS,
                                           NMT_COB_ID, SDO_RX_BASE, SDO_TX_BASE, STATE_STATUS_BITS,
                                           STATUSWORD_BITS, SYNC_COB_ID, Cia402State, EmcyCode, NmtCommand,
@@ -210,7 +210,7 @@ class CanNode(wiring.Component):
             with m.Else():
                 m.d.sync += hb_count.eq(hb_count + 1)
             with m.If((timeout != 0) & monitoring & ~lost):
-                with m.If(consumer_count + 1 >= timeout):
+                with m.If(consumer_count >= timeout):          # no heartbeat for more than ``timeout`` ms
                     m.d.sync += [lost.eq(1), pending["lost"].eq(1)]
                     m.d.comb += enter_fra.eq(1)
                 with m.Else():
@@ -334,6 +334,8 @@ class CanNode(wiring.Component):
         for r in p.csp_rpdos:
             scaled = scaled + Mux(prop[f"rpdo{r.number}_cob_id"], classical_frame_bits(r.dlc) * 128, 0)
         scaled = scaled + classical_frame_bits(0) * 128
+        # constant products: Yosys maps them to MULT18X18D blocks (6 for these), which the top
+        # leaves free, rather than to about 900 LUTs of shift-and-add
         period_bits = prop["sync_period_updates"] * (CLASSICAL_BIT_RATE // p.update_hz)
         fits = Signal()
         m.d.comb += fits.eq(10 * scaled <= (LOAD_LIMIT_PERCENT // 10) * 128 * period_bits)

@@ -143,7 +143,7 @@ class BitExactNode:
             self.hb_count += 1
         timeout = self.consumer_timeout_ms
         if timeout and self.monitoring and not self.lost:
-            if self.consumer_count + 1 >= timeout:
+            if self.consumer_count >= timeout:         # no heartbeat for more than ``timeout`` ms
                 self.lost = True
                 self.pending["lost"] = True
                 self._enter_fault()

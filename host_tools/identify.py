@@ -60,8 +60,8 @@ from jointguard.sim.robot_model import FrictionParams
 from .logs import JointLog
 from .replay import replay
 
-__all__ = ["IdentificationResult", "identify", "write_robot_file", "nonnegative_lstsq", "STRIBECK_VELOCITIES_RAD_S",
-           "SIGMOID_STEEPNESSES_S_RAD", "DEFAULT_HOLDOUT"]
+__all__ = ["IdentificationResult", "identify", "split_log", "write_robot_file", "nonnegative_lstsq",
+           "STRIBECK_VELOCITIES_RAD_S", "SIGMOID_STEEPNESSES_S_RAD", "DEFAULT_HOLDOUT"]
 
 #: Share of each log's rows (its end) held back for validation.
 DEFAULT_HOLDOUT = 0.3
@@ -195,34 +195,36 @@ def _segment(robot, dynamics, log: JointLog, config, gain: float) -> _Segment:
     rest_load = np.zeros(robot.n_dof)
     rows = np.flatnonzero(at_rest.any(axis=1))
     if rows.size:
-        stride = max(1, rows.size // 400)          # g(q) at up to ~400 resting samples is plenty
-        for k in rows[::stride]:
+        for k in rows:
             load = np.abs(series["tau_m_nm"][k] - dynamics.gravity(log.position_rad[k]))
             rest_load = np.where(at_rest[k], np.maximum(rest_load, load), rest_load)
     return _Segment(-series["residual_nm"], velocity, point, old, new, sliding, armature, rest_load)
 
 
-def _fit_joint(kind: str, segments, joint: int, band: np.ndarray, with_armature: bool):
-    """Best (coefficients, shape parameter, sum of squares, samples) of one joint."""
+def _fit(kind: str, segments, band: np.ndarray, with_armature: bool) -> list:
+    """Per joint, the best (coefficients, shape parameter, sum of squares, samples), or None
+    with too few sliding samples."""
     shapes = {"paper": (None,), "stribeck": STRIBECK_VELOCITIES_RAD_S, "sigmoid": SIGMOID_STEEPNESSES_S_RAD}[kind]
-    best = None
+    n = band.shape[0]
+    best = [None] * n
     for shape in shapes:
-        blocks, targets = [], []
+        # the lag of every basis column of every joint at once: (m, n, p)
+        lagged = []
         for seg in segments:
-            columns = [_lag(_interval_mean(phi, seg.point), seg.old, seg.new)[:, joint]
-                       for phi in _basis(kind, seg.velocity, band, shape)]
+            basis = np.stack([_interval_mean(phi, seg.point) for phi in _basis(kind, seg.velocity, band, shape)], -1)
+            columns = _lag(basis, seg.old[:, :, None], seg.new[:, :, None])
             if with_armature:
-                columns.append(seg.armature[:, joint])
-            mask = seg.sliding[:, joint]
-            blocks.append(np.column_stack(columns)[mask])
-            targets.append(seg.target[mask, joint])
-        a, b = np.vstack(blocks), np.concatenate(targets)
-        if a.shape[0] < a.shape[1] + 2:
-            return None
-        x = nonnegative_lstsq(a, b)
-        ss = float(np.sum((a @ x - b) ** 2))
-        if best is None or ss < best[2]:
-            best = (x, shape, ss, int(a.shape[0]))
+                columns = np.concatenate([columns, seg.armature[:, :, None]], axis=-1)
+            lagged.append(columns)
+        for j in range(n):
+            a = np.vstack([cols[seg.sliding[:, j], j, :] for cols, seg in zip(lagged, segments)])
+            b = np.concatenate([seg.target[seg.sliding[:, j], j] for seg in segments])
+            if a.shape[0] < a.shape[1] + 2:
+                continue
+            x = nonnegative_lstsq(a, b)
+            ss = float(np.sum((a @ x - b) ** 2))
+            if best[j] is None or ss < best[j][2]:
+                best[j] = (x, shape, ss, int(a.shape[0]))
     return best
 
 
@@ -249,6 +251,15 @@ def _statistics(robot, dynamics, logs, config) -> dict:
     return {"max_nm": peaks.round(4).tolist(), "rms_nm": np.sqrt(squares / max(count, 1)).round(4).tolist()}
 
 
+def split_log(log: JointLog, holdout: float = DEFAULT_HOLDOUT) -> tuple[JointLog, JointLog]:
+    """(fit part, held-back part) of one log: its first ``1 − holdout`` of the rows, the rest."""
+    cut = int(round(log.samples * (1 - holdout)))
+    if cut < 3 or log.samples - cut < 3:
+        raise ValueError(f"{log.path}: {log.samples} rows cannot be split {1 - holdout:.0%}/{holdout:.0%} "
+                         "into fit and validation parts of at least 3 rows")
+    return log.slice(0, cut), log.slice(cut, log.samples)
+
+
 def identify(robot, logs, config, *, friction_kind: str | None = None, armature: bool = False,
              holdout: float = DEFAULT_HOLDOUT, gain_per_s: float | None = None) -> IdentificationResult:
     """Identify per-joint friction of ``friction_kind`` (default ``config.friction_kind``) from
@@ -272,19 +283,17 @@ def identify(robot, logs, config, *, friction_kind: str | None = None, armature:
     for log in logs:
         if log.n_dof != n:
             raise ValueError(f"{log.path}: {log.n_dof} joints in the log; the robot '{robot.name}' has {n}")
-        cut = int(round(log.samples * (1 - holdout)))
-        if cut < 3 or log.samples - cut < 3:
-            raise ValueError(f"{log.path}: {log.samples} rows cannot be split {1 - holdout:.0%}/{holdout:.0%} "
-                             "into fit and validation parts of at least 3 rows")
-        fit_logs.append(log.slice(0, cut))
-        held_logs.append(log.slice(cut, log.samples))
+        fit, held = split_log(log, holdout)
+        fit_logs.append(fit)
+        held_logs.append(held)
     dynamics = Dynamics(robot)
     band = np.array([f.zero_velocity_band_rad_s for f in config.friction])
     segments = [_segment(robot, dynamics, log, config, gain) for log in fit_logs]
     rest_load = np.max([seg.rest_load_nm for seg in segments], axis=0)
     friction, samples, arm = [], [], np.zeros(n)
+    fits = _fit(kind, segments, band, armature)
     for j in range(n):
-        best = _fit_joint(kind, segments, j, band, armature)
+        best = fits[j]
         if best is None:
             raise ValueError(f"joint {j + 1}: too few moving samples in the fit part of the logs to identify "
                              f"its friction (|q̇| above the zero band {band[j]:g} rad/s for longer than "

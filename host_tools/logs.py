@@ -259,7 +259,8 @@ def column_map(spec: str | None) -> ColumnMap | None:
     for key in ("position", "velocity", "current", "torque"):
         if key in entries:
             if not isinstance(entries[key], list) or not entries[key]:
-                raise LogError(f"column map {spec}: {key} = {entries[key]!r}; expected a list of columns, one per joint")
+                raise LogError(f"column map {spec}: {key} = {entries[key]!r}; expected a list of columns, "
+                               "one per joint")
             entries[key] = tuple(entries[key])
     return ColumnMap(name=str(path), header=bool(entries.pop("header", True)), **entries)
 
@@ -340,8 +341,8 @@ def read_log(path, robot=None, columns: ColumnMap | str | None = None) -> JointL
                 except ValueError:
                     value = math.nan
                 if not math.isfinite(value):
-                    raise LogError(f"{label}: row {line}, {title(c)} ({what}"
-                                   f"{'' if what == 'time' else f' of joint {j + 1}'}): {text!r} is not a finite number")
+                    joint = "" if what == "time" else f" of joint {j + 1}"
+                    raise LogError(f"{label}: row {line}, {title(c)} ({what}{joint}): {text!r} is not a finite number")
                 target[j] = value
     time = arrays["time"][:, 0] * cmap.time_scale_s
     steps = np.diff(time)

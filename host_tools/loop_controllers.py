@@ -13,14 +13,13 @@ builds it with ``FpgaJointController.for_loop(loop, observer)``.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
-from jointguard.hdl.joint_control import ControlConfig
 from jointguard.hdl.qformat import CURRENT_A, VELOCITY_CPS
 
 from .bitexact_control import BitExactJointControl
+from .fpga import CONTROL_BANDWIDTH_HZ, control_config_for
 
 __all__ = ["FpgaJointController", "segments_from_quintic"]
 
@@ -50,15 +49,12 @@ class FpgaJointController:
     """
 
     def __init__(self, robot, dynamics, program, period_s: float, q0, segments=None, observer=None,
-                 reaction: str = "zero-g", bandwidth_hz: float = 6.0, reflex_gain: float = 1.0):
+                 reaction: str = "zero-g", bandwidth_hz: float = CONTROL_BANDWIDTH_HZ, reflex_gain: float = 1.0):
         self.robot, self.program = robot, program
         self.update_hz = round(1.0 / period_s)
-        omega = 2 * math.pi * bandwidth_hz
-        inertia = np.diag(dynamics.mass_matrix(q0))
-        self.config = ControlConfig.from_robot(
-            robot, program, self.update_hz, kp_nm_rad=list(inertia * omega ** 2), kd_nm_s_rad=list(inertia * 2 * omega),
-            reflex_gain=reflex_gain, contact_reaction="none", collision_reaction=reaction if reaction != "admittance"
-            else "stop")
+        self.config = control_config_for(robot, program, dynamics, q0, bandwidth_hz=bandwidth_hz,
+                                         reflex_gain=reflex_gain,
+                                         collision_reaction=reaction if reaction != "admittance" else "stop")
         self.model = BitExactJointControl(self.config)
         self.model.trajectory.abort(robot.to_counts(q0))
         self.segments = dict(segments or {})

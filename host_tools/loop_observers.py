@@ -20,7 +20,7 @@ from jointguard.hdl.qformat import ADC_CODE, VELOCITY_CPS
 from .bitexact import BitExactObserver
 from .compiler import compile_observer
 
-__all__ = ["LoopOutput", "FixedPointLoopObserver", "front_end_codes"]
+__all__ = ["LoopOutput", "FixedPointLoopObserver", "front_end_codes", "FrontEndCodes"]
 
 
 @dataclass(frozen=True)
@@ -36,16 +36,27 @@ class LoopOutput:
     stop: bool
 
 
+class FrontEndCodes:
+    """:func:`front_end_codes` with the robot's constants (ADC calibration, counts per radian)
+    computed once: ``FrontEndCodes(robot)(current_codes, velocity_rad_s)``."""
+
+    def __init__(self, robot):
+        self.calibration = [sensor_calibration(joint.current_sensor) for joint in robot.joints]
+        self.counts_per_rad = np.asarray(robot.counts_per_rad(), dtype=float)
+
+    def __call__(self, current_codes, velocity_rad_s) -> tuple[list[int], list[int]]:
+        shift = ADC_CODE.frac_bits
+        currents = [adc_current(int(code) << shift, offset, gain)
+                    for (offset, gain), code in zip(self.calibration, current_codes)]
+        cps = self.counts_per_rad * np.asarray(velocity_rad_s, dtype=float)
+        velocities = [VELOCITY_CPS.to_int(float(v), saturate=True, what="velocity (counts/s)") for v in cps]
+        return currents, velocities
+
+
 def front_end_codes(robot, current_codes, velocity_rad_s) -> tuple[list[int], list[int]]:
     """ADC codes → CURRENT_A codes (the front end's correction, nominal registers) and joint
     velocity (rad/s) → VELOCITY_CPS codes (counts/s), as the FPGA front end hands them over."""
-    currents, velocities = [], []
-    for joint, code in zip(robot.joints, current_codes):
-        offset, gain = sensor_calibration(joint.current_sensor)
-        currents.append(adc_current(int(code) << ADC_CODE.frac_bits, offset, gain))
-    for cps in robot.to_counts_per_s(velocity_rad_s):
-        velocities.append(VELOCITY_CPS.to_int(float(cps), saturate=True, what="velocity (counts/s)"))
-    return currents, velocities
+    return FrontEndCodes(robot)(current_codes, velocity_rad_s)
 
 
 class FixedPointLoopObserver:

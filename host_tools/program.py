@@ -223,7 +223,13 @@ class ObserverProgram:
         """Engine clock cycles of one update, ``update`` to ``done`` (``hdl.observer_engine``
         timing: 3 per instruction, a MUL 1 more (the product's sum), a SINCOS ``cordic.cycles + 3``
         more, 3 to start (the first instruction's operand read) and finish; what the engine's
-        ``cycles`` output reports)."""
+        ``cycles`` output reports).  Counted once per program (the top's model asks every update)."""
+        cache = self.__dict__.setdefault("_cycles_per_update", {})
+        if cycles_per_instruction not in cache:
+            cache[cycles_per_instruction] = self._count_cycles(cycles_per_instruction)
+        return cache[cycles_per_instruction]
+
+    def _count_cycles(self, cycles_per_instruction: int) -> int:
         n_mul = sum(1 for ins in self.instructions if ins.op == Opcode.MUL)
         n_sincos = sum(1 for ins in self.instructions if ins.op == Opcode.SINCOS)
         return (cycles_per_instruction * len(self.instructions) + n_mul + n_sincos * (self.cordic.cycles + 3)

@@ -1,10 +1,9 @@
 """A robot's CAN device: its node profile, the device files written to disk, and its bus load.
 
-Owns :func:`robot_device` (a robot → its compiled observer, controller constants, front end,
-register map and CANopen :class:`~jointguard.protocol.dictionary.DeviceProfile`, as the FPGA
-of ``hdl.fpga`` is built from them), :func:`export_protocol` (``jointguard protocol export``:
-EDS, DBC, register map and PDO packing JSON) and :func:`bus_load_report` (``jointguard bus
-load``).  It must not define an object, a frame or a formula (``protocol`` does).
+Owns :func:`robot_device` (a robot → its FPGA design, ``host_tools.fpga.build_fpga``, and the
+CANopen :class:`~jointguard.protocol.dictionary.DeviceProfile` of its node),
+:func:`export_protocol` (``jointguard protocol export``: EDS, DBC, register map and PDO packing
+JSON) and :func:`bus_load_report` (``jointguard bus load``).  It must not define an object, a frame or a formula (``protocol`` does).
 """
 
 from __future__ import annotations
@@ -14,46 +13,48 @@ from dataclasses import dataclass
 
 from jointguard.board import FPGA_CLOCK_HZ
 from jointguard.hdl.frontend import SensorFrontEnd
-from jointguard.hdl.joint_control import ControlConfig
 from jointguard.protocol.busload import LOAD_LIMIT_PERCENT, BusLoadError, bus_load
 from jointguard.protocol.device_files import dbc_text, eds_text, packing_json
 from jointguard.protocol.dictionary import DeviceProfile, device_profile
-from jointguard.protocol.registers import RegisterMap
-
 from jointguard.sim.robot import Robot, load_robot
 
-from .export import observer_program
-from .register_map import register_map_for
+from .fpga import FpgaDesign, build_fpga
 
 __all__ = ["RobotDevice", "robot_device", "export_protocol", "bus_load_report", "file_stem"]
 
 
-@dataclass
+@dataclass(frozen=True)
 class RobotDevice:
-    """What the FPGA of one robot is built from (``hdl.fpga.JointGuardFpga``)."""
+    """One robot's FPGA design (``host_tools.fpga.build_fpga``) and its node's profile."""
 
-    robot: object
-    program: object
-    control: ControlConfig
-    frontend: SensorFrontEnd
-    register_map: RegisterMap
+    design: FpgaDesign
     profile: DeviceProfile
 
+    robot = property(lambda self: self.design.robot)
+    program = property(lambda self: self.design.program)
+    control = property(lambda self: self.design.control)
+    frontend = property(lambda self: self.design.frontend)
+    register_map = property(lambda self: self.design.register_map)
 
-def robot_device(robot, *, clock_hz: float = FPGA_CLOCK_HZ, node_id: int = 1, config=None, program=None,
-                 **control_options) -> RobotDevice:
-    """The device of ``robot`` (a Robot, a built-in name or a file): the observer of the robot
-    file (``export.observer_program``), ``ControlConfig.from_robot`` (``control_options``), the
-    front end at ``clock_hz``, the register map and the node's profile."""
+    def fpga(self):
+        """A new whole FPGA (``hdl.fpga.JointGuardFpga``: top + node) of this device, with a
+        front end of its own (as ``FpgaDesign.top``)."""
+        from jointguard.hdl.fpga import JointGuardFpga
+        d = self.design
+        frontend = SensorFrontEnd.from_robot(d.robot, clock_hz=d.clock_hz, update_hz=d.config.update_hz)
+        return JointGuardFpga(frontend, d.program, d.control, d.register_map, self.profile, d.clock_hz)
+
+
+def robot_device(robot, *, clock_hz: float = FPGA_CLOCK_HZ, node_id: int = 1, config=None,
+                 **options) -> RobotDevice:
+    """The device of ``robot`` (a Robot, a built-in name or a file): ``build_fpga`` (the
+    observer ``config``, default the robot file's; ``options`` to it) at ``clock_hz``, and the
+    node's profile at ``node_id``."""
     robot = robot if isinstance(robot, Robot) else load_robot(robot)
-    program = observer_program(robot, config) if program is None else program
-    update_hz = round(1.0 / program.sample_period_s)
-    control = ControlConfig.from_robot(robot, program, update_hz, **control_options)
-    frontend = SensorFrontEnd.from_robot(robot, clock_hz=clock_hz, update_hz=update_hz)
-    frontend._MustUse__silence = True           # a protocol export reads its settings only; a top may elaborate it
-    rmap = register_map_for(robot, program, control, frontend)
-    profile = device_profile(rmap, update_hz=update_hz, robot_name=robot.name, node_id=node_id)
-    return RobotDevice(robot, program, control, frontend, rmap, profile)
+    design = build_fpga(robot, config, clock_hz=clock_hz, **options)
+    update_hz = round(design.config.update_hz)
+    profile = device_profile(design.register_map, update_hz=update_hz, robot_name=robot.name, node_id=node_id)
+    return RobotDevice(design, profile)
 
 
 def file_stem(robot_name: str) -> str:

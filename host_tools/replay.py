@@ -27,7 +27,8 @@ Injection ("what would it have detected")
 -----------------------------------------
 A test torque τ_inj(t) on one joint (step, ramp or pulse) is added as an external torque with
 the logged motion unchanged: the drives would then have needed ``τ_m − τ_inj``, so that is what
-the observers get.  Its time is counted from the log's first time stamp.  The summary counts a
+the observers get, over each step the value at the step's start (a step on a sample instant acts
+from that instant on).  Its time is counted from the log's first time stamp.  The summary counts a
 **detection** at the first collision flag at or after the injection's start, and **false
 alarms** as the rising edges of the collision flags before it (or over the whole log without an
 injection).
@@ -142,15 +143,23 @@ def estimated_velocity(time_s: np.ndarray, position_rad: np.ndarray) -> np.ndarr
     return np.vstack([diff[:1], diff])
 
 
-def _log_inputs(robot, log: JointLog, injection: Injection | None):
+def _injected(injection: Injection | None, t: np.ndarray, n: int) -> np.ndarray:
+    """(m, n) the test torque over the step that ends at each sample: its value at the step's
+    start, so a step at a sample instant acts from that instant on (as the observer's exact
+    discretization assumes for a step on a sample instant)."""
+    if injection is None:
+        return np.zeros((t.shape[0], n))
+    return injection.torque_nm(np.concatenate([t[:1], t[:-1]]), n)
+
+
+def _log_inputs(robot, log: JointLog):
     t = log.time_s - log.time_s[0]
     tau = log.motor_torque_nm(robot)
-    injected = injection.torque_nm(t, robot.n_dof) if injection is not None else np.zeros_like(tau)
     if log.velocity_rad_s is not None:
         velocity, sampling, source = log.velocity_rad_s, log.velocity_sampling, f"logged ({log.velocity_sampling})"
     else:
         velocity, sampling, source = estimated_velocity(log.time_s, log.position_rad), "mean", "estimated"
-    return t, tau - injected, injected, velocity, sampling, source
+    return t, tau, velocity, sampling, source
 
 
 def _float_replay(robot, dynamics, config, t, tau, q, velocity, sampling, motion_thresholds=None):
@@ -171,7 +180,7 @@ def _float_replay(robot, dynamics, config, t, tau, q, velocity, sampling, motion
     return residual, friction, contact, collision
 
 
-def _fixed_replay(robot, dynamics, config, t, tau, q, velocity, has_velocity):
+def _fixed_replay(robot, dynamics, config, t, tau, q, velocity, has_velocity, injection):
     from jointguard.hdl.qformat import CURRENT_A, VELOCITY_CPS
     from .bitexact import BitExactObserver
     from .compiler import compile_observer
@@ -188,7 +197,9 @@ def _fixed_replay(robot, dynamics, config, t, tau, q, velocity, has_velocity):
     # τ_m held over (t_{k−1}, t_k]: the grid instant takes the first row at or after it
     # (a tolerance of 1e-6 period keeps grid instants that coincide with rows on those rows).
     rows = np.minimum(np.searchsorted(t, grid - 1e-6 * period, side="left"), len(t) - 1)
-    current = tau[rows] / robot.torque_per_amp()[None, :]
+    injected = _injected(injection, grid, n)
+    torque = tau[rows] - injected
+    current = torque / robot.torque_per_amp()[None, :]
     model = BitExactObserver(program)
     model.restart()
     reference = MomentumObserver.from_config(robot, dynamics, config)
@@ -212,7 +223,7 @@ def _fixed_replay(robot, dynamics, config, t, tau, q, velocity, has_velocity):
              "error_bound_nm": [round(b, 9) for b in program.error_bound_nm],
              "within_bound": bool(np.all(error <= np.array(program.error_bound_nm))),
              "program_sha256": program.sha256}
-    return grid, q_grid, robot.to_rad(cps), tau[rows], residual, contact, collision, extra
+    return grid, q_grid, robot.to_rad(cps), torque, injected, residual, contact, collision, extra
 
 
 def replay(robot, log: JointLog, config, *, observer: str = "float", injection: Injection | None = None,
@@ -236,18 +247,19 @@ def replay(robot, log: JointLog, config, *, observer: str = "float", injection: 
         raise ValueError(f"--inject at={injection.at_s:g} s; the log lasts "
                          f"{log.time_s[-1] - log.time_s[0]:.6g} s from its first time stamp")
     dynamics = dynamics or Dynamics(robot)
-    t, tau, injected, velocity, sampling, source = _log_inputs(robot, log, injection)
+    t, tau, velocity, sampling, source = _log_inputs(robot, log)
     q = log.position_rad
     extra = {}
     if observer == "float":
+        injected = _injected(injection, t, robot.n_dof)
+        tau = tau - injected
         residual, friction, contact, collision = _float_replay(robot, dynamics, config, t, tau, q, velocity, sampling,
                                                                motion_thresholds)
         times, positions, velocities, torques = t, q, velocity, tau
     else:
-        times, positions, velocities, torques, residual, contact, collision, extra = _fixed_replay(
-            robot, dynamics, config, t, tau, q, velocity, log.velocity_rad_s is not None)
+        times, positions, velocities, torques, injected, residual, contact, collision, extra = _fixed_replay(
+            robot, dynamics, config, t, tau, q, velocity, log.velocity_rad_s is not None, injection)
         friction = np.zeros_like(residual)
-        injected = injection.torque_nm(times, robot.n_dof) if injection is not None else np.zeros_like(residual)
     stop = np.logical_or.accumulate(collision.any(axis=1))
     if motion_thresholds is None:
         threshold = np.broadcast_to(np.array(config.collision_threshold_nm), residual.shape).copy()

@@ -8,13 +8,14 @@ largest |r|), and the coefficients of the motion-dependent threshold
 small TOML file that carries those coefficients to ``jointguard replay --motion-thresholds``.
 It runs the float observer through ``host_tools.replay`` and holds no observer arithmetic.
 
-Motion-dependent fit, per joint: the collision-free |r_k| against ``[1, |q̇_k|, |τ_m,k|]``,
-least squares with coefficients >= 0 (the shape: how much of the residual grows with speed and
-load, i.e. model error that scales with them), then c0 raised by the largest excess of |r_k|
-over that curve, so the curve envelopes every sample (the analogue of "the largest |r|"), then
-the same margins: contact = 1.3 ×, collision = 1.6 × the envelope's coefficients.  Where the
-arm is slow and lightly loaded this threshold sits well below the fixed one, which is what buys
-detection speed; it is never below the largest collision-free |r| seen at that speed and load.
+Motion-dependent fit, per joint: the envelope ``c0 + c1·|q̇| + c2·|τ_m|`` >= every
+collision-free |r_k| whose mean level over the samples is least — a small linear programme,
+solved on a lattice of (c1, c2) (c0 is then the largest excess of |r| over ``c1·|q̇| + c2·|τ_m|``;
+c1 = c2 = 0, the fixed level, is on the lattice, so the envelope is never higher on average than
+the fixed level) — then the same margins: contact = 1.3 ×, collision = 1.6 × its coefficients.
+Where the arm is slow and lightly loaded this threshold sits below the fixed one, which is what
+buys detection speed; it is never below the largest collision-free |r| seen at that speed and
+load (times the margin).
 """
 
 from __future__ import annotations
@@ -28,26 +29,38 @@ from jointguard.sim.closed_loop import CALIBRATION_MARGINS, thresholds_from_peak
 from jointguard.sim.dynamics import Dynamics
 from jointguard.sim.observer import motion_threshold_nm
 
-from .identify import nonnegative_lstsq
 from .replay import replay
 
 __all__ = ["calibrate_from_logs", "fit_motion_thresholds", "write_motion_thresholds", "read_motion_thresholds"]
 
+#: Lattice size per coefficient of the motion-dependent fit.
+_GRID = 41
 
-def fit_motion_thresholds(residual_nm, velocity_rad_s, motor_torque_nm, margins=CALIBRATION_MARGINS):
+
+def fit_motion_thresholds(residual_nm, velocity_rad_s, motor_torque_nm, margins=CALIBRATION_MARGINS,
+                          grid: int = _GRID):
     """``(contact, collision)`` coefficient arrays (n, 3) from collision-free samples (m, n)
-    (module docstring); c0 is at least 1 % of the largest |r| (a zero level would flag noise)."""
+    (module docstring): per joint the envelope of least mean level on a ``grid`` × ``grid``
+    lattice of (c1, c2), times the margins."""
     r = np.abs(np.asarray(residual_nm, dtype=float))
     v = np.abs(np.asarray(velocity_rad_s, dtype=float))
     tau = np.abs(np.asarray(motor_torque_nm, dtype=float))
     n = r.shape[1]
     envelope = np.zeros((n, 3))
     for j in range(n):
-        a = np.column_stack([np.ones(r.shape[0]), v[:, j], tau[:, j]])
-        c = nonnegative_lstsq(a, r[:, j])
-        excess = float(np.max(r[:, j] - a @ c))
-        c[0] = max(c[0] + max(excess, 0.0), 0.01 * float(r[:, j].max()), 1e-6)
-        envelope[j] = c
+        peak = float(r[:, j].max())
+        c1s = np.linspace(0.0, 2.0 * peak / max(float(v[:, j].max()), 1e-9), grid)
+        c2s = np.linspace(0.0, 2.0 * peak / max(float(tau[:, j].max()), 1e-9), grid)
+        best = (np.inf, peak, 0.0, 0.0)            # (mean level, c0, c1, c2); c1 = c2 = 0 is the fixed level
+        for c1 in c1s:
+            # c0 for every c2 at once: the largest excess of |r| over c1|q̇| + c2|τ_m|
+            excess = r[:, j][:, None] - c1 * v[:, j][:, None] - tau[:, j][:, None] * c2s[None, :]
+            c0 = np.maximum(excess.max(axis=0), 0.01 * peak + 1e-9)
+            mean = c0 + c1 * float(v[:, j].mean()) + c2s * float(tau[:, j].mean())
+            k = int(np.argmin(mean))
+            if mean[k] < best[0]:
+                best = (float(mean[k]), float(c0[k]), float(c1), float(c2s[k]))
+        envelope[j] = best[1:]
     return margins[0] * envelope, margins[1] * envelope
 
 
@@ -89,7 +102,9 @@ def write_motion_thresholds(path, calibration: dict) -> Path:
         contact = [[...], ...]
         collision = [[...], ...]
     """
-    rows = lambda coeffs: "[" + ", ".join("[" + ", ".join(repr(float(x)) for x in c) + "]" for c in coeffs) + "]"  # noqa: E731
+    def rows(coeffs) -> str:
+        return "[" + ", ".join("[" + ", ".join(repr(float(x)) for x in c) + "]" for c in coeffs) + "]"
+
     text = ("# jointguard calibrate --log --motion: r_th,i = c0 + c1*|qd_i| + c2*|tau_m,i| per joint,\n"
             f"# [c0 N m, c1 N m s/rad, c2]; gain {calibration['gain_per_s']} 1/s, friction "
             f"{calibration['friction_kind']}, from {', '.join(calibration['logs'])}\n"

@@ -248,6 +248,15 @@ def _parser() -> argparse.ArgumentParser:
                         help="keep the RTLIL, Verilog, netlist, logs and nextpnr's report here (default: a temporary directory)")
     report.add_argument("--json", action="store_true")
     report.set_defaults(func=_cmd_hdl_report)
+
+    from jointguard.emulate_cli import add_bus_serve_parser, add_emulate_parser
+    from jointguard.protocol_cli import add_bus_load_parser, add_protocol_parser
+    bus = sub.add_parser("bus", help="the CAN bus: a loopback bus server for several processes; its load")
+    bus_sub = bus.add_subparsers(dest="bus_command", required=True)
+    add_bus_serve_parser(bus_sub)
+    add_bus_load_parser(bus_sub)
+    add_emulate_parser(sub)
+    add_protocol_parser(sub)
     return parser
 
 

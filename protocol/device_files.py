@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import io
 import json
+import warnings
 
 import cantools
 from cantools.database.conversion import BaseConversion
@@ -75,7 +76,11 @@ def object_dictionary(profile: DeviceProfile) -> od.ObjectDictionary:
 def eds_text(profile: DeviceProfile) -> str:
     """The EDS of the node (``canopen.import_od`` reads it back)."""
     buffer = io.StringIO()
-    _eds.export_eds(object_dictionary(profile), buffer, file_info=dict(_FILE_INFO))
+    with warnings.catch_warnings():
+        # canopen 2.4's writer calls datetime.utcnow() (deprecated from Python 3.12) even when
+        # every date is given, as here
+        warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"canopen\.")
+        _eds.export_eds(object_dictionary(profile), buffer, file_info=dict(_FILE_INFO))
     return buffer.getvalue()
 
 

@@ -33,8 +33,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-from .messages import (COB_ID_INVALID, COB_ID_NO_RTR, EMCY_BASE, HEARTBEAT_BASE, MODE_CSP, MODE_SEGMENTS,
-                       SDO_RX_BASE, SDO_TX_BASE, SYNC_COB_ID, check_node_id, pdo_node_ids, rpdo_cob_id, tpdo_cob_id)
+from .messages import (COB_ID_NO_RTR, EMCY_BASE, MODE_CSP, MODE_SEGMENTS, SYNC_COB_ID, check_node_id, pdo_node_ids,
+                       rpdo_cob_id, tpdo_cob_id)
 from .registers import DEVICE_ID, RegisterMap, object_of
 
 __all__ = ["ObjectEntry", "PdoLayout", "DeviceProfile", "device_profile", "DATA_TYPES", "DEVICE_TYPE",

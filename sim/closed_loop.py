@@ -104,8 +104,11 @@ class ClosedLoop:
     testbench can drive it too (``jointguard.host_tools.loop_observers``).
     """
 
-    def __init__(self, settings: SimulationSettings, record_analog: bool = False):
+    def __init__(self, settings: SimulationSettings, record_analog: bool = False, open_ended: bool = False):
         self.settings = settings
+        #: With ``open_ended`` the run has no end of its own (:attr:`done` stays False and the
+        #: columns grow): a loop driven from outside, e.g. the emulator on a CAN bus, stops it.
+        self.open_ended = open_ended
         robot = self.robot = settings.robot
         dynamics = self.dynamics = Dynamics(robot)
         scenario = self.scenario = build_scenario(settings.scenario, robot, dynamics, seed=settings.seed,
@@ -158,7 +161,12 @@ class ClosedLoop:
 
     @property
     def done(self) -> bool:
-        return self.k >= self.ticks
+        return not self.open_ended and self.k >= self.ticks
+
+    def _grow(self) -> None:
+        """Double the columns' length (an open-ended run)."""
+        for key, value in self.columns.items():
+            self.columns[key] = np.concatenate([value, np.zeros_like(value)])
 
     def initial_counts(self) -> np.ndarray:
         return self.sensors.read()[1]
@@ -174,6 +182,8 @@ class ClosedLoop:
     def advance(self, out, observer=None) -> None:
         """Record the observer's output ``out``, run the controller and the plant to the next tick."""
         k, t, period = self.k, self.k * self.period, self.period
+        if k >= len(self.columns["t_s"]):
+            self._grow()
         plant, columns, controller = self.plant, self.columns, self.controller
         residual = out.external_torque_nm
         q_meas, qd_est = out.position_rad, out.velocity_rad_s

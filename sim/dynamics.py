@@ -90,9 +90,6 @@ class Dynamics:
         self.mass_nodes = mass
         mdot_qd = g.jvp(self.momentum_nodes, dict(zip(self.q_vars, self.qd_vars)))
         self.bias_nodes = [a - b for a, b in zip(mdot_qd, self.observer_bias_nodes)]
-        names_q = [v.name for v in self.q_vars]
-        names_qd = [v.name for v in self.qd_vars]
-        upper = [mass[i][j] for i in range(n) for j in range(i, n)]
         self._upper_index = [(i, j) for i in range(n) for j in range(i, n)]
         position = {pair: k for k, pair in enumerate(self._upper_index)}
         self._square_index = np.array([[position[min(i, j), max(i, j)] for j in range(n)] for i in range(n)])
@@ -323,7 +320,7 @@ class Dynamics:
         decorated with ``@jit``.  ``layout="batch"`` gives the same functions over ``(B, n)``
         inputs and ``(B, m)`` outputs (``Graph.source``), for evaluating many states in one call.
         """
-        g, n = self.graph, self.n
+        g = self.graph
         names_q = [v.name for v in self.q_vars]
         names_qd = [v.name for v in self.qd_vars]
         upper = [self.mass_nodes[i][j] for i, j in self._upper_index]

@@ -265,6 +265,12 @@ class Plant:
                 out[fault.joint] += fault.offset_v
         return out
 
+    def start_faults(self, onset_s: float) -> None:
+        """Every fault of the plant begins at ``onset_s`` (s) instead of its own onset: a fault
+        placed in the workspace (the emulator's scenarios) begins when the arm gets there."""
+        self.faults = tuple(replace(f, onset_s=float(onset_s)) for f in self.faults)
+        self._faults[:, 2] = float(onset_s)
+
     def step(self, current_command_a) -> None:
         """Advance one step with the drives commanded to ``current_command_a`` (A)."""
         self.advance(current_command_a, 1)

@@ -154,3 +154,25 @@ def test_compiled_plant_reproduces_the_recorded_runs(robot_name, scenario):
     np.testing.assert_allclose(np.abs(residual).sum(axis=0), recorded["sum_abs_residual_nm"], rtol=1e-9)
     np.testing.assert_allclose(residual[detected], recorded["residual_at_detection_nm"], rtol=1e-9)
     np.testing.assert_allclose(result.series["q_true_rad"][-1], recorded["q_final_rad"], rtol=1e-9, atol=1e-12)
+
+
+def test_open_ended_loop_grows_and_matches_a_fixed_run():
+    """``ClosedLoop(open_ended=True)`` (the emulator's) is never done, grows its columns past
+    the scenario's length, and records the same run as a loop of that length, bit for bit."""
+    from jointguard.sim.closed_loop import ClosedLoop, SimulationSettings, simulate
+    from jointguard.sim.observer import MomentumObserver
+    from jointguard.sim.robot import load_robot
+    robot = load_robot("paper-2r")
+    ticks = 4600                                          # past paper-sheet's 4.5 s
+    fixed = simulate(SimulationSettings.for_robot(robot, scenario="paper-sheet", duration_s=ticks / 1000))
+    loop = ClosedLoop(SimulationSettings.for_robot(robot, scenario="paper-sheet"), open_ended=True)
+    observer = MomentumObserver.from_config(robot, loop.dynamics, loop.settings.observer_config)
+    observer.reset(loop.initial_counts())
+    capacity = len(loop.columns["t_s"])
+    for _ in range(ticks):
+        assert not loop.done
+        loop.advance(observer.update(*loop.sample()), observer)
+    assert capacity < ticks <= len(loop.columns["t_s"])
+    series = loop.result().series
+    for name, values in fixed.series.items():
+        assert np.array_equal(series[name], values), name

@@ -24,6 +24,7 @@ from amaranth.sim import Simulator
 from cocotb_support import (SIM_CLOCK_HZ, amaranth_pipeline, count_mismatches, engine_steps, engine_stimulus,
                             flag_plan, model_outputs, observer_program, outputs_as_results, pipeline_stimulus,
                             record_run)
+from configs import config_for
 from jointguard.host_tools import cxxrtl
 from jointguard.host_tools.compiler import compile_observer
 from jointguard.host_tools.control_sim import model_engine_and_control, simulate_engine_and_control
@@ -227,7 +228,7 @@ def test_no_compiler_falls_back_to_amaranth(monkeypatch):
     """CXX names a compiler that does not exist: one warning naming it, then the Amaranth
     simulator, whose results are the bit-exact model's."""
     monkeypatch.setenv("CXX", "/nonexistent/c++")
-    program = compile_observer(load_robot("paper-2r"), PERIOD)
+    program = compile_observer(load_robot("paper-2r"), config_for(load_robot("paper-2r"), PERIOD))
     steps = random_steps(program, 3, seed=4, writes=False)
     with pytest.warns(RuntimeWarning, match=r"cxxrtl: C\+\+ compiler CXX='/nonexistent/c\+\+' not found; using "
                                             r"the Amaranth simulator") as caught:
@@ -254,8 +255,9 @@ def _engine_mismatches(program, steps, got) -> int:
 def test_engine_matches_amaranth_and_bit_exact(robot_name, count, amaranth_count):
     """Random inputs with register writes (accepted and refused), clears and restarts: CXXRTL's
     outputs and register statuses equal the Amaranth simulator's and the bit-exact model's."""
-    program = compile_observer(load_robot(robot_name), PERIOD, friction_kind="stribeck", rest_friction="stiction",
-                               contact_threshold_nm=5.0, collision_threshold_nm=40.0)
+    robot = load_robot(robot_name)
+    program = compile_observer(robot, config_for(robot, PERIOD, friction_kind="stribeck", rest_friction="stiction",
+                                                 contact_threshold_nm=5.0, collision_threshold_nm=40.0))
     steps = random_steps(program, count, seed=11)
     got, info = simulate_engine(program, steps, simulator="cxxrtl")
     assert _engine_mismatches(program, steps, got) == 0

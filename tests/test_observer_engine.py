@@ -111,9 +111,9 @@ def test_register_write_refused_and_state_unchanged():
 
 
 @pytest.mark.parametrize("kind,rest", [("paper", "model"), ("stribeck", "stiction")])
-def test_stop_within_100_cycles_of_the_crossing(kind, rest):
-    """torque_enable falls within 100 cycles (2 µs at 50 MHz) of the residual that crosses the
-    collision threshold being written, with no CPU in the path."""
+def test_stop_two_cycles_after_the_crossing(kind, rest):
+    """torque_enable falls 2 cycles (40 ns at 50 MHz) after the residual that crosses the collision
+    threshold is written, with no CPU in the path (the requirement is 100 cycles, 2 µs)."""
     program = compile_observer(load_robot("paper-2r"), config_for(load_robot("paper-2r"), PERIOD, friction_kind=kind, rest_friction=rest, contact_threshold_nm=0.5, collision_threshold_nm=1.0))
     dut = ObserverEngine(program)
     threshold = program.param("collision_threshold_nm", 1)
@@ -152,7 +152,8 @@ def test_stop_within_100_cycles_of_the_crossing(kind, rest):
     assert "crossed" in events and "stop" in events
     latency = events["stop"] - events["crossed"]
     print(f"stop latency {latency} cycles")
-    assert 0 <= latency <= 100
+    # the documented latency (hdl.observer_engine: the CMP's operand and execute cycles)
+    assert latency == 2
 
 
 @pytest.mark.slow

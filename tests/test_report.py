@@ -2,7 +2,7 @@
 """Tests of host_tools/report.py: reading nextpnr's report, the YoWASP flow on a small design, and
 (slow) the implementation reports of the 2R and UR5 pipelines."""
 
-import time
+import os
 
 import pytest
 from amaranth.back import verilog
@@ -197,10 +197,13 @@ def test_hdl_report_fits_and_meets_50_mhz(tmp_path, name):
 def test_a_tool_past_its_time_limit_is_stopped(tmp_path):
     """A tool still running at its time limit is stopped and reported (router2 can oscillate
     without converging); the error names the tool, the limit and the log."""
-    (tmp_path / "slow_tool.py").write_text("import time\n\ndef run(argv):\n    time.sleep(float(argv[0]))\n")
+    (tmp_path / "slow_tool.py").write_text(
+        "import os, pathlib, time\n\ndef run(argv):\n    pathlib.Path('pid').write_text(str(os.getpid()))\n"
+        "    time.sleep(float(argv[0]))\n")
     log = tmp_path / "slow.log"
-    start = time.perf_counter()
     with pytest.raises(ReportError, match=r"(?s)slow_tool did not finish in 0.5 s \(stopped\); log .*slow.log"):
-        report_module._run_tool("slow_tool", "run", ["30"], tmp_path, log, timeout_s=0.5)
-    assert time.perf_counter() - start < 10
-    assert report_module._run_tool("slow_tool", "run", ["0"], tmp_path, log, timeout_s=20) < 20
+        report_module._run_tool("slow_tool", "run", ["3600"], tmp_path, log, timeout_s=0.5)
+    pid = int((tmp_path / "pid").read_text())
+    with pytest.raises(ProcessLookupError):          # stopped by PID, and reaped: nothing left running
+        os.kill(pid, 0)
+    assert report_module._run_tool("slow_tool", "run", ["0"], tmp_path, log, timeout_s=20) >= 0

@@ -1,0 +1,73 @@
+"""The emulator in real time: real-time factor and lateness at the default SYNC rate.
+
+Run: ``python benchmarks/bench_emulator.py [--duration S] [--robots paper-2r ur5]`` (default 60 s each).
+
+Per robot: the loopback bus server, ``jointguard emulate --realtime --duration S`` in its own
+process, and this process as the master: it waits for the boot-up, starts the node (NMT) and
+sends SYNC at the default SYNC period (object 0x3000 of the generated profile) with python-can's
+``send_periodic``, so that every SYNC's TPDOs go out.  Prints what the emulator reports: the
+real-time factor (simulated / wall seconds), the computing real-time factor (simulated seconds
+per wall second spent in updates, and per CPU second of the emulator's thread), the lateness of
+the updates against the wall clock (p50, p99, p99.9, max) and how often it fell behind (an
+update later than one SYNC period).
+"""
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+import can
+
+from jointguard.host_tools.bus_server import BusServer
+from jointguard.host_tools.protocol_export import robot_device
+from jointguard.protocol.messages import HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID, NmtCommand
+
+
+def run(robot: str, duration_s: float) -> dict:
+    profile = robot_device(robot).profile
+    sync_s = profile.sync_period_updates / profile.update_hz
+    with BusServer(0) as server:
+        master = can.Bus(**server.config)
+        emulator = subprocess.Popen([sys.executable, "-m", "jointguard", "emulate", "--robot", robot, "--realtime",
+                                     "--duration", str(duration_s), "--interface", "remote", "--channel",
+                                     server.config["channel"], "--json"], stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE)
+        while (msg := master.recv(60.0)) is not None and msg.arbitration_id != HEARTBEAT_BASE + profile.node_id:
+            pass
+        master.send(can.Message(arbitration_id=NMT_COB_ID, data=[NmtCommand.START, 0], is_extended_id=False))
+        task = master.send_periodic(can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False), sync_s)
+        start = time.monotonic()
+        received = 0
+        while emulator.poll() is None and time.monotonic() - start < duration_s + 60:
+            if master.recv(0.5) is not None:
+                received += 1
+        task.stop()
+        out, err = emulator.communicate(timeout=60)
+        master.shutdown()
+    if emulator.returncode != 0:
+        raise SystemExit(f"emulator failed: {err.decode()[-2000:]}")
+    summary = json.loads(out)
+    summary["master_received_frames"] = received
+    summary["sync_hz"] = 1 / sync_s
+    return summary
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=60.0, help="simulated (= wall) seconds per robot")
+    parser.add_argument("--robots", nargs="+", default=["paper-2r", "ur5"])
+    args = parser.parse_args()
+    for robot in args.robots:
+        s = run(robot, args.duration)
+        late = s.get("lateness_ms", {})
+        print(f"{robot}: {s['duration_s']:.0f} s at SYNC {s['sync_hz']:.0f} Hz ({s['syncs']} SYNCs, {s['frames_out']} "
+              f"frames out): real-time factor {s.get('real_time_factor')}, computing {s['compute_real_time_factor']}x "
+              f"(wall) / {s['cpu_real_time_factor']}x (CPU of the updates) / {s['process_cpu_real_time_factor']}x "
+              f"(CPU of the process); lateness p50 {late.get('p50')} ms, p99 {late.get('p99')} "
+              f"ms, p99.9 {late.get('p99.9')} ms, max {late.get('max')} ms; fell behind {s['falls_behind']} times", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,302 @@
+"""The CANopen master side of the daemon: bring-up of the node, its heartbeat consumer, the cyclic frames.
+
+Owns :class:`HeartbeatConsumer` (the ``canopen`` package has none: monitoring starts at the
+first heartbeat seen; no heartbeat for ``timeout`` → one ``on_lost`` call, a heartbeat again →
+``on_back``), :class:`CyclicProducer` (the daemon's SYNC — ``canopen``'s ``SyncProducer`` — and
+its own heartbeat, from one timer thread: python-can-remote's periodic tasks cannot be
+modified and die with a bus server restart), :func:`bring_up` and :class:`BringUpError`.
+It talks to the node only through ``canopen`` (SDO, NMT, PDO) and the EDS; it must not know a
+register address (the EDS names the objects).
+
+Bring-up (:func:`bring_up`)
+---------------------------
+1. The node answers an SDO upload of 0x1000 (else: "node N does not answer").
+2. Its NMT state (last heartbeat) and statusword decide: a node already operational with
+   operation enabled is *resynchronized* (nothing that moves the arm is sent: no NMT command, no
+   controlword, no segment; only configured values that differ are written); otherwise a fresh
+   bring-up.
+3. Heartbeats (0x1017 the node's period; 0x1016 the node's consumer of the daemon: master
+   node-ID << 16 | timeout ms), SYNC period (0x3000), telemetry divider (transmission type of
+   every SYNC TPDO), then every configured value, each read back and compared.  A refusal
+   (SDO abort) or a different read-back raises :class:`BringUpError` naming the object, the
+   value and the abort code; nothing after it is written.
+4. The PDO mappings are read from the node (``node.tpdo.read()``, ``node.rpdo.read()``).
+5. Fresh: NMT start, mode 7 (segments), CiA 402 shutdown → switch on → enable operation
+   (fault reset first if the node is in fault), each transition checked on the statusword.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import canopen
+from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
+
+from jointguard.protocol.messages import (HEARTBEAT_BASE, MODE_SEGMENTS, STATE_STATUS_BITS, Cia402Command,
+                                          Cia402State, NmtCommand, NmtState, SdoAbort)
+
+__all__ = ["BringUpError", "HeartbeatConsumer", "CyclicProducer", "BringUpResult", "bring_up", "state_of_statusword",
+           "abort_text", "sdo_write_checked"]
+
+log = logging.getLogger("jointguard.daemon")
+
+#: CiA 402 statusword masks: states 0, 1, 6, 7 are told apart by bits 0-3 and 6, the others by 0-3, 5, 6.
+_MASK_SHORT, _MASK_LONG = 0x4F, 0x6F
+
+
+class BringUpError(RuntimeError):
+    """Bring-up (or a configuration write) stopped: one line naming the object, value and abort."""
+
+
+def abort_text(code: int) -> str:
+    try:
+        return f"0x{code:08X} ({SdoAbort(code).name.lower()})"
+    except ValueError:
+        return f"0x{code:08X}"
+
+
+def state_of_statusword(word: int) -> Cia402State:
+    """The CiA 402 power state a statusword shows (``protocol.messages.STATE_STATUS_BITS``)."""
+    for state in Cia402State:
+        bits = STATE_STATUS_BITS[state]
+        mask = _MASK_SHORT if state in (Cia402State.NOT_READY_TO_SWITCH_ON, Cia402State.SWITCH_ON_DISABLED,
+                                        Cia402State.FAULT_REACTION_ACTIVE, Cia402State.FAULT) else _MASK_LONG
+        if word & mask == bits & mask:
+            return state
+    raise ValueError(f"statusword 0x{word:04X}: no CiA 402 state")
+
+
+class HeartbeatConsumer:
+    """Consumer of the node's heartbeat (module docstring).  ``check()`` is called by the
+    daemon's supervision loop (every few ms); callbacks run in that thread."""
+
+    def __init__(self, network: canopen.Network, node_id: int, timeout_s: float, on_lost, on_back):
+        self.node_id, self.timeout_s = node_id, timeout_s
+        self.on_lost, self.on_back = on_lost, on_back
+        self.last_seen: float | None = None
+        self.state: NmtState | None = None
+        self.lost = False
+        self.boot_ups = 0
+        self._back_pending = False
+        self._lock = threading.Lock()
+        network.subscribe(HEARTBEAT_BASE + node_id, self._on_heartbeat)
+
+    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if not data:
+            return
+        with self._lock:
+            self.last_seen = time.monotonic()
+            try:
+                self.state = NmtState(data[0] & 0x7F)
+            except ValueError:
+                self.state = None
+            if data[0] == NmtState.BOOT_UP:
+                self.boot_ups += 1
+            if self.lost:
+                self.lost = False
+                self._back_pending = True
+
+    def wait_first(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while self.last_seen is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        return self.last_seen is not None
+
+    def check(self) -> None:
+        with self._lock:
+            back, self._back_pending = self._back_pending, False
+            expired = (self.last_seen is not None and not self.lost
+                       and time.monotonic() - self.last_seen > self.timeout_s)
+            if expired:
+                self.lost = True
+            silent_s = None if self.last_seen is None else time.monotonic() - self.last_seen
+        if back:
+            self.on_back()
+        if expired:
+            self.on_lost(silent_s)
+
+
+class CyclicProducer:
+    """SYNC every ``sync_period_s`` and the daemon's heartbeat (NMT state operational) every
+    ``heartbeat_s``, on absolute deadlines from one thread; ``sync_count`` SYNCs sent.
+    A send that fails (bus gone) is counted in ``send_errors`` and retried at the next period."""
+
+    def __init__(self, network: canopen.Network, master_id: int, sync_period_s: float, heartbeat_s: float):
+        self.network, self.master_id = network, master_id
+        self.sync_period_s, self.heartbeat_s = sync_period_s, heartbeat_s
+        self.sync_enabled = False
+        self.sync_count = 0
+        self.send_errors = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="jointguard-cyclic", daemon=True)
+
+    def start(self) -> "CyclicProducer":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+
+    def _send(self, fn) -> None:
+        try:
+            fn()
+        except Exception:                          # the bus is gone: supervision reconnects
+            self.send_errors += 1
+
+    def _run(self) -> None:
+        now = time.monotonic()
+        next_sync, next_beat = now + self.sync_period_s, now
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_beat:
+                self._send(lambda: self.network.send_message(HEARTBEAT_BASE + self.master_id,
+                                                             bytes([NmtState.OPERATIONAL])))
+                next_beat += self.heartbeat_s
+                if next_beat < now:
+                    next_beat = now + self.heartbeat_s
+            if now >= next_sync:
+                if self.sync_enabled:
+                    self._send(self.network.sync.transmit)
+                    self.sync_count += 1
+                next_sync += self.sync_period_s
+                if next_sync < now - 10 * self.sync_period_s:   # far behind (suspended): do not burst
+                    next_sync = now + self.sync_period_s
+            wait = min(next_sync, next_beat) - time.monotonic()
+            if wait > 0:
+                self._stop.wait(wait)
+
+
+def _label(var) -> str:
+    return f"{var.name} (0x{var.index:04X} sub {var.subindex})"
+
+
+def sdo_write_checked(node: canopen.RemoteNode, index: int, subindex: int, raw: int, what: str = "") -> None:
+    """Write ``raw`` and read it back; :class:`BringUpError` on an abort or a different value."""
+    var = _sdo_var(node, index, subindex)
+    name = _label(var.od)
+    try:
+        var.raw = raw
+    except SdoAbortedError as exc:
+        raise BringUpError(f"{what + ': ' if what else ''}{name} = {raw} refused by the node: abort "
+                           f"{abort_text(exc.code)}") from None
+    except SdoCommunicationError as exc:
+        raise BringUpError(f"{what + ': ' if what else ''}{name} = {raw}: no SDO answer ({exc})") from None
+    try:
+        back = var.raw
+    except (SdoAbortedError, SdoCommunicationError) as exc:
+        raise BringUpError(f"{what + ': ' if what else ''}{name}: read-back failed ({exc})") from None
+    if back != raw:
+        raise BringUpError(f"{what + ': ' if what else ''}{name} = {raw} written, {back} read back")
+
+
+def _sdo_var(node, index: int, subindex: int = 0):
+    obj = node.sdo[index]
+    return obj if isinstance(obj, canopen.sdo.base.SdoVariable) else obj[subindex]
+
+
+def _read(node, index, subindex=0):
+    var = _sdo_var(node, index, subindex)
+    try:
+        return var.raw
+    except SdoAbortedError as exc:
+        raise BringUpError(f"read {_label(var.od)}: abort {abort_text(exc.code)}") from None
+    except SdoCommunicationError as exc:
+        raise BringUpError(f"read {_label(var.od)}: no SDO answer ({exc})") from None
+
+
+@dataclass
+class BringUpResult:
+    """What bring-up found and did: ``resynchronized`` (the node was running), the statusword,
+    the values written (``key → raw``) and skipped as already equal, the SYNC period (µs, 0x1006)."""
+
+    resynchronized: bool
+    statusword: int
+    written: dict
+    unchanged: dict
+    sync_period_us: int
+    mode: int
+
+
+def _planned_writes(config):
+    """(what, index, sub, raw) in bring-up order."""
+    out = [("heartbeat.node_period_ms", 0x1017, 0, config.node_heartbeat_ms),
+           ("heartbeat.daemon_timeout_ms", 0x1016, 1, config.master_id << 16 | config.daemon_heartbeat_timeout_ms),
+           ("telemetry.sync_period_updates", 0x3000, 0, config.sync_period_updates)]
+    for index in sorted(i for i in config.od.indices if 0x1800 <= i < 0x1A00):
+        obj = config.od[index]
+        sub = obj[2] if 2 in obj.subindices else None
+        if sub is not None and sub.writable:
+            out.append(("telemetry.divider", index, 2, config.telemetry_divider))
+    out += [(v.key, v.index, v.subindex, v.raw) for v in config.node_values]
+    return out
+
+
+def _transition(node, command: int, expected: Cia402State, timeout_s: float = 1.0) -> int:
+    node.sdo[0x6040].raw = command
+    deadline = time.monotonic() + timeout_s
+    while True:
+        word = _read(node, 0x6041)
+        if state_of_statusword(word) == expected:
+            return word
+        if time.monotonic() > deadline:
+            raise BringUpError(f"controlword 0x{command:02X}: the node stays in "
+                               f"{state_of_statusword(word).name.lower()} (statusword 0x{word:04X}); expected "
+                               f"{expected.name.lower()}")
+        time.sleep(0.01)
+
+
+def enable_operation(node) -> int:
+    """CiA 402 to operation enabled from wherever the node is; the final statusword."""
+    word = _read(node, 0x6041)
+    state = state_of_statusword(word)
+    if state in (Cia402State.FAULT, Cia402State.FAULT_REACTION_ACTIVE, Cia402State.QUICK_STOP_ACTIVE):
+        if state == Cia402State.QUICK_STOP_ACTIVE:
+            node.sdo[0x6040].raw = Cia402Command.DISABLE_VOLTAGE
+        else:
+            node.sdo[0x6040].raw = 0x00                     # fault reset acts on a rising bit 7
+            _transition(node, Cia402Command.FAULT_RESET, Cia402State.SWITCH_ON_DISABLED)
+    if state_of_statusword(_read(node, 0x6041)) != Cia402State.OPERATION_ENABLED:
+        _transition(node, Cia402Command.SHUTDOWN, Cia402State.READY_TO_SWITCH_ON)
+        _transition(node, Cia402Command.SWITCH_ON, Cia402State.SWITCHED_ON)
+        word = _transition(node, Cia402Command.ENABLE_OPERATION, Cia402State.OPERATION_ENABLED)
+    return _read(node, 0x6041)
+
+
+def bring_up(network: canopen.Network, node: canopen.RemoteNode, config, heartbeat: HeartbeatConsumer,
+             on_write=None) -> BringUpResult:
+    """Bring the node up or resynchronize with it (module docstring).  ``on_write(key, raw)``
+    is called after each verified write (the event log)."""
+    try:
+        node.sdo[0x1000].raw
+    except SdoCommunicationError:
+        raise BringUpError(f"node {config.node_id} does not answer SDO (0x1000 device type) on "
+                           f"{config.bus.get('interface')} {config.bus.get('channel')}") from None
+    heartbeat.wait_first(max(0.05, 3 * config.node_heartbeat_ms / 1000))
+    word = _read(node, 0x6041)
+    running = (heartbeat.state == NmtState.OPERATIONAL
+               and state_of_statusword(word) == Cia402State.OPERATION_ENABLED)
+    written, unchanged = {}, {}
+    for what, index, sub, raw in _planned_writes(config):
+        if running and _read(node, index, sub) == raw:
+            unchanged[what] = raw
+            continue
+        sdo_write_checked(node, index, sub, raw, what)
+        written[what if what not in written else f"{what}@0x{index:04X}"] = raw
+        if on_write:
+            on_write(what, index, sub, raw)
+    node.tpdo.read(from_od=False)
+    node.rpdo.read(from_od=False)
+    sync_us = _read(node, 0x1006)
+    mode = _read(node, 0x6060)
+    if not running:
+        node.nmt.send_command(NmtCommand.START)
+        if mode != MODE_SEGMENTS:
+            sdo_write_checked(node, 0x6060, 0, MODE_SEGMENTS, "mode of operation")
+            mode = MODE_SEGMENTS
+        word = enable_operation(node)
+    return BringUpResult(running, word, written, unchanged, sync_us, mode)

@@ -1,0 +1,598 @@
+"""The daemon: the node brought up, watched, moved and logged; its reactions; its supervision.
+
+Owns :class:`JointGuardDaemon` (``jointguard daemon --config FILE.toml``) and :data:`STATES`.
+It composes ``daemon.master`` (bring-up, heartbeats, SYNC), ``daemon.telemetry`` (TPDOs),
+``daemon.logs``, ``daemon.motion``, ``daemon.notify`` and ``daemon.control`` (the socket).
+It talks to the node only through the bus (``canopen``) and the EDS.
+
+Reactions (per level, ``[reactions]`` of the config)
+----------------------------------------------------
+The FPGA performs its reaction (``stop``, ``zero-g``, ``reflex``, ``cut-torque``) at once, in
+hardware; the event TPDO reaches the daemon, which stops streaming motion and then runs its
+own part, in a worker thread (the notifier thread only queues the event):
+
+- ``none``: the event is reported (event log, MCAP, status), nothing is sent.
+- ``hold``: the FPGA's reaction stays; moves are refused until ``ctl reset``.
+- ``backoff``: ``reaction_reset`` (the FPGA leaves its reaction and holds the measured
+  position), then one segment to the point ``backoff_rad`` back along the path the arm came
+  (the daemon records the measured path of every move); then hold until ``ctl reset``.
+- ``admittance``: ``reaction_reset``, mode 8 (CSP), then every SYNC a setpoint
+  q_d ← q_d + T·K_A·r̂ (rate limited to ``admittance_speed_limit_rad_s``) until ``ctl reset``.
+
+Reaction latency: from the event frame's timestamp to the daemon's first reaction frame (both
+on the bus's clock, the bus log has both) — kept in ``latencies_s``.
+
+Supervision: a node heartbeat older than ``heartbeat.node_timeout_ms`` → state ``fault``
+(a line on stderr, an event, ``STATUS=``); a failed send or a dead notifier (bus server gone) →
+``disconnected``, reconnection every second, then the bring-up again (which resynchronizes
+with a running node: nothing that moves the arm is sent).  ``ctl reset`` leaves ``fault``.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import queue
+import statistics
+import sys
+import threading
+import time
+
+import can
+import canopen
+
+from jointguard.can_bus import describe
+from jointguard.protocol.messages import MODE_CSP, MODE_SEGMENTS, Cia402Command, EmcyCode
+from jointguard.protocol.registers import REACTION_NAMES
+
+from .config import DaemonConfig
+from .logs import RunLogs
+from .master import (BringUpError, CyclicProducer, HeartbeatConsumer, bring_up, enable_operation, sdo_write_checked,
+                     state_of_statusword)
+from .motion import MotionError, Segment, backoff_target, plan_move, read_waypoints
+from .notify import Notifier, watchdog_interval_s
+from .telemetry import CollisionEvent, JointSample, Telemetry
+
+__all__ = ["JointGuardDaemon", "STATES", "DaemonError"]
+
+log = logging.getLogger("jointguard.daemon")
+
+#: The daemon's states.
+STATES = ("starting", "ready", "moving", "reacting", "holding", "admittance", "fault", "disconnected", "stopping")
+_PATH_POINTS = 20_000
+
+
+class DaemonError(RuntimeError):
+    """A request the daemon refuses now (one line)."""
+
+
+class _LoggedNetwork(canopen.Network):
+    """A ``canopen.Network`` whose sent frames also go to the bus log (python-can interfaces
+    do not receive their own frames by default) and mark the first reaction frame."""
+
+    def __init__(self, owner: "JointGuardDaemon"):
+        super().__init__()
+        self.owner = owner
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        super().send_message(can_id, data, remote)
+        now = time.time()
+        self.owner._sent(can.Message(timestamp=now, arbitration_id=can_id, data=bytes(data), is_extended_id=can_id > 0x7FF,
+                                     is_remote_frame=remote, is_rx=False))
+
+
+class _LockedListener(can.Listener):
+    """Frames from the notifier thread and from the senders into one writer, serialized."""
+
+    def __init__(self, writer: can.Listener):
+        self.writer = writer
+        self.lock = threading.Lock()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        with self.lock:
+            self.writer.on_message_received(msg)
+
+    def stop(self) -> None:
+        with self.lock:
+            self.writer.stop()
+
+
+class JointGuardDaemon:
+    """The daemon (module docstring).  ``start()`` brings the node up (raises
+    :class:`BringUpError`); ``run()`` supervises until ``request_stop()``; ``close()`` stops
+    everything and finishes every log."""
+
+    def __init__(self, config: DaemonConfig, *, notifier: Notifier | None = None, err=sys.stderr):
+        self.config = config
+        self.err = err
+        self.notifier = notifier or Notifier()
+        self.state = "starting"
+        self.state_detail = ""
+        self.last_event: dict | None = None
+        self.latencies_s: list = []
+        self.thresholds: dict = {}
+        self.bringup = None
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._closed = False
+        self._events: queue.Queue = queue.Queue()
+        self._pending_event: CollisionEvent | None = None
+        self._reaction_thread: threading.Thread | None = None
+        self._motion_thread: threading.Thread | None = None
+        self._motion_abort = threading.Event()
+        self._path = collections.deque(maxlen=_PATH_POINTS)
+        self._recording_path = False
+        self._admittance_target: list | None = None
+        self._reconnect_at = 0.0
+        self.logs = RunLogs(config.log_dir, config.bus_log_format, config.bus_log_max_bytes, config.mcap)
+        self.events = self.logs.events
+        self._bus_log = _LockedListener(self.logs.bus_listener)
+        self.network = _LoggedNetwork(self)
+        self.network.listeners.append(self._bus_log)
+        self.node = canopen.RemoteNode(config.node_id, config.od)
+        self.network.add_node(self.node)
+        self.telemetry = Telemetry(config.n_joints, config.counts_per_rad, self._on_sample, self._on_event)
+        self.heartbeat = HeartbeatConsumer(self.network, config.node_id, config.node_heartbeat_timeout_ms / 1000,
+                                           self._on_heartbeat_lost, self._on_heartbeat_back)
+        self.cyclic = CyclicProducer(self.network, config.master_id, config.sync_period_s,
+                                     config.daemon_heartbeat_ms / 1000)
+        self._send_errors_seen = 0
+        self._watchdog_s = watchdog_interval_s()
+        self._next_watchdog = 0.0
+        self.control = None
+
+    # ------------------------------------------------------------------ events and state
+    def _event(self, kind: str, **fields) -> dict:
+        record = self.events.write(kind, **fields)
+        return record
+
+    def _set_state(self, state: str, detail: str = "") -> None:
+        with self._lock:
+            if state == self.state and detail == self.state_detail:
+                return
+            previous, self.state, self.state_detail = self.state, state, detail
+        self._event("state", state=state, previous=previous, detail=detail)
+        self.notifier.status(f"{state}{': ' + detail if detail else ''}")
+
+    def _say(self, line: str) -> None:
+        print(f"jointguard daemon: {line}", file=self.err, flush=True)
+
+    def _sent(self, msg: can.Message) -> None:
+        self._bus_log.on_message_received(msg)
+        event = self._pending_event
+        if event is not None and threading.current_thread() is self._reaction_thread:
+            self._pending_event = None
+            self.latencies_s.append(msg.timestamp - event.frame_time)
+
+    # ------------------------------------------------------------------ start
+    def start(self) -> "JointGuardDaemon":
+        c = self.config
+        self._event("configuration", file=str(c.path), bus=describe(c.bus), node_id=c.node_id, eds=str(c.eds_path),
+                    values={v.key: {"value": v.value, "raw": v.raw, "unit": v.unit,
+                                    "object": f"0x{v.index:04X}:{v.subindex}"} for v in c.node_values},
+                    reactions={k: vars(r) for k, r in c.reactions.items()}, sync_period_updates=c.sync_period_updates)
+        try:
+            self.network.connect(**c.bus)
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            raise BringUpError(f"cannot open the CAN bus ({describe(c.bus)}): {' '.join(str(exc).split())}") from None
+        self.cyclic.start()
+        self._bring_up()
+        from .control import ControlServer
+        self.control = ControlServer(c.socket_path, self).start()
+        self._reaction_thread = threading.Thread(target=self._reaction_worker, name="jointguard-reaction", daemon=True)
+        self._reaction_thread.start()
+        self.notifier.ready(f"{self.state}: node {c.node_id} on {describe(c.bus)}")
+        self._say(f"ready: node {c.node_id} {'resynchronized' if self.bringup.resynchronized else 'brought up'} "
+                  f"on {describe(c.bus)}; control socket {c.socket_path}")
+        return self
+
+    def _bring_up(self) -> None:
+        c = self.config
+        result = bring_up(self.network, self.node, c, self.heartbeat,
+                          on_write=lambda key, index, sub, raw: None)
+        self.bringup = result
+        self._event("bring_up", resynchronized=result.resynchronized, statusword=result.statusword,
+                    written=result.written, unchanged=result.unchanged, sync_period_us=result.sync_period_us)
+        if result.sync_period_us:
+            self.cyclic.sync_period_s = result.sync_period_us / 1e6
+        for cob in self.telemetry.configure(self.node.tpdo.map.values()):
+            self.network.subscribe(cob, self.telemetry.on_frame)
+        self.network.subscribe(0x80 + c.node_id, self._on_emcy)
+        self._read_thresholds()
+        self.cyclic.sync_enabled = True
+        word = result.statusword
+        if word >> 8 & 1:
+            reaction = self._read_object("reaction")
+            self._set_state("holding", f"the node's {REACTION_NAMES[reaction] if reaction < len(REACTION_NAMES) else reaction} "
+                                       "reaction is active (ctl reset)")
+        else:
+            self._set_state("ready")
+
+    def _od_var(self, name: str, joint: int | None = None):
+        for obj in self.config.od.values():
+            if obj.name == name:
+                if isinstance(obj, canopen.objectdictionary.ODVariable):
+                    return obj
+                return obj[joint + 1]
+        raise KeyError(f"object {name!r} not in {self.config.eds_path.name}")
+
+    def _read_object(self, name: str, joint: int | None = None) -> int:
+        var = self._od_var(name, joint)
+        sdo = self.node.sdo[var.index]
+        return (sdo if isinstance(sdo, canopen.sdo.base.SdoVariable) else sdo[var.subindex]).raw
+
+    def _write_object(self, name: str, raw: int, joint: int | None = None, verify: bool = True) -> None:
+        var = self._od_var(name, joint)
+        if verify and var.readable:
+            sdo_write_checked(self.node, var.index, var.subindex, raw, name)
+        else:
+            sdo = self.node.sdo[var.index]
+            (sdo if isinstance(sdo, canopen.sdo.base.SdoVariable) else sdo[var.subindex]).raw = raw
+
+    def _read_thresholds(self) -> None:
+        for name in ("contact_threshold_nm", "collision_threshold_nm"):
+            values = []
+            for j in range(self.config.n_joints):
+                var = self._od_var(name, j)
+                values.append(self._read_object(name, j) * (var.factor or 1))
+            self.thresholds[name] = values
+
+    # ------------------------------------------------------------------ bus callbacks (notifier thread)
+    def _on_sample(self, sample: JointSample) -> None:
+        if self._recording_path:
+            self._path.append(tuple(sample.position_rad))
+        if self.logs.signals is not None:
+            self.logs.signals.write("/joints", {
+                "time": sample.time, "sync": sample.sync, "position_rad": sample.position_rad,
+                "position_counts": sample.position_counts, "velocity_rad_s": sample.velocity_rad_s,
+                "current_a": sample.current_a, "residual_nm": sample.residual_nm,
+                "contact_threshold_nm": self.thresholds.get("contact_threshold_nm", []),
+                "collision_threshold_nm": self.thresholds.get("collision_threshold_nm", []),
+                "sensor_flags": sample.sensor_flags, "statusword": sample.statusword,
+                "contact_mask": sample.contact_mask, "collision_mask": sample.collision_mask,
+                "reaction": sample.reaction_name, "reaction_level": sample.reaction_level_name}, sample.time)
+        if self.state == "admittance" and self._admittance_target is not None:
+            self._admittance_step(sample)
+
+    def _on_event(self, event: CollisionEvent) -> None:
+        self._events.put(event)
+
+    def _on_emcy(self, can_id: int, data, timestamp: float) -> None:
+        data = bytes(data)
+        if len(data) < 3:
+            return
+        code = int.from_bytes(data[:2], "little")
+        try:
+            name = EmcyCode(code).name.lower()
+        except ValueError:
+            name = f"0x{code:04X}"
+        record = self._event("emcy", code=f"0x{code:04X}", name=name, error_register=data[2], vendor=data[3:].hex())
+        self.last_event = record
+        if code == EmcyCode.HEARTBEAT_LOST:
+            self._say(f"FAULT: the node lost the daemon's heartbeat (EMCY 0x{code:04X}); its fault reaction runs")
+
+    def _on_heartbeat_lost(self, silent_s: float) -> None:
+        timeout = self.config.node_heartbeat_timeout_ms
+        detail = f"node {self.config.node_id} heartbeat lost: none for {silent_s * 1000:.0f} ms (timeout {timeout} ms)"
+        self._motion_abort.set()
+        self._set_state("fault", detail)
+        self.last_event = self._event("fault", reason="node_heartbeat_lost", silent_ms=round(silent_s * 1000),
+                                      timeout_ms=timeout)
+        self._say(f"FAULT: {detail}")
+
+    def _on_heartbeat_back(self) -> None:
+        self._event("node_heartbeat_back", node_id=self.config.node_id)
+        self._say(f"node {self.config.node_id} heartbeat back (state stays fault until ctl reset)")
+
+    # ------------------------------------------------------------------ reactions
+    def _reaction_worker(self) -> None:
+        while not self._stop.is_set():
+            try:
+                event = self._events.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                self._react(event)
+            except Exception as exc:                 # an SDO refusal or timeout: report, keep the worker
+                self._say(f"reaction to the {event.level_name} event failed: {exc}")
+                self._event("reaction_failed", level=event.level_name, error=str(exc))
+
+    def _react(self, event: CollisionEvent) -> None:
+        level = event.level_name
+        plan = self.config.reactions.get(level)
+        record = self._event("collision" if level == "collision" else "contact", level=level, mask=event.mask,
+                             joints=event.joints(), joint=event.joint, fpga_timestamp=event.fpga_timestamp,
+                             frame_time=event.frame_time, fpga_reaction=plan.fpga if plan else None,
+                             daemon_reaction=plan.daemon if plan else None)
+        self.last_event = record
+        if plan is None or plan.daemon == "none" or self.state in ("fault", "disconnected"):
+            return
+        if self.state in ("holding", "admittance", "reacting") and level != "collision":
+            return
+        self._motion_abort.set()
+        self._set_state("reacting", f"{level} on joints {event.joints()}: {plan.fpga} then {plan.daemon}")
+        if plan.daemon == "hold":
+            self._set_state("holding", f"{level}: {plan.fpga} (ctl reset to resume)")
+            return
+        self._pending_event = event              # the next frame this thread sends is the first reaction frame
+        self._write_object("reaction_reset", 1, verify=False)
+        self._pending_event = None
+        self._wait_reaction_left()
+        if plan.daemon == "backoff":
+            self._backoff()
+            self._set_state("holding", f"{level}: backed off {self.config.backoff_rad:g} rad (ctl reset to resume)")
+        elif plan.daemon == "admittance":
+            self._start_admittance()
+
+    def _wait_reaction_left(self, timeout_s: float = 1.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if not self._read_object("statusword") >> 8 & 1:
+                return
+            time.sleep(0.002)
+        raise DaemonError("the node did not leave its reaction after reaction_reset")
+
+    def _backoff(self) -> None:
+        path = list(self._path)
+        target = backoff_target(path, self.config.backoff_rad)
+        self._recording_path = False
+        if target is None:
+            self._event("backoff", skipped="no recorded path")
+            return
+        segment = self._plan_from_here(target)
+        self._event("backoff", target_rad=target, duration_updates=segment.duration_updates)
+        self._send_segment(segment)
+        self._wait_updates(segment.duration_updates, self._stop)
+
+    def _start_admittance(self) -> None:
+        sample = self.telemetry.latest
+        self._write_object("modes_of_operation", MODE_CSP)
+        self._admittance_target = list(sample.position_counts) if sample else [0] * self.config.n_joints
+        self._set_state("admittance", "q̇_d = K_A·r̂ in CSP (ctl reset to leave)")
+
+    def _admittance_step(self, sample: JointSample) -> None:
+        c = self.config
+        period = c.sync_period_s * c.telemetry_divider
+        targets = []
+        for j, (q, r) in enumerate(zip(self._admittance_target, sample.residual_nm)):
+            speed = max(-c.admittance_speed_limit_rad_s, min(c.admittance_speed_limit_rad_s, c.admittance_gain[j] * r))
+            targets.append(q + round(speed * period * c.counts_per_rad[j]))
+        self._admittance_target = targets
+        try:
+            self._send_csp(targets)
+        except Exception as exc:               # the bus went away: supervision reconnects
+            log.debug("CSP setpoint not sent: %s", exc)
+
+    def _send_csp(self, targets) -> None:
+        for pdo in self.node.rpdo.map.values():
+            if not pdo.enabled or pdo.trans_type is None or pdo.trans_type > 240:
+                continue
+            for var in pdo.map:
+                var.raw = targets[var.od.subindex - 1]
+            pdo.transmit()
+
+    # ------------------------------------------------------------------ motion
+    def _plan_from_here(self, target_rad) -> Segment:
+        sample = self.telemetry.latest
+        if sample is None:
+            raise DaemonError("no telemetry from the node yet; expected SYNC TPDOs")
+        c = self.config
+        return plan_move(sample.position_counts, target_rad, c.counts_per_rad, c.velocity_limit_rad_s,
+                         c.acceleration_limit_rad_s2, c.update_hz, self._od_var("segment_duration", 0).max)
+
+    def _send_segment(self, segment: Segment) -> None:
+        segment_pdos = [p for p in self.node.rpdo.map.values() if p.enabled and p.trans_type is not None
+                        and p.trans_type > 240]
+        for pdo in segment_pdos:
+            joint = pdo.map[0].od.subindex - 1
+            for var in pdo.map:
+                name = var.name.split(".")[0]
+                var.raw = segment.targets_counts[joint] if name == "segment_target" else segment.duration_updates
+            pdo.transmit()
+        status = self._read_object("segment_status")
+        if status:
+            raise DaemonError(f"the node refused the segment to {list(segment.targets_counts)} counts in "
+                              f"{segment.duration_updates} updates (segment_status {status})")
+
+    def _wait_updates(self, updates: int, abort: threading.Event) -> bool:
+        """Until the node has run ``updates`` updates (counted in telemetry sets); False if aborted."""
+        c = self.config
+        per_sample = c.sync_period_updates * c.telemetry_divider
+        start = self.telemetry.sample_count
+        needed = math.ceil(updates / per_sample) + 1
+        while self.telemetry.sample_count - start < needed:
+            if abort.wait(0.005) or self._stop.is_set():
+                return False
+        return True
+
+    def move(self, targets_rad=None, waypoints_file=None) -> dict:
+        """Start a move (one target or a waypoint file); returns the plan.  Refused while
+        reacting, holding, in fault or moving."""
+        with self._lock:
+            if self.state != "ready":
+                raise DaemonError(f"move refused: the daemon is {self.state}"
+                                  + (f" ({self.state_detail})" if self.state_detail else "") + "; expected ready")
+            n = self.config.n_joints
+            waypoints = read_waypoints(waypoints_file, n) if waypoints_file else [list(targets_rad)]
+            if any(len(w) != n for w in waypoints):
+                raise MotionError(f"move target has {len(waypoints[0])} joint positions; expected {n}")
+            first = self._plan_from_here(waypoints[0])
+            self._motion_abort.clear()
+            self._path.clear()
+            self._recording_path = True
+            self.state = "moving"
+        self._event("move", waypoints_rad=waypoints, first_duration_updates=first.duration_updates)
+        self.notifier.status(f"moving to {waypoints[-1]}")
+        self._motion_thread = threading.Thread(target=self._run_motion, args=(waypoints,), name="jointguard-motion",
+                                               daemon=True)
+        self._motion_thread.start()
+        return {"waypoints_rad": waypoints, "first_duration_s": first.duration_s(self.config.update_hz)}
+
+    def _run_motion(self, waypoints) -> None:
+        c = self.config
+        try:
+            start = list(self.telemetry.latest.position_counts)
+            for waypoint in waypoints:
+                segment = plan_move(start, waypoint, c.counts_per_rad, c.velocity_limit_rad_s,
+                                    c.acceleration_limit_rad_s2, c.update_hz, self._od_var("segment_duration", 0).max)
+                if self._motion_abort.is_set():
+                    return
+                self._send_segment(segment)
+                if not self._wait_updates(segment.duration_updates, self._motion_abort):
+                    return
+                start = list(segment.targets_counts)
+            self._event("move_done", position_rad=self.telemetry.latest.position_rad)
+        except Exception as exc:
+            self._say(f"move stopped: {exc}")
+            self._event("move_failed", error=str(exc))
+        finally:
+            with self._lock:
+                if self.state == "moving":
+                    self.state = "ready"
+                    self._event("state", state="ready", previous="moving", detail="")
+
+    def stop_motion(self) -> dict:
+        """``ctl stop``: abort the daemon's motion and quick-stop the drive (CiA 402)."""
+        self._motion_abort.set()
+        self.node.sdo[0x6040].raw = Cia402Command.QUICK_STOP
+        self._set_state("holding", "quick stop (ctl stop; ctl reset to resume)")
+        return {"state": self.state}
+
+    def reset(self) -> dict:
+        """``ctl reset``: clear the latched flags, leave the FPGA's reaction and any fault,
+        back to segments and operation enabled; the daemon is ready again."""
+        self._motion_abort.set()
+        self._admittance_target = None
+        if self.heartbeat.lost:
+            raise DaemonError(f"reset refused: node {self.config.node_id} sends no heartbeat")
+        self._write_object("clear_flags", 1, verify=False)
+        if self._read_object("statusword") >> 8 & 1:
+            self._write_object("reaction_reset", 1, verify=False)
+        if self._read_object("modes_of_operation") != MODE_SEGMENTS:
+            self._write_object("modes_of_operation", MODE_SEGMENTS)
+        word = enable_operation(self.node)
+        self._path.clear()
+        self._set_state("ready")
+        self._event("reset", statusword=word)
+        return {"state": self.state, "statusword": word}
+
+    def set_reaction(self, level: str, fpga: str | None = None, daemon: str | None = None) -> dict:
+        """``ctl reaction LEVEL --fpga R --daemon D``: written to the node and read back."""
+        from .config import DAEMON_REACTIONS, ReactionPlan
+        if level not in self.config.reactions:
+            raise DaemonError(f"reaction level {level!r}; expected one of {', '.join(self.config.reactions)}")
+        plan = self.config.reactions[level]
+        if fpga is not None:
+            if fpga not in REACTION_NAMES:
+                raise DaemonError(f"fpga reaction {fpga!r}; expected one of {', '.join(REACTION_NAMES)}")
+            self._write_object(f"{level}_reaction", REACTION_NAMES.index(fpga))
+        if daemon is not None:
+            if daemon not in DAEMON_REACTIONS:
+                raise DaemonError(f"daemon reaction {daemon!r}; expected one of {', '.join(DAEMON_REACTIONS)}")
+            if daemon == "admittance" and not self.config.csp_supported:
+                raise DaemonError("admittance needs cyclic synchronous position, which the node does not offer")
+        new = ReactionPlan(fpga or plan.fpga, daemon or plan.daemon)
+        self.config.reactions[level] = new
+        self._event("reaction_configured", level=level, fpga=new.fpga, daemon=new.daemon)
+        return {"level": level, "fpga": new.fpga, "daemon": new.daemon}
+
+    # ------------------------------------------------------------------ status
+    def latency_summary(self) -> dict:
+        values = sorted(self.latencies_s)
+        if not values:
+            return {"count": 0}
+        p99 = values[min(len(values) - 1, math.ceil(0.99 * len(values)) - 1)]
+        return {"count": len(values), "median_ms": statistics.median(values) * 1e3, "p99_ms": p99 * 1e3,
+                "max_ms": values[-1] * 1e3}
+
+    def status(self) -> dict:
+        sample = self.telemetry.latest
+        joints = []
+        if sample is not None:
+            for j in range(self.config.n_joints):
+                joints.append({"position_rad": sample.position_rad[j], "velocity_rad_s": sample.velocity_rad_s[j],
+                               "current_a": sample.current_a[j], "residual_nm": sample.residual_nm[j],
+                               "contact_threshold_nm": self.thresholds.get("contact_threshold_nm", [None] * 16)[j],
+                               "collision_threshold_nm": self.thresholds.get("collision_threshold_nm", [None] * 16)[j],
+                               "sensor_flags": sample.sensor_flags[j]})
+        return {
+            "state": self.state, "detail": self.state_detail, "node_id": self.config.node_id,
+            "bus": describe(self.config.bus),
+            "node": None if sample is None else {
+                "statusword": sample.statusword, "cia402": state_of_statusword(sample.statusword).name.lower(),
+                "reaction": sample.reaction_name, "reaction_level": sample.reaction_level_name,
+                "contact_mask": sample.contact_mask, "collision_mask": sample.collision_mask},
+            "nmt": None if self.heartbeat.state is None else self.heartbeat.state.name.lower(),
+            "joints": joints, "last_event": self.last_event, "syncs_sent": self.cyclic.sync_count,
+            "telemetry_sets": self.telemetry.sample_count, "reaction_latency": self.latency_summary(),
+            "reactions": {k: vars(r) for k, r in self.config.reactions.items()},
+        }
+
+    # ------------------------------------------------------------------ supervision
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    def run(self) -> None:
+        """Supervise until ``request_stop()`` (heartbeat consumer, watchdog, reconnection)."""
+        while not self._stop.wait(0.005):
+            self.supervise_once()
+
+    def supervise_once(self) -> None:
+        now = time.monotonic()
+        if self.state != "disconnected":
+            self.heartbeat.check()
+        if self._watchdog_s and now >= self._next_watchdog:
+            self.notifier.watchdog()
+            self._next_watchdog = now + self._watchdog_s
+        errors = self.cyclic.send_errors
+        if self.state != "disconnected" and (errors != self._send_errors_seen or self.network.notifier.exception):
+            self._send_errors_seen = errors
+            self._motion_abort.set()
+            self._set_state("disconnected", f"the bus ({describe(self.config.bus)}) failed; reconnecting")
+            self._say(f"bus lost ({describe(self.config.bus)}); reconnecting every second")
+            self._reconnect_at = now
+        if self.state == "disconnected" and now >= self._reconnect_at:
+            self._reconnect_at = now + 1.0
+            self._try_reconnect()
+
+    def _try_reconnect(self) -> None:
+        self.cyclic.sync_enabled = False
+        try:
+            self.network.disconnect()
+        except Exception:
+            self.network.bus = None
+        try:
+            self.network.connect(**self.config.bus)
+            self.heartbeat.last_seen = None
+            self.heartbeat.lost = False
+            self._send_errors_seen = self.cyclic.send_errors
+            self._bring_up()
+        except Exception as exc:              # not yet: try again in a second
+            log.debug("reconnect failed: %s", exc)
+            self.state = "disconnected"
+            return
+        self._say(f"reconnected to {describe(self.config.bus)}; node {'resynchronized' if self.bringup.resynchronized else 'brought up'}")
+        self._event("reconnected", resynchronized=self.bringup.resynchronized)
+
+    def close(self) -> None:
+        """Stop everything; every log closed and complete (SIGTERM / SIGINT path)."""
+        if self._closed:
+            return
+        self._closed = True
+        self.notifier.stopping("stopping")
+        self._stop.set()
+        self._motion_abort.set()
+        self._event("stopped", latency=self.latency_summary())
+        if self.control is not None:
+            self.control.close()
+        for thread in (self._motion_thread, self._reaction_thread):
+            if thread is not None and thread.is_alive():
+                thread.join(2.0)
+        self.cyclic.stop()
+        try:
+            self.network.disconnect()
+        except Exception:
+            pass
+        self.logs.close()
+        self.notifier.close()
