@@ -1,6 +1,6 @@
 """The emulator in real time: real-time factor and lateness at the default SYNC rate.
 
-Run: ``python benchmarks/bench_emulator.py [--duration S] [--robots paper-2r ur5]`` (default 60 s each).
+Run: ``python benchmarks/bench_emulator.py [--duration S] [--robots paper-2r ur5] [--lockstep]`` (default 60 s each).
 
 Per robot: the loopback bus server, ``jointguard emulate --realtime --duration S`` in its own
 process, and this process as the master: it waits for the boot-up, starts the node (NMT) and
@@ -10,6 +10,10 @@ real-time factor (simulated / wall seconds), the computing real-time factor (sim
 per wall second spent in updates, and per CPU second of the emulator's thread), the lateness of
 the updates against the wall clock (p50, p99, p99.9, max) and how often it fell behind (an
 update later than one SYNC period).
+
+``--lockstep`` instead: ``emulate --lockstep``, the master sends each SYNC as soon as the node's
+last TPDO of the previous one arrived (as fast as the emulator and the bus allow) for
+``--duration`` simulated seconds: prints simulated seconds per wall second, with the bus in the loop.
 """
 
 import argparse
@@ -54,12 +58,47 @@ def run(robot: str, duration_s: float) -> dict:
     return summary
 
 
+def run_lockstep(robot: str, duration_s: float) -> dict:
+    profile = robot_device(robot).profile
+    last = [t for t in profile.tpdos if t.synchronous][-1].cob_id
+    syncs = round(duration_s * profile.update_hz / profile.sync_period_updates)
+    with BusServer(0) as server:
+        master = can.Bus(**server.config)
+        emulator = subprocess.Popen([sys.executable, "-m", "jointguard", "emulate", "--robot", robot, "--lockstep",
+                                     "--interface", "remote", "--channel", server.config["channel"], "--json"],
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        while (msg := master.recv(60.0)) is not None and msg.arbitration_id != HEARTBEAT_BASE + profile.node_id:
+            pass
+        master.send(can.Message(arbitration_id=NMT_COB_ID, data=[NmtCommand.START, 0], is_extended_id=False))
+        sync = can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False)
+        start = time.perf_counter()
+        for _ in range(syncs):
+            master.send(sync)
+            while (msg := master.recv(10.0)) is not None and msg.arbitration_id != last:
+                pass
+        wall = time.perf_counter() - start
+        emulator.send_signal(2)
+        out, err = emulator.communicate(timeout=60)
+        master.shutdown()
+    summary = json.loads(out)
+    summary["lockstep_real_time_factor"] = duration_s / wall
+    return summary
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=60.0, help="simulated (= wall) seconds per robot")
     parser.add_argument("--robots", nargs="+", default=["paper-2r", "ur5"])
+    parser.add_argument("--lockstep", action="store_true", help="lockstep throughput instead of real time")
     args = parser.parse_args()
     for robot in args.robots:
+        if args.lockstep:
+            s = run_lockstep(robot, args.duration)
+            print(f"{robot} lockstep: {s['syncs']} SYNCs, {s['duration_s']:.1f} simulated s at "
+                  f"{s['lockstep_real_time_factor']:.2f}x real time with the bus in the loop (computing "
+                  f"{s['compute_real_time_factor']}x wall / {s['cpu_real_time_factor']}x CPU of the updates / "
+                  f"{s['process_cpu_real_time_factor']}x CPU of the process)", flush=True)
+            continue
         s = run(robot, args.duration)
         late = s.get("lateness_ms", {})
         print(f"{robot}: {s['duration_s']:.0f} s at SYNC {s['sync_hz']:.0f} Hz ({s['syncs']} SYNCs, {s['frames_out']} "

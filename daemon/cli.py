@@ -9,6 +9,7 @@ thresholds) and the two ``add_*_parser`` functions ``jointguard.cli`` calls.  Ex
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import pathlib
 import signal
@@ -24,10 +25,14 @@ def cmd_daemon(args) -> int:
     from .master import BringUpError
     from .service import JointGuardDaemon
     config = load_config(args.config)              # ConfigError (ValueError): exit 2, nothing sent
+    faulthandler.register(signal.SIGUSR1)           # kill -USR1 PID: every thread's stack on stderr
     daemon = JointGuardDaemon(config)
 
     def stop(signum, frame):
         daemon.request_stop()
+        # a stop that hangs (a bus call that never returns) must not outlive systemd's patience
+        # silently: after 15 s every thread's stack goes to stderr and the process exits
+        faulthandler.dump_traceback_later(15.0, exit=True)
 
     previous = {s: signal.signal(s, stop) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
@@ -40,6 +45,7 @@ def cmd_daemon(args) -> int:
         daemon.run()
     finally:
         daemon.close()
+        faulthandler.cancel_dump_traceback_later()
         for s, handler in previous.items():
             signal.signal(s, handler)
     print(f"jointguard daemon: stopped; logs in {config.log_dir}", file=sys.stderr)

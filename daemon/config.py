@@ -375,6 +375,8 @@ def load_config(path) -> DaemonConfig:
     sock = _take(control, "control", "socket", str, default="")
     socket_path = pathlib.Path(sock) if sock else default_socket_path()
     bringup_timeout = _take(control, "control", "bringup_timeout_s", (int, float), default=5.0)
+    if not (math.isfinite(bringup_timeout) and 0.1 <= bringup_timeout <= 600):
+        raise ConfigError(f"config: control.bringup_timeout_s = {bringup_timeout!r} out of range; expected 0.1 .. 600 s")
 
     return DaemonConfig(
         path=path, bus=bus, node_id=node_id, eds_path=eds_path, od=od, n_joints=n, master_id=master_id,

@@ -10,19 +10,22 @@ register address (the EDS names the objects).
 
 Bring-up (:func:`bring_up`)
 ---------------------------
-1. The node answers an SDO upload of 0x1000 (else: "node N does not answer").
-2. Its NMT state (last heartbeat) and statusword decide: a node already operational with
-   operation enabled is *resynchronized* (nothing that moves the arm is sent: no NMT command, no
-   controlword, no segment; only configured values that differ are written); otherwise a fresh
-   bring-up.
+1. The node answers an SDO upload of 0x1000 within ``control.bringup_timeout_s`` (else: "node N
+   does not answer").
+2. Its NMT state (last heartbeat) decides: a node already operational (started by a master
+   before: a restarted daemon) is *resynchronized* — nothing that moves the arm or changes its
+   state is sent (no NMT command, no controlword, no reaction reset, no segment), only the
+   configured values that differ are written; a fault or an active reaction stays until
+   ``ctl reset``.  Otherwise (pre-operational: power-on or NMT reset) a fresh bring-up.
 3. Heartbeats (0x1017 the node's period; 0x1016 the node's consumer of the daemon: master
    node-ID << 16 | timeout ms), SYNC period (0x3000), telemetry divider (transmission type of
    every SYNC TPDO), then every configured value, each read back and compared.  A refusal
    (SDO abort) or a different read-back raises :class:`BringUpError` naming the object, the
    value and the abort code; nothing after it is written.
 4. The PDO mappings are read from the node (``node.tpdo.read()``, ``node.rpdo.read()``).
-5. Fresh: NMT start, mode 7 (segments), CiA 402 shutdown → switch on → enable operation
-   (fault reset first if the node is in fault), each transition checked on the statusword.
+5. Fresh: the latched flags and reaction of before the configuration cleared, NMT start, mode 7
+   (segments), CiA 402 shutdown → switch on → enable operation (fault reset first if the node
+   is in fault), each transition checked on the statusword.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 from jointguard.protocol.messages import (HEARTBEAT_BASE, MODE_SEGMENTS, STATE_STATUS_BITS, Cia402Command,
                                           Cia402State, NmtCommand, NmtState, SdoAbort)
 
-__all__ = ["BringUpError", "HeartbeatConsumer", "CyclicProducer", "BringUpResult", "bring_up", "state_of_statusword",
+__all__ = ["object_by_name", "BringUpError", "HeartbeatConsumer", "CyclicProducer", "BringUpResult", "bring_up", "state_of_statusword",
            "abort_text", "sdo_write_checked"]
 
 log = logging.getLogger("jointguard.daemon")
@@ -171,6 +174,33 @@ class CyclicProducer:
                 self._stop.wait(wait)
 
 
+def object_by_name(od, name: str, joint: int | None = None):
+    """The EDS variable ``name`` (a VAR), or sub-index ``joint + 1`` of the ARRAY ``name``."""
+    for obj in od.values():
+        if obj.name == name:
+            if isinstance(obj, canopen.objectdictionary.ODVariable):
+                return obj
+            return obj[joint + 1]
+    raise KeyError(f"object {name!r} is not in the EDS")
+
+
+def write_by_name(node, name: str, raw: int, joint: int | None = None, verify: bool = True) -> None:
+    """An SDO download of object ``name``; read back and compared if ``verify`` and readable."""
+    var = object_by_name(node.object_dictionary, name, joint)
+    if verify and var.readable:
+        sdo_write_checked(node, var.index, var.subindex, raw, name)
+        return
+    try:
+        _sdo_var(node, var.index, var.subindex).raw = raw
+    except SdoAbortedError as exc:
+        raise BringUpError(f"{_label(var)} = {raw} refused by the node: abort {abort_text(exc.code)}") from None
+
+
+def read_by_name(node, name: str, joint: int | None = None) -> int:
+    var = object_by_name(node.object_dictionary, name, joint)
+    return _read(node, var.index, var.subindex)
+
+
 def _label(var) -> str:
     return f"{var.name} (0x{var.index:04X} sub {var.subindex})"
 
@@ -220,6 +250,7 @@ class BringUpResult:
     unchanged: dict
     sync_period_us: int
     mode: int
+    nmt_state: str = ""
 
 
 def _planned_writes(config):
@@ -271,15 +302,22 @@ def bring_up(network: canopen.Network, node: canopen.RemoteNode, config, heartbe
              on_write=None) -> BringUpResult:
     """Bring the node up or resynchronize with it (module docstring).  ``on_write(key, raw)``
     is called after each verified write (the event log)."""
-    try:
-        node.sdo[0x1000].raw
-    except SdoCommunicationError:
-        raise BringUpError(f"node {config.node_id} does not answer SDO (0x1000 device type) on "
-                           f"{config.bus.get('interface')} {config.bus.get('channel')}") from None
-    heartbeat.wait_first(max(0.05, 3 * config.node_heartbeat_ms / 1000))
+    deadline = time.monotonic() + config.bringup_timeout_s
+    while True:                                   # a node still booting answers a little later
+        try:
+            node.sdo[0x1000].raw
+            break
+        except SdoCommunicationError:
+            if time.monotonic() > deadline:
+                raise BringUpError(f"node {config.node_id} does not answer SDO (0x1000 device type) within "
+                                   f"{config.bringup_timeout_s:g} s on {config.bus.get('interface')} "
+                                   f"{config.bus.get('channel')}") from None
+    seen = heartbeat.wait_first(max(0.5, 3 * config.node_heartbeat_ms / 1000))
     word = _read(node, 0x6041)
-    running = (heartbeat.state == NmtState.OPERATIONAL
-               and state_of_statusword(word) == Cia402State.OPERATION_ENABLED)
+    if seen:
+        running = heartbeat.state == NmtState.OPERATIONAL
+    else:                        # heartbeats off: a node past switch-on disabled was enabled by a master
+        running = state_of_statusword(word) not in (Cia402State.SWITCH_ON_DISABLED, Cia402State.NOT_READY_TO_SWITCH_ON)
     written, unchanged = {}, {}
     for what, index, sub, raw in _planned_writes(config):
         if running and _read(node, index, sub) == raw:
@@ -294,9 +332,15 @@ def bring_up(network: canopen.Network, node: canopen.RemoteNode, config, heartbe
     sync_us = _read(node, 0x1006)
     mode = _read(node, 0x6060)
     if not running:
+        # a node that was not operating: its latched flags and reaction come from before this
+        # configuration (power-on, default thresholds); clear them before enabling (no motion:
+        # the FPGA holds the position it measures)
+        write_by_name(node, "clear_flags", 1, verify=False)
+        write_by_name(node, "reaction_reset", 1, verify=False)
         node.nmt.send_command(NmtCommand.START)
         if mode != MODE_SEGMENTS:
             sdo_write_checked(node, 0x6060, 0, MODE_SEGMENTS, "mode of operation")
             mode = MODE_SEGMENTS
         word = enable_operation(node)
-    return BringUpResult(running, word, written, unchanged, sync_us, mode)
+    return BringUpResult(running, word, written, unchanged, sync_us, mode,
+                         "none seen" if heartbeat.state is None else heartbeat.state.name.lower())

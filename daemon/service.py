@@ -43,13 +43,13 @@ import can
 import canopen
 
 from jointguard.can_bus import describe
-from jointguard.protocol.messages import MODE_CSP, MODE_SEGMENTS, Cia402Command, EmcyCode
+from jointguard.protocol.messages import MODE_CSP, MODE_SEGMENTS, Cia402Command, Cia402State, EmcyCode
 from jointguard.protocol.registers import REACTION_NAMES
 
 from .config import DaemonConfig
 from .logs import RunLogs
-from .master import (BringUpError, CyclicProducer, HeartbeatConsumer, bring_up, enable_operation, sdo_write_checked,
-                     state_of_statusword)
+from .master import (BringUpError, CyclicProducer, HeartbeatConsumer, bring_up, enable_operation, object_by_name,
+                     read_by_name, state_of_statusword, write_by_name)
 from .motion import MotionError, Segment, backoff_target, plan_move, read_waypoints
 from .notify import Notifier, watchdog_interval_s
 from .telemetry import CollisionEvent, JointSample, Telemetry
@@ -94,8 +94,8 @@ class _LockedListener(can.Listener):
             self.writer.on_message_received(msg)
 
     def stop(self) -> None:
-        with self.lock:
-            self.writer.stop()
+        """Nothing: ``can.Notifier.stop()`` (``network.disconnect()``, a reconnection) calls it,
+        but the writer belongs to :class:`RunLogs`, which closes it once, at the end."""
 
 
 class JointGuardDaemon:
@@ -192,7 +192,8 @@ class JointGuardDaemon:
         result = bring_up(self.network, self.node, c, self.heartbeat,
                           on_write=lambda key, index, sub, raw: None)
         self.bringup = result
-        self._event("bring_up", resynchronized=result.resynchronized, statusword=result.statusword,
+        self._event("bring_up", resynchronized=result.resynchronized, nmt_state=result.nmt_state,
+                    statusword=result.statusword,
                     written=result.written, unchanged=result.unchanged, sync_period_us=result.sync_period_us)
         if result.sync_period_us:
             self.cyclic.sync_period_s = result.sync_period_us / 1e6
@@ -202,7 +203,10 @@ class JointGuardDaemon:
         self._read_thresholds()
         self.cyclic.sync_enabled = True
         word = result.statusword
-        if word >> 8 & 1:
+        power = state_of_statusword(word)
+        if power != Cia402State.OPERATION_ENABLED:
+            self._set_state("holding", f"the node is in {power.name.lower()} (statusword 0x{word:04X}; ctl reset)")
+        elif word >> 8 & 1:
             reaction = self._read_object("reaction")
             self._set_state("holding", f"the node's {REACTION_NAMES[reaction] if reaction < len(REACTION_NAMES) else reaction} "
                                        "reaction is active (ctl reset)")
@@ -210,25 +214,13 @@ class JointGuardDaemon:
             self._set_state("ready")
 
     def _od_var(self, name: str, joint: int | None = None):
-        for obj in self.config.od.values():
-            if obj.name == name:
-                if isinstance(obj, canopen.objectdictionary.ODVariable):
-                    return obj
-                return obj[joint + 1]
-        raise KeyError(f"object {name!r} not in {self.config.eds_path.name}")
+        return object_by_name(self.config.od, name, joint)
 
     def _read_object(self, name: str, joint: int | None = None) -> int:
-        var = self._od_var(name, joint)
-        sdo = self.node.sdo[var.index]
-        return (sdo if isinstance(sdo, canopen.sdo.base.SdoVariable) else sdo[var.subindex]).raw
+        return read_by_name(self.node, name, joint)
 
     def _write_object(self, name: str, raw: int, joint: int | None = None, verify: bool = True) -> None:
-        var = self._od_var(name, joint)
-        if verify and var.readable:
-            sdo_write_checked(self.node, var.index, var.subindex, raw, name)
-        else:
-            sdo = self.node.sdo[var.index]
-            (sdo if isinstance(sdo, canopen.sdo.base.SdoVariable) else sdo[var.subindex]).raw = raw
+        write_by_name(self.node, name, raw, joint, verify)
 
     def _read_thresholds(self) -> None:
         for name in ("contact_threshold_nm", "collision_threshold_nm"):
@@ -294,30 +286,40 @@ class JointGuardDaemon:
                 continue
             try:
                 self._react(event)
-            except Exception as exc:                 # an SDO refusal or timeout: report, keep the worker
+            except Exception as exc:                 # an SDO refusal or timeout: report, hold, keep the worker
                 self._say(f"reaction to the {event.level_name} event failed: {exc}")
                 self._event("reaction_failed", level=event.level_name, error=str(exc))
+                self._set_state("holding", f"the daemon's reaction failed ({' '.join(str(exc).split())}); "
+                                           "the FPGA's stays (ctl reset)")
 
     def _react(self, event: CollisionEvent) -> None:
         level = event.level_name
         plan = self.config.reactions.get(level)
+        busy = self.state in ("holding", "admittance", "reacting")      # already reacting: report only
+        acts = plan is not None and plan.daemon != "none" and self.state not in ("fault", "disconnected") and not busy
+        if acts:
+            with self._lock:
+                previous = self.state
+                self.state = "reacting"          # before the abort: the motion thread must not go back to ready
+            self._motion_abort.set()
+            if plan.daemon in ("backoff", "admittance"):
+                # first the frame (the latency is measured to it), then the bookkeeping
+                self._pending_event = event
+                self._write_object("reaction_reset", 1, verify=False)
+                self._pending_event = None
         record = self._event("collision" if level == "collision" else "contact", level=level, mask=event.mask,
                              joints=event.joints(), joint=event.joint, fpga_timestamp=event.fpga_timestamp,
                              frame_time=event.frame_time, fpga_reaction=plan.fpga if plan else None,
-                             daemon_reaction=plan.daemon if plan else None)
+                             daemon_reaction=plan.daemon if plan and acts else "none")
         self.last_event = record
-        if plan is None or plan.daemon == "none" or self.state in ("fault", "disconnected"):
+        if not acts:
             return
-        if self.state in ("holding", "admittance", "reacting") and level != "collision":
-            return
-        self._motion_abort.set()
-        self._set_state("reacting", f"{level} on joints {event.joints()}: {plan.fpga} then {plan.daemon}")
+        self.state_detail = f"{level} on joints {event.joints()}: {plan.fpga} then {plan.daemon}"
+        self._event("state", state="reacting", previous=previous, detail=self.state_detail)
+        self.notifier.status(f"reacting: {self.state_detail}")
         if plan.daemon == "hold":
             self._set_state("holding", f"{level}: {plan.fpga} (ctl reset to resume)")
             return
-        self._pending_event = event              # the next frame this thread sends is the first reaction frame
-        self._write_object("reaction_reset", 1, verify=False)
-        self._pending_event = None
         self._wait_reaction_left()
         if plan.daemon == "backoff":
             self._backoff()
@@ -326,12 +328,19 @@ class JointGuardDaemon:
             self._start_admittance()
 
     def _wait_reaction_left(self, timeout_s: float = 1.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+        """Until the statusword shows no reaction.  Another joint's flag rising meanwhile makes
+        the FPGA enter its reaction again (a contact spreads over joints): reaction_reset is
+        repeated every 50 ms, for at most ``timeout_s``."""
+        start = time.monotonic()
+        last_reset = start
+        while time.monotonic() - start < timeout_s:
             if not self._read_object("statusword") >> 8 & 1:
                 return
+            if time.monotonic() - last_reset > 0.05:
+                self._write_object("reaction_reset", 1, verify=False)
+                last_reset = time.monotonic()
             time.sleep(0.002)
-        raise DaemonError("the node did not leave its reaction after reaction_reset")
+        raise DaemonError(f"the node stays in its reaction {timeout_s:g} s after reaction_reset")
 
     def _backoff(self) -> None:
         path = list(self._path)
@@ -564,7 +573,8 @@ class JointGuardDaemon:
             self.network.bus = None
         try:
             self.network.connect(**self.config.bus)
-            self.heartbeat.last_seen = None
+            self.heartbeat.last_seen = None           # what the node says now, not before the outage
+            self.heartbeat.state = None
             self.heartbeat.lost = False
             self._send_errors_seen = self.cyclic.send_errors
             self._bring_up()
@@ -583,7 +593,6 @@ class JointGuardDaemon:
         self.notifier.stopping("stopping")
         self._stop.set()
         self._motion_abort.set()
-        self._event("stopped", latency=self.latency_summary())
         if self.control is not None:
             self.control.close()
         for thread in (self._motion_thread, self._reaction_thread):
@@ -594,5 +603,7 @@ class JointGuardDaemon:
             self.network.disconnect()
         except Exception:
             pass
-        self.logs.close()
+        self._event("stopped", latency=self.latency_summary())
+        with self._bus_log.lock:
+            self.logs.close()
         self.notifier.close()

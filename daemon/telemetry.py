@@ -104,6 +104,8 @@ class Telemetry:
             for var in pdo.map:
                 od = var.od
                 parent = var.name.split(".")[0]
+                if parent not in _PER_JOINT:             # a VAR, or a member of the event RECORD
+                    parent = var.name.split(".")[-1]
                 joint = od.subindex - 1 if parent in _PER_JOINT else None
                 if parent not in _PER_JOINT + _GLOBAL + _EVENT:
                     continue

@@ -22,42 +22,43 @@ Where it sits
 extended frames are the controller's to filter); ``rx.ready`` is always 1 and a frame that finds
 the RX FIFO full is dropped (EMCY 0x8110).  ``tx`` offers the next frame to send; the collision
 event frame has its own slot that wins over the TX FIFO (its latency does not depend on queued
-telemetry): it is offered one clock after the top's ``contact_event``/``collision_event`` pulse.
+telemetry): it is offered one clock after the top's ``contact_event``/``collision_event`` pulse
+(an event that comes while the previous one is still waiting for the controller replaces it:
+its mask includes the earlier joints).
 Error-passive and bus-off (EMCY 0x8120/0x8140) come from the bit-level controller's status,
 which this interface does not carry.
 
-Timing: a received frame is handled in a few to a few hundred clocks (a SYNC of the UR5 reads
-about 30 registers, ~5 clocks each), far less than one frame time at 1 Mbit/s (>= 55 µs).
+Timing: a received frame is handled in a few to a few hundred clocks (an SDO upload 28: the
+object is found by a binary search of the dictionary, a ROM sorted by index and sub-index; a
+SYNC of the UR5 with its 14 TPDOs 138: ``benchmarks/bench_can_node.py``), far less than one
+frame time at 1 Mbit/s (>= 55 µs = 2,750 clocks at 50 MHz).
 """
 
 from __future__ import annotations
 
 import itertools
 
-from amaranth.hdl import Cat, Const, Module, Mux, Signal, signed
+from amaranth.hdl import Cat, Const, Module, Mux, Signal, signed, unsigned
 from amaranth.lib import data, fifo, stream, wiring
+from amaranth.lib.memory import Memory
 from amaranth.lib.wiring import In, Out
 
 from jointguard.protocol.busload import CLASSICAL_BIT_RATE, LOAD_LIMIT_PERCENT, classical_frame_bits
-from jointguard.protocol.dictionary import LOCAL, REGISTER, DeviceProfile
-from jointguard.protocol.messages import (COB_ID_INVALID, EMCY_BASE, HEARTBEAT_BASE, MODE_CSP, MODE_SEGMENTS,
-                                          NMT_COB_ID, SDO_RX_BASE, SDO_TX_BASE, STATE_STATUS_BITS,
-                                          STATUSWORD_BITS, SYNC_COB_ID, Cia402State, EmcyCode, NmtCommand,
-                                          NmtState, SdoAbort, cia402_transition, decode_controlword)
+from jointguard.protocol.dictionary import COMPUTED_KEYS, LOCAL, REGISTER, DeviceProfile
+from jointguard.protocol.messages import (COB_ID_INVALID, EMCY_BASE, EMCY_ORDER, HEARTBEAT_BASE, MODE_CSP,
+                                          MODE_SEGMENTS, NMT_COB_ID, SDO_RX_BASE, SDO_TX_BASE, SENSOR_EMCY,
+                                          STATE_STATUS_BITS, STATUSWORD_BITS, SYNC_COB_ID, Cia402State, EmcyCode,
+                                          NmtCommand, NmtState, SdoAbort, abort_of_status, cia402_transition,
+                                          decode_controlword)
 from jointguard.protocol.registers import Status
 
 from .regbus import RegisterBus
 
-__all__ = ["CanFrame", "CanNode", "EMCY_ORDER"]
+__all__ = ["CanFrame", "CanNode"]
 
 #: A classical CAN frame: 11-bit ID, DLC 0..8, data byte k in bits 8k .. 8k+7.
 CanFrame = data.StructLayout({"id": 11, "dlc": 4, "data": 64})
-#: Pending EMCYs in the order they are sent (the model's ``EMCY_ORDER``): heartbeat lost,
-#: recovered (error reset), RX overrun, ADC saturated, stuck, missing.
-EMCY_ORDER = ("lost", "recovered", "overrun", "sensor0", "sensor1", "sensor2")
-_SENSOR_CODES = (EmcyCode.ADC_SATURATED, EmcyCode.ADC_STUCK, EmcyCode.ADC_MISSING)
-_ABORTS = {Status.BAD_ADDRESS: SdoAbort.NO_OBJECT, Status.OUT_OF_RANGE: SdoAbort.VALUE_RANGE,
-           Status.READ_ONLY: SdoAbort.READ_ONLY, Status.BUSY: SdoAbort.DEVICE_STATE}
+_ABORTS = {status: abort_of_status(status) for status in Status if status != Status.OK}
 
 
 class CanNode(wiring.Component):
@@ -134,7 +135,7 @@ class CanNode(wiring.Component):
         defaults = {}
         for e in locals_:
             key = e.key
-            if key in ("error_register", "cycle_period_us", "statusword", "mode_display"):
+            if key in COMPUTED_KEYS:
                 continue
             if key.endswith("_cob_id"):
                 defaults[key] = int(not e.default & COB_ID_INVALID)
@@ -174,9 +175,8 @@ class CanNode(wiring.Component):
                                   | (self.contact.any() << STATUSWORD_BITS["warning"])
                                   | ((self.reaction != 0) << STATUSWORD_BITS["reaction_active"])
                                   | (self.reaction_level << STATUSWORD_BITS["reaction_level"]))
-        us_per_update = 1_000_000 // p.update_hz
-        cycle_period = Signal(32)
-        m.d.comb += cycle_period.eq(store["sync_period_updates"] * us_per_update)
+        # 0x1006 (µs): the load check's period in bit times at 1 Mbit/s, kept when 0x3000 is written
+        cycle_period = Signal(32, init=p.sync_period_us())
 
         def local_value(key):
             """The 32-bit raw value of a local object (zero-extended or sign-extended as stored)."""
@@ -271,6 +271,7 @@ class CanNode(wiring.Component):
         objects = list(p.objects.values())
         local_keys = sorted({e.key for e in objects if e.where == LOCAL})
         local_id_of = {key: k for k, key in enumerate(local_keys)}
+        assert len(local_keys) < 256                     # 8 bits in the dictionary ROM
         writable_locals = {e.key for e in objects if e.where == LOCAL and e.writable}
         found, known = Signal(), Signal()
         o_where = Signal(2)               # 0 register, 1 local, 2 constant
@@ -280,17 +281,13 @@ class CanNode(wiring.Component):
         o_low, o_high = Signal(signed(34)), Signal(signed(34))
         o_local = Signal(range(max(2, len(local_keys))))
         o_const = Signal(32)
-        with m.Switch(Cat(sub, index)):
-            for e in objects:
-                with m.Case(e.index << 8 | e.subindex):
-                    m.d.comb += [found.eq(1), o_size.eq(e.size), o_signed.eq(e.signed), o_readable.eq(e.readable),
-                                 o_writable.eq(e.writable), o_low.eq(e.low), o_high.eq(e.high)]
-                    if e.where == REGISTER:
-                        m.d.comb += [o_where.eq(0), o_address.eq(e.address)]
-                    elif e.where == LOCAL:
-                        m.d.comb += [o_where.eq(1), o_local.eq(local_id_of[e.key])]
-                    else:
-                        m.d.comb += [o_where.eq(2), o_const.eq(e.default & 0xFFFFFFFF)]
+        # the dictionary as a ROM sorted by (index, subindex), binary-searched (block RAM, not LUTs)
+        rom_entries = sorted(objects, key=lambda e: (e.index, e.subindex))
+        m.submodules.dictionary = rom = Memory(shape=unsigned(_ROM_BITS), depth=len(rom_entries),
+                                               init=[_rom_word(e, local_id_of) for e in rom_entries])
+        rom_read = rom.read_port()
+        lo, hi, mid = (Signal(range(len(rom_entries) + 1), name=name) for name in ("search_lo", "search_hi", "search_mid"))
+        entry_word = rom_read.data
         with m.Switch(index):
             for i in sorted({e.index for e in objects}):
                 with m.Case(i):
@@ -334,11 +331,12 @@ class CanNode(wiring.Component):
         for r in p.csp_rpdos:
             scaled = scaled + Mux(prop[f"rpdo{r.number}_cob_id"], classical_frame_bits(r.dlc) * 128, 0)
         scaled = scaled + classical_frame_bits(0) * 128
-        # constant products: Yosys maps them to MULT18X18D blocks (6 for these), which the top
-        # leaves free, rather than to about 900 LUTs of shift-and-add
-        period_bits = prop["sync_period_updates"] * (CLASSICAL_BIT_RATE // p.update_hz)
+        # constant products as shift-and-add: the top needs every MULT18X18D it can get
+        # (registered in LOAD_SUM, compared in LOAD_CHECK: two short paths instead of one long one)
+        period_bits = _times(prop["sync_period_updates"], CLASSICAL_BIT_RATE // p.update_hz)
+        scaled_sum, period_sum = Signal(32), Signal(40)
         fits = Signal()
-        m.d.comb += fits.eq(10 * scaled <= (LOAD_LIMIT_PERCENT // 10) * 128 * period_bits)
+        m.d.comb += fits.eq(_times(scaled_sum, 10) <= _times(period_sum, LOAD_LIMIT_PERCENT // 10 * 128))
         pending_key = Signal.like(r_local)   # the local object of a load-checked write
         pdo_data = Signal(64)
 
@@ -406,7 +404,7 @@ class CanNode(wiring.Component):
                     m.d.comb += [code.eq(EmcyCode.CAN_OVERRUN), chosen.eq(1 << 2)]
                 for k in range(3):
                     with m.Elif(pending[f"sensor{k}"]):
-                        m.d.comb += [code.eq(_SENSOR_CODES[k]), vendor.eq(reported[k]), chosen.eq(1 << (3 + k))]
+                        m.d.comb += [code.eq(SENSOR_EMCY[k]), vendor.eq(reported[k]), chosen.eq(1 << (3 + k))]
                 push("IDLE", EMCY_BASE + node_id, 8, Cat(code, error_register, vendor))
                 with m.If(tx_fifo.w_rdy):
                     m.d.sync += store["error_code"].eq(code)
@@ -435,8 +433,8 @@ class CanNode(wiring.Component):
                 with m.Elif(nmt == NmtState.STOPPED):
                     pass
                 with m.Elif(frame.id == SDO_RX_BASE + node_id):
-                    with m.If(frame.dlc == 8):
-                        m.next = "SDO"
+                    with m.If(frame.dlc >= 8):                  # DLC 9..15 of classical CAN: 8 bytes
+                        m.next = "SDO_SEARCH_START"
                 with m.Elif(nmt != NmtState.OPERATIONAL):
                     pass
                 with m.Elif(frame.id == SYNC_COB_ID):
@@ -453,12 +451,39 @@ class CanNode(wiring.Component):
             with m.State("RESET"):
                 for key, sig in store.items():
                     m.d.sync += sig.eq(defaults[key])
+                m.d.sync += cycle_period.eq(p.sync_period_us())
                 m.d.sync += [nmt.eq(NmtState.PRE_OPERATIONAL), cia.eq(Cia402State.SWITCH_ON_DISABLED), lost.eq(0),
                              monitoring.eq(0), hb_count.eq(0), consumer_count.eq(0), sync_count.eq(0), hb_due.eq(0)]
                 m.d.sync += [s.eq(0) for s in pending.values()] + [s.eq(0) for s in reported]
                 m.next = "BOOT"
 
             # ------------------------------------------------------------ SDO
+            with m.State("SDO_SEARCH_START"):
+                m.d.sync += [lo.eq(0), hi.eq(len(rom_entries)), found.eq(0)]
+                m.next = "SDO_SEARCH"
+            with m.State("SDO_SEARCH"):
+                with m.If(lo < hi):
+                    middle = (lo + hi) >> 1
+                    m.d.comb += rom_read.addr.eq(middle)
+                    m.d.sync += mid.eq(middle)
+                    m.next = "SDO_COMPARE"
+                with m.Else():
+                    m.next = "SDO"
+            with m.State("SDO_COMPARE"):
+                entry_key = entry_word[0:24]
+                with m.If(entry_key == Cat(sub, index)):
+                    w = entry_word
+                    m.d.sync += [found.eq(1), o_where.eq(w[24:26]), o_address.eq(w[26:42]), o_size.eq(w[42:45]),
+                                 o_signed.eq(w[45]), o_readable.eq(w[46]), o_writable.eq(w[47]),
+                                 o_low.eq(w[48:82].as_signed()), o_high.eq(w[82:116].as_signed()),
+                                 o_local.eq(w[116:124]), o_const.eq(w[124:156])]
+                    m.next = "SDO"
+                with m.Elif(entry_key < Cat(sub, index)):
+                    m.d.sync += lo.eq(mid + 1)
+                    m.next = "SDO_SEARCH"
+                with m.Else():
+                    m.d.sync += hi.eq(mid)
+                    m.next = "SDO_SEARCH"
             with m.State("SDO"):
                 m.d.sync += [r_where.eq(o_where), r_address.eq(o_address), r_size.eq(o_size), r_signed.eq(o_signed),
                              r_local.eq(o_local), r_const.eq(o_const), raw.eq(raw_ext), pending_key.eq(o_local)]
@@ -529,12 +554,17 @@ class CanNode(wiring.Component):
                         with m.Case(k):
                             self._local_write(m, p, key, store, prop, raw, cw_next, cia, lost, hb_count, monitoring,
                                               consumer_count, abort_code)
+            with m.State("LOAD_SUM"):
+                m.d.sync += [scaled_sum.eq(scaled), period_sum.eq(period_bits)]
+                m.next = "LOAD_CHECK"
             with m.State("LOAD_CHECK"):
                 with m.If(fits):
                     with m.Switch(pending_key):
                         for key in prop:
                             with m.Case(local_id_of[key]):
                                 m.d.sync += store[key].eq(prop[key])
+                                if key == "sync_period_updates":
+                                    m.d.sync += cycle_period.eq(period_sum)
                     m.next = "SDO_OK"
                 with m.Else():
                     m.d.sync += abort_code.eq(SdoAbort.VALUE_RANGE)
@@ -608,7 +638,7 @@ class CanNode(wiring.Component):
                     m.next = "SDO_ABORT"
                 with m.Else():
                     m.d.sync += prop[key].eq(~raw[31])
-                    m.next = "LOAD_CHECK"
+                    m.next = "LOAD_SUM"
             elif key.endswith("_transmission"):
                 with m.If((raw[:8] & (raw[:8] - 1)) != 0):
                     m.d.sync += abort_code.eq(SdoAbort.VALUE_RANGE)
@@ -619,10 +649,10 @@ class CanNode(wiring.Component):
                         with m.If(raw[b]):
                             m.d.comb += log2.eq(b)
                     m.d.sync += prop[key].eq(log2)
-                    m.next = "LOAD_CHECK"
+                    m.next = "LOAD_SUM"
             else:
                 m.d.sync += prop[key].eq(raw)
-                m.next = "LOAD_CHECK"
+                m.next = "LOAD_SUM"
             return
         if key.endswith("_cob_id"):                      # event TPDO, segment RPDOs: no load check
             fixed = p.objects[_key_object(p, key)].default & ~COB_ID_INVALID
@@ -646,6 +676,36 @@ class CanNode(wiring.Component):
             m.d.sync += hb_count.eq(0)
         elif key == "consumer_heartbeat":
             m.d.sync += [monitoring.eq(0), consumer_count.eq(0)]
+
+
+def _times(value, constant: int):
+    """``value · constant`` as a sum of shifted copies: no multiplier block for a constant."""
+    total = Const(0, 1)
+    for bit in range(constant.bit_length()):
+        if constant >> bit & 1:
+            total = total + (value << bit)
+    return total
+
+
+#: Bits of a dictionary ROM word (:func:`_rom_word`).
+_ROM_BITS = 156
+
+
+def _rom_word(e, local_id_of) -> int:
+    """One object as a ROM word: key (index << 8 | subindex) 24, where 2 (0 register, 1 local,
+    2 constant), bus address 16, size 3 (bytes), signed, readable, writable, low 34, high 34
+    (two's complement), local id 8, constant 32."""
+    where = {REGISTER: 0, LOCAL: 1}.get(e.where, 2)
+    fields = ((e.index << 8 | e.subindex, 24), (where, 2), (e.address or 0, 16), (e.size, 3), (int(e.signed), 1),
+              (int(e.readable), 1), (int(e.writable), 1), (e.low, 34), (e.high, 34),
+              (local_id_of.get(e.key, 0) if e.where == LOCAL else 0, 8),
+              (e.default if e.where not in (REGISTER, LOCAL) else 0, 32))
+    word, at = 0, 0
+    for value, bits in fields:
+        word |= (value & ((1 << bits) - 1)) << at
+        at += bits
+    assert at == _ROM_BITS
+    return word
 
 
 def _key_object(profile, key):

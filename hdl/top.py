@@ -30,8 +30,8 @@ A request is decoded in the clock after its strobe: an unknown address answers B
 write to an ``ro`` register READ_ONLY, a code outside ``[min_code, max_code]`` OUT_OF_RANGE —
 each without changing anything; otherwise the write is applied in that clock (front-end,
 observer and control registers in their blocks, the rest here) and ``ack`` follows one clock
-later (3 clocks from the strobe, ``read_data`` = 0).  A read answers the register's code
-(sign-extended), a ``wo`` register 0, 3 clocks from the strobe.  A ``segment_duration`` write
+later (``ack`` in the second clock after the strobe's, ``read_data`` = 0).  A read answers the register's code
+(sign-extended), a ``wo`` register 0, with the same timing.  A ``segment_duration`` write
 offers the segment (``segment_target``, duration) to the trajectory as soon as it takes one
 (it does not while an update runs, at most ``ControlConfig.cycles_bound`` clocks); its refusal
 (:data:`REFUSAL_STATUS`) is the status, the ``REFUSE_*`` reason is ``segment_status``.
@@ -213,7 +213,7 @@ class JointGuardTop(wiring.Component):
         m.submodules.frontend = fe = self.frontend
         m.submodules.engine = eng = self.engine
         m.submodules.control = ctl = self.control
-        prog, cfg, rmap = self.program, self.control_config, self.register_map
+        prog, rmap = self.program, self.register_map
         n, w = prog.n_dof, prog.word_width
         shift = telemetry_shift(w)
 

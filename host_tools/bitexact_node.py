@@ -37,21 +37,18 @@ from __future__ import annotations
 
 from jointguard.hdl.isa import Opcode
 from jointguard.protocol.busload import cyclic_load_fits
-from jointguard.protocol.dictionary import CONSTANT, LOCAL, REGISTER, DeviceProfile
-from jointguard.protocol.messages import (COB_ID_INVALID, EMCY_BASE, HEARTBEAT_BASE, MODE_CSP, MODE_SEGMENTS,
-                                          NMT_COB_ID, SDO_RX_BASE, SDO_TX_BASE, SYNC_COB_ID, Cia402State, EmcyCode,
+from jointguard.protocol.dictionary import COMPUTED_KEYS, CONSTANT, LOCAL, REGISTER, DeviceProfile
+from jointguard.protocol.messages import (COB_ID_INVALID, EMCY_BASE, EMCY_ORDER, HEARTBEAT_BASE, MODE_CSP,
+                                          MODE_SEGMENTS, NMT_COB_ID, SDO_RX_BASE, SDO_TX_BASE, SENSOR_EMCY,
+                                          SYNC_COB_ID, Cia402State, EmcyCode,
                                           NmtCommand, NmtState, SdoAbort, abort_of_status, cia402_transition,
                                           decode_controlword, statusword_of)
 from jointguard.protocol.registers import Status
 
 from .bitexact_top import BitExactTop, TopOutputs
 
-__all__ = ["BitExactNode", "SENSOR_EMCY", "EMCY_ORDER"]
+__all__ = ["BitExactNode"]
 
-#: Sensor-flag bit → EMCY code (``protocol.registers.SENSOR_FLAG_NAMES``: saturated, stuck, missing).
-SENSOR_EMCY = ((0, EmcyCode.ADC_SATURATED), (1, EmcyCode.ADC_STUCK), (2, EmcyCode.ADC_MISSING))
-#: The order pending EMCYs are sent in.
-EMCY_ORDER = ("lost", "recovered", "overrun", "sensor0", "sensor1", "sensor2")
 _FAULT_STATES = (Cia402State.QUICK_STOP_ACTIVE, Cia402State.FAULT_REACTION_ACTIVE, Cia402State.FAULT)
 
 
@@ -91,8 +88,7 @@ class BitExactNode:
     # ----------------------------------------------------------------- state
     def _reset(self) -> None:
         """Power-on, NMT reset node / reset communication: the node's objects to their defaults."""
-        self.store = {key: e.default for key, e in self._locals.items()
-                      if key not in ("error_register", "cycle_period_us", "statusword", "mode_display")}
+        self.store = {key: e.default for key, e in self._locals.items() if key not in COMPUTED_KEYS}
         self.nmt = NmtState.PRE_OPERATIONAL
         self.cia402 = Cia402State.SWITCH_ON_DISABLED
         self.hb_count = 0
@@ -179,7 +175,7 @@ class BitExactNode:
                 code = EmcyCode.CAN_OVERRUN
             else:
                 k = int(name[-1])
-                code = SENSOR_EMCY[k][1]
+                code = SENSOR_EMCY[k]
                 vendor = self.reported[k].to_bytes(2, "little") + bytes(3)
             self.store["error_code"] = int(code)
             self._send(EMCY_BASE + self.node_id, int(code).to_bytes(2, "little") + bytes([self.error_register]) + vendor)
@@ -202,7 +198,7 @@ class BitExactNode:
             self.cia402 = Cia402State.FAULT
         n = self.profile.n_joints
         sample = top.sample["sensor_flags"]
-        for k, _ in SENSOR_EMCY:
+        for k in range(len(SENSOR_EMCY)):
             mask = sum(((sample[j] >> k) & 1) << j for j in range(n))
             if mask & ~self.reported[k]:
                 self.reported[k] |= mask

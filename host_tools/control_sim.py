@@ -56,6 +56,8 @@ class EngineWithControl(wiring.Component):
         ``control_position`` as the hold position (the start pose the bit-exact model is given).
     current_command : Out(CURRENT_A).array(n); reaction : Out(2); done : Out(1)
         The controller's commands (A), its reaction and its ``done`` (the end of the update).
+    cycle_count : Out(32)
+        Clock cycles since reset (the testbench's clock count).
     """
 
     def __init__(self, program: ObserverProgram, config: ControlConfig):
@@ -85,10 +87,12 @@ class EngineWithControl(wiring.Component):
             "current_command": Out(CURRENT_A.shape()).array(n),
             "reaction": Out(2),
             "done": Out(1),
+            "cycle_count": Out(32),
         })
 
     def elaborate(self, platform):
         m = Module()
+        m.d.sync += self.cycle_count.eq(self.cycle_count + 1)
         m.submodules.engine = engine = self.engine
         m.submodules.control = control = self.control
         n = self.config.n
@@ -173,35 +177,31 @@ def simulate_engine_and_control(program: ObserverProgram, config: ControlConfig,
     outputs, cycles, control_cycles = [], [], []
     clock = {"cycles": 0}
 
-    async def tick(ctx, count=1):
-        for _ in range(count):
-            await ctx.tick()
-        clock["cycles"] += count
-
+    # Waits are ``tick().until(...)`` (one call into a compiled simulator, not a Python loop per
+    # clock); the clocks are counted by the top's own ``cycle_count``.
     async def bench(ctx):
         if hold_counts is not None:
             for j in range(n):
                 ctx.set(dut.control_position[j], int(hold_counts[j]))
-            await pulse(ctx, dut.reaction_reset, tick)
-            await pulse(ctx, dut.control_start, tick)
-            while not ctx.get(dut.done):
-                await tick(ctx)
+            await pulse(ctx, dut.reaction_reset)
+            await pulse(ctx, dut.control_start)
+            await ctx.tick().until(dut.done)
         prev_flags = 0
         for step in steps:
             if step.clear:
-                await pulse(ctx, dut.clear, tick)
-            await write_registers(ctx, dut.reg_address, dut.reg_data, dut.reg_write, step.writes, tick)
+                await pulse(ctx, dut.clear)
+            await write_registers(ctx, dut.reg_address, dut.reg_data, dut.reg_write, step.writes)
             await write_registers(ctx, dut.control_reg_address, dut.control_reg_data, dut.control_reg_write,
-                                  step.control_writes, tick)
+                                  step.control_writes)
             statuses = []
             for joint, target, duration in step.segments:
                 ctx.set(dut.segment.payload, {"joint": int(joint), "target": int(target), "duration": int(duration)})
-                await pulse(ctx, dut.segment.valid, tick)
+                await pulse(ctx, dut.segment.valid)
                 statuses.append(ctx.get(dut.segment_status))
             if step.reaction_reset:
-                await pulse(ctx, dut.reaction_reset, tick)
+                await pulse(ctx, dut.reaction_reset)
             if step.restart:
-                await pulse(ctx, dut.restart, tick)
+                await pulse(ctx, dut.restart)
             position = step.position_counts if step.control_position is None else step.control_position
             velocity = step.velocity_codes if step.control_velocity is None else step.control_velocity
             for k in range(n):
@@ -211,22 +211,21 @@ def simulate_engine_and_control(program: ObserverProgram, config: ControlConfig,
                 ctx.set(dut.control_position[k], int(position[k]))
                 ctx.set(dut.control_velocity[k], int(velocity[k]))
             ctx.set(dut.update, 1)
-            await tick(ctx)
+            await ctx.tick()
             ctx.set(dut.update, 0)
-            while not ctx.get(dut.engine_done):
-                await tick(ctx)
-            engine_done = clock["cycles"]
+            await ctx.tick().until(dut.engine_done)
+            engine_done = ctx.get(dut.cycle_count)
             engine, flags = read_engine_outputs(ctx, dut, program, prev_flags)
             prev_flags = 0 if step.clear else flags
             cycles.append(ctx.get(dut.cycles))
-            while not ctx.get(dut.done):
-                await tick(ctx)
-            control_cycles.append(clock["cycles"] - engine_done)
+            await ctx.tick().until(dut.done)
+            control_cycles.append(ctx.get(dut.cycle_count) - engine_done)
             out = ControlOutputs(current_codes=tuple(ctx.get(dut.current_command[k]) for k in range(n)),
                                  reaction=ctx.get(dut.reaction), segment_statuses=tuple(statuses), engine=engine)
             outputs.append(out)
             if on_update is not None:
                 on_update(len(outputs) - 1, out)
+        clock["cycles"] = ctx.get(dut.cycle_count)
 
     run_testbench(dut, bench, vcd_path=vcd_path, simulator=simulator, vcd_window=vcd_window)
     return outputs, {"cycles": cycles, "control_cycles": control_cycles, "sim_cycles": clock["cycles"]}

@@ -27,6 +27,8 @@ Time
   (default one SYNC period) puts the emulator "behind": a log line and an EMCY frame
   (code :data:`LATE_EMCY_CODE`, vendor bytes 0-3 the lateness in µs, u32 little-endian) when
   it falls behind, a log line when it has caught up.  It never skips updates: it catches up.
+- A bus that fails (the server stopped, the interface went down) stops the run cleanly, as a
+  signal does, with the error in the summary (``bus_errors``) and on the log.
 
 Scenarios: contacts are geometric (``sim.scenarios`` places them where the scenario's planned
 motion meets them), so a collision happens when the daemon's motion reaches the obstacle or the
@@ -40,6 +42,7 @@ joints are homed (``home_offset`` 0: the encoder counts are absolute).
 
 from __future__ import annotations
 
+import array
 import logging
 import math
 import queue
@@ -93,7 +96,7 @@ class EmulatorSettings:
     """
 
     robot: Robot
-    scenario: str = "paper-sheet"
+    scenario: str = "free"
     fpga: str = "model"
     timing: str = "realtime"
     duration_s: float | None = None
@@ -105,9 +108,9 @@ class EmulatorSettings:
         if self.fpga not in FPGA_KINDS:
             raise EmulatorError(f"--fpga {self.fpga}; expected one of {', '.join(FPGA_KINDS)}")
         if self.fpga == "hdl":
-            raise EmulatorError("--fpga hdl is not available: the whole FPGA (hdl.fpga) in the Amaranth simulator "
-                                "runs some 1000x slower than real time and is not wired to the plant yet; use "
-                                "--fpga model")
+            raise EmulatorError("--fpga hdl is not available yet: the whole FPGA (hdl.fpga) is not wired to the "
+                                "plant in the Amaranth simulator (it would run ~5000x slower than real time at "
+                                "50 MHz); use --fpga model")
         if self.timing not in TIMINGS:
             raise EmulatorError(f"timing {self.timing!r}; expected one of {', '.join(TIMINGS)}")
         if self.duration_s is not None and not self.duration_s > 0:
@@ -191,7 +194,7 @@ class Emulator:
         self._stop = threading.Event()
         self.stats = {"updates": 0, "syncs": 0, "frames_in": 0, "frames_out": 0, "falls_behind": 0,
                       "max_lateness_ms": 0.0}
-        self.lateness_s: list = []
+        self.lateness_s = array.array("d")        # s, every realtime update's
         self._behind = False
         self._wall_start = None
         self._compute_s = 0.0                  # wall time in updates (after update 0)
@@ -230,15 +233,25 @@ class Emulator:
         if self._notifier is not None:
             self._notifier.stop()
         if self.bus is not None:
-            self.bus.shutdown()
+            try:
+                self.bus.shutdown()
+            except (can.CanError, OSError) as error:      # a bus that already failed cannot close cleanly:
+                log.info("closing the CAN bus: %s", " ".join(str(error).split()))
+                can.BusABC.shutdown(self.bus)                 # marked closed, so that its __del__ does not retry
         if self._log_writer is not None:
             self._log_writer.stop()
         self._notifier = self.bus = self._log_writer = None
 
     def install_signal_handlers(self) -> None:
-        """SIGINT and SIGTERM stop the run cleanly (main thread only)."""
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: self.request_stop())
+        """SIGINT and SIGTERM stop the run cleanly (main thread only), until
+        :meth:`restore_signal_handlers`."""
+        self._previous_handlers = {sig: signal.signal(sig, lambda *_: self.request_stop())
+                                   for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore_signal_handlers(self) -> None:
+        for sig, handler in getattr(self, "_previous_handlers", {}).items():
+            signal.signal(sig, handler)
+        self._previous_handlers = {}
 
     def request_stop(self) -> None:
         self._stop.set()
@@ -260,7 +273,11 @@ class Emulator:
                                                              channel=LOG_CHANNEL))
 
     def _send(self, can_id: int, data: bytes) -> None:
-        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        try:
+            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        except (can.CanError, OSError) as exc:          # the bus went away: stop cleanly, say why
+            self._bus_failed(exc)
+            return
         self.stats["frames_out"] += 1
         self._log_frame(can_id, data, False)
 
@@ -313,8 +330,17 @@ class Emulator:
                      ", ".join(type(f).__name__ for f in self.loop.plant.faults))
             self._fault_pose = None
 
+    def _bus_failed(self, exc: Exception) -> None:
+        if not self._listener.errors or self._listener.errors[-1] is not exc:
+            self._listener.errors.append(exc)
+        if not self._stop.is_set():
+            log.error("t = %.3f s: the CAN bus failed (%s); stopping", self.sim_time_s, " ".join(str(exc).split()))
+        self._stop.set()
+
     @property
     def _finished(self) -> bool:
+        if self._listener.errors and not self._stop.is_set():     # the bus thread's receive failed
+            self._bus_failed(self._listener.errors[-1])
         return self._stop.is_set() or self.loop.done
 
     # ----------------------------------------------------------------- the two timings

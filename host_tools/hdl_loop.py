@@ -33,11 +33,13 @@ def _engine_state(engine_outputs) -> SimpleNamespace:
 
 
 class HdlLoopObserver:
-    """``--observer hdl``: :meth:`run` drives the loop with the gateware in the simulator."""
+    """``--observer hdl``: :meth:`run` drives the loop with the gateware in the simulator
+    (``simulator``: ``"amaranth"`` or ``"cxxrtl"``)."""
 
-    def __init__(self, fixed: FixedPointLoopObserver):
+    def __init__(self, fixed: FixedPointLoopObserver, simulator: str = "amaranth"):
         self.fixed = fixed
         self.program = fixed.program
+        self.simulator = simulator
 
     def run(self, loop) -> None:
         """Run ``loop`` to its end with the engine (and the FPGA's controller, when the loop uses
@@ -63,7 +65,7 @@ class HdlLoopObserver:
             fixed.engine_state = _engine_state(out)
             loop.advance(fixed.output(out, pending["counts"], pending["velocity"]))
 
-        simulate_engine(self.program, steps(), on_update=on_update)
+        simulate_engine(self.program, steps(), on_update=on_update, simulator=self.simulator)
 
     def _run_with_control(self, loop, controller: FpgaJointController) -> None:
         """Engine + controller in one simulation; each update the HDL's commands replace the
@@ -122,7 +124,7 @@ class HdlLoopObserver:
 
         try:
             simulate_engine_and_control(self.program, controller.config, steps(), hold_counts=hold,
-                                        on_update=on_update)
+                                        on_update=on_update, simulator=self.simulator)
         finally:
             loop.set_controller(controller, kind)
             controller.k = len(commands)

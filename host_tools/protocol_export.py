@@ -3,7 +3,8 @@
 Owns :func:`robot_device` (a robot → its FPGA design, ``host_tools.fpga.build_fpga``, and the
 CANopen :class:`~jointguard.protocol.dictionary.DeviceProfile` of its node),
 :func:`export_protocol` (``jointguard protocol export``: EDS, DBC, register map and PDO packing
-JSON) and :func:`bus_load_report` (``jointguard bus load``).  It must not define an object, a frame or a formula (``protocol`` does).
+JSON) and :func:`bus_load_report` (``jointguard bus load``).  It must not define an object, a
+frame or a formula (``protocol`` does).
 """
 
 from __future__ import annotations

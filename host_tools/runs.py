@@ -34,11 +34,12 @@ def fpga_controller(loop, observer):
     return None
 
 
-def simulate_run(settings: SimulationSettings) -> SimulationResult:
+def simulate_run(settings: SimulationSettings, *, simulator: str = "amaranth") -> SimulationResult:
     """``sim.closed_loop.simulate`` with the observer of ``settings.observer`` ("float", "fixed"
     or "hdl"); the fixed-point observers run with the FPGA's controller where it applies.  The
     summary gains ``program_sha256`` and ``cycles_per_update`` of the compiled program (also
-    for "float": the program the same configuration exports)."""
+    for "float": the program the same configuration exports).  ``simulator``: the gateware's
+    simulator for "hdl" (``"amaranth"`` or ``"cxxrtl"``)."""
     if settings.observer == "float":
         result = simulate(settings)
         from .compiler import compile_observer
@@ -51,7 +52,7 @@ def simulate_run(settings: SimulationSettings) -> SimulationResult:
             built["program"] = fixed.program
             if settings.observer == "hdl":
                 from .hdl_loop import HdlLoopObserver
-                return HdlLoopObserver(fixed)
+                return HdlLoopObserver(fixed, simulator)
             return fixed
 
         result = simulate(settings, make_observer=make_observer, make_controller=fpga_controller)

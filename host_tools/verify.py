@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from amaranth.sim import Simulator
 
 from jointguard.board import FPGA_CLOCK_HZ
 from jointguard.hdl.frontend import SensorFrontEnd
@@ -29,6 +28,7 @@ from jointguard.sim.observer import MomentumObserver
 from jointguard.sim.observer_config import ObserverConfig
 
 from .bitexact import BitExactObserver
+from .cxxrtl import CxxrtlSimulator, make_simulator
 from .runs import fixed_point_observer
 
 __all__ = ["verify", "TARGET_CLOCK_HZ"]
@@ -47,10 +47,11 @@ def _simulation_clock_hz(robot, cycles_per_update: int, update_hz: float, peak_c
 
 
 def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None = None,
-           observer_config: ObserverConfig | None = None) -> dict:
+           observer_config: ObserverConfig | None = None, simulator: str = "amaranth") -> dict:
     """Run the comparison over ``updates`` observer updates; return the report.  The observer is
     ``observer_config`` (default: the robot file's, ``ObserverConfig.for_robot``): the same
-    program that ``simulate`` and ``hdl export`` build from it."""
+    program that ``simulate`` and ``hdl export`` build from it.  ``simulator``: the gateware's
+    simulator, ``"amaranth"`` or ``"cxxrtl"`` (``host_tools.cxxrtl``, compiled; same results)."""
     if updates < 20:
         raise ValueError(f"--updates {updates}; expected >= 20")
     config = observer_config if observer_config is not None else ObserverConfig.for_robot(robot)
@@ -119,7 +120,7 @@ def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None =
             hdl_out.append((tuple(ctx.get(dut.residual[j]) for j in range(n)),
                             ctx.get(dut.contact), ctx.get(dut.collision), ctx.get(dut.torque_enable)))
 
-    sim = Simulator(dut)
+    sim = make_simulator(dut, simulator)
     sim.add_clock(1 / sim_clock)
     sim.add_process(timebase.process)
     for model in adcs + encoders:
@@ -170,6 +171,7 @@ def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None =
         "clock_hz": TARGET_CLOCK_HZ,
         "update_rate_hz": round(TARGET_CLOCK_HZ / cycles, 1),
         "simulation_clock_hz": sim_clock,
+        "simulator": "cxxrtl" if isinstance(sim, CxxrtlSimulator) else "amaranth",
         "collision_onset_s": run.summary["collision_onset_s"],
         "first_detection_update": first_detection,
         "detection_agreement": bool(agree),

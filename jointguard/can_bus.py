@@ -88,4 +88,5 @@ def open_bus(config: dict, **extra) -> can.BusABC:
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         message = " ".join(str(exc).split())
         gc.collect()           # python-can-remote's half-built bus raises in __del__: now, not at a random later point
-        raise ValueError(f"cannot open the CAN bus ({describe(config)}): {message}") from None
+        hint = " (is 'jointguard bus serve' running?)" if config.get("interface") == "remote" else ""
+        raise ValueError(f"cannot open the CAN bus ({describe(config)}): {message}{hint}") from None

@@ -67,7 +67,7 @@ def _cmd_simulate(args) -> int:
     settings = SimulationSettings.for_robot(
         robot, scenario=args.scenario, observer_config=_observer_config(args, robot), observer=args.observer,
         reaction=args.reaction, duration_s=args.duration, seed=args.seed, control_law=args.controller)
-    result = simulate_run(settings)
+    result = simulate_run(settings, simulator=args.simulator)
     if args.out:
         from jointguard.host_tools.plots import write_run
         files = write_run(result, args.out)
@@ -102,7 +102,8 @@ def _cmd_calibrate(args) -> int:
 def _cmd_verify(args) -> int:
     from jointguard.host_tools.verify import verify
     robot = _load_robot(args.robot)
-    report = verify(robot, updates=args.updates, seed=args.seed, observer_config=_observer_config(args, robot))
+    report = verify(robot, updates=args.updates, seed=args.seed, observer_config=_observer_config(args, robot),
+                    simulator=args.simulator)
     _print_report(report, args.json, 28)
     return 0 if report["hdl_vs_model_mismatches"] == 0 and report["within_bound"] else 1
 
@@ -132,6 +133,14 @@ def _cmd_hdl_export(args) -> int:
     print(f"program_sha256 {design['program_sha256']}")
     print(f"cycles_per_update {design['cycles_per_update']}")
     return 0
+
+
+def _add_simulator_option(parser) -> None:
+    """``--simulator``: what simulates the gateware (``host_tools.cxxrtl``: compiled CXXRTL by
+    default where a C++ compiler is present, else the Amaranth simulator)."""
+    from jointguard.host_tools.cxxrtl import SIMULATORS, default_simulator
+    parser.add_argument("--simulator", choices=SIMULATORS, default=default_simulator(),
+                        help="gateware simulator for the HDL: cxxrtl (compiled, default where g++ exists) or amaranth")
 
 
 def _add_observer_options(parser, *, thresholds: bool = True) -> None:
@@ -172,6 +181,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--robot", required=True, help="built-in name or .toml/.urdf file")
     sim.add_argument("--scenario", required=True, help="see 'jointguard scenarios'")
     sim.add_argument("--observer", default="float", choices=OBSERVER_KINDS)
+    _add_simulator_option(sim)
     sim.add_argument("--reaction", default="zero-g", choices=REACTIONS)
     sim.add_argument("--controller", default="pd", choices=CONTROL_LAWS)
     _add_observer_options(sim)
@@ -224,6 +234,7 @@ def _parser() -> argparse.ArgumentParser:
     ver.add_argument("--robot", required=True)
     ver.add_argument("--updates", type=int, default=300, help="observer updates (1 kHz)")
     ver.add_argument("--seed", type=int, default=0)
+    _add_simulator_option(ver)
     _add_observer_options(ver)
     ver.add_argument("--json", action="store_true")
     ver.set_defaults(func=_cmd_verify)
@@ -257,6 +268,9 @@ def _parser() -> argparse.ArgumentParser:
     add_bus_load_parser(bus_sub)
     add_emulate_parser(sub)
     add_protocol_parser(sub)
+    from jointguard.daemon.cli import add_ctl_parser, add_daemon_parser
+    add_daemon_parser(sub)
+    add_ctl_parser(sub)
     return parser
 
 

@@ -61,7 +61,10 @@ def cmd_emulate(args) -> int:
     emulator = Emulator(settings, config, frames_log=frames)
     with emulator:
         emulator.install_signal_handlers()
-        emulator.run()
+        try:
+            emulator.run()
+        finally:
+            emulator.restore_signal_handlers()
     result = emulator.result()
     if out is not None:
         from jointguard.host_tools.plots import write_run
@@ -70,6 +73,9 @@ def cmd_emulate(args) -> int:
             for path in [*paths, frames]:
                 print(f"wrote {path}")
     _print_report(result.summary, args.json)
+    if result.summary.get("bus_errors"):
+        print(f"jointguard: error: the CAN bus failed: {result.summary['bus_errors'][0]}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -18,11 +18,11 @@ are listed in :func:`device_profile`; their values live in the node ("local").
 
 PDOs (default, classical CAN, 8-byte frames)
 --------------------------------------------
-TPDO1 is the collision event (event-driven, transmission type 254): contact or collision mask
-u16, level u8 (1 contact, 2 collision),
-joint u8 (the joint of the largest |residual|), FPGA timestamp u32 (clock cycles).  Then, SYNC-triggered (transmission type n
-= every n-th SYNC, a power of two 1..128): per joint j "joint state" (position i32 counts,
-velocity i32 Q23.8 counts/s) and "joint torque" (current i32 Q6.11 A, residual i32 in the
+TPDO1 is the collision event (event-driven, transmission type 254), one frame per flag the
+observer latches: contact or collision mask u16, level u8 (1 contact, 2 collision), joint u8
+(the joint whose flag rose), FPGA timestamp u32 (clock cycles).  Then, SYNC-triggered
+(transmission type n = every n-th SYNC, a power of two 1..128): per joint j "joint state"
+(position i32 counts, velocity i32 Q23.8 counts/s) and "joint torque" (current i32 Q6.11 A, residual i32 in the
 program's format); "status" (statusword u16, contact mask u16, collision mask u16, reaction u8,
 reaction level u8); "sensor flags" (one u8 per joint, up to 8 joints a frame).  RPDOs: per
 joint a segment (target i32 counts, duration u16 updates; asynchronous: acts on reception),
@@ -39,7 +39,7 @@ from .registers import DEVICE_ID, RegisterMap, object_of
 
 __all__ = ["ObjectEntry", "PdoLayout", "DeviceProfile", "device_profile", "DATA_TYPES", "DEVICE_TYPE",
            "SYNC_PERIOD_INDEX", "CSP_TARGET_INDEX", "EVENT_INDEX", "MAX_SYNC_DIVIDER", "EVENT_TRANSMISSION",
-           "LOCAL", "REGISTER", "CONSTANT"]
+           "LOCAL", "REGISTER", "CONSTANT", "COMPUTED_KEYS"]
 
 #: CANopen data type codes (CiA 301) by (bits, signed).
 DATA_TYPES = {(8, False): 0x0005, (16, False): 0x0006, (32, False): 0x0007,
@@ -57,6 +57,9 @@ EVENT_TRANSMISSION = 254        #: TPDO1: event-driven (manufacturer-specific)
 _SEGMENT_TRANSMISSION = 255     #: segment RPDOs act on reception
 _CSP_TRANSMISSION = 1           #: CSP RPDOs act at the next SYNC
 
+#: Local objects computed from the node's state (never stored): error register, 0x1006,
+#: statusword, modes of operation display.
+COMPUTED_KEYS = frozenset({"error_register", "cycle_period_us", "statusword", "mode_display"})
 #: Where an object's value lives: a register of the top (via the register bus), the node's
 #: own storage or live state, or a constant of the profile.
 REGISTER, LOCAL, CONSTANT = "register", "local", "constant"
@@ -296,7 +299,7 @@ def device_profile(register_map: RegisterMap, *, update_hz: int, robot_name: str
     _var(objects, EVENT_INDEX, "event_level", 8, False, "ro", 0, LOCAL, sub=2, parent="collision_event",
          key="event_level", pdo_mappable=True, description="1 contact, 2 collision (REACTION_LEVELS)")
     _var(objects, EVENT_INDEX, "event_joint", 8, False, "ro", 0, LOCAL, sub=3, parent="collision_event",
-         key="event_joint", pdo_mappable=True, description="the flagged joint with the largest |residual| (0-based)")
+         key="event_joint", pdo_mappable=True, description="the joint whose flag rose (0-based)")
     _var(objects, EVENT_INDEX, "event_timestamp", 32, False, "ro", 0, LOCAL, sub=4, parent="collision_event",
          key="event_timestamp", unit="clock cycles", pdo_mappable=True, description="FPGA time of the event")
     _var(objects, 0x603F, "error_code", 16, False, "ro", 0, LOCAL, key="error_code",

@@ -38,7 +38,8 @@ __all__ = ["NMT_COB_ID", "SYNC_COB_ID", "EMCY_BASE", "SDO_TX_BASE", "SDO_RX_BASE
            "RPDO_BASES", "tpdo_cob_id", "rpdo_cob_id", "pdo_node_ids", "NmtCommand", "NmtState", "EmcyCode",
            "SdoAbort", "abort_of_status", "SdoCommand", "Cia402State", "Cia402Command", "STATUSWORD_BITS",
            "statusword_of", "decode_controlword", "cia402_transition", "ERROR_REGISTER_BITS", "MODE_SEGMENTS",
-           "MODE_CSP", "MODES_OF_OPERATION", "COB_ID_INVALID", "COB_ID_NO_RTR", "check_node_id"]
+           "MODE_CSP", "MODES_OF_OPERATION", "COB_ID_INVALID", "COB_ID_NO_RTR", "check_node_id", "SENSOR_EMCY",
+           "EMCY_ORDER", "STATE_STATUS_BITS"]
 
 NMT_COB_ID = 0x000
 SYNC_COB_ID = 0x080
@@ -111,6 +112,12 @@ class EmcyCode(enum.IntEnum):
     ACTUATOR_FAULT = 0xFF05       #: an actuator fault isolated on one joint (reported by the daemon's logic)
 
 
+#: EMCY code of each sensor-flag bit (``registers.SENSOR_FLAG_NAMES``: saturated, stuck, missing).
+SENSOR_EMCY = (EmcyCode.ADC_SATURATED, EmcyCode.ADC_STUCK, EmcyCode.ADC_MISSING)
+#: The order the node sends pending EMCYs in: heartbeat lost, recovered (error reset), RX
+#: overrun, then the sensor flags by bit.
+EMCY_ORDER = ("lost", "recovered", "overrun", "sensor0", "sensor1", "sensor2")
+
 #: Error register (object 0x1001) bits the node sets.
 ERROR_REGISTER_BITS = {"generic": 0, "current": 1, "communication": 4, "manufacturer": 7}
 
@@ -126,7 +133,8 @@ class SdoAbort(enum.IntEnum):
     NO_OBJECT = 0x06020000                #: object (index) does not exist
     LENGTH_MISMATCH = 0x06070010          #: the download's size is not the object's
     NO_SUBINDEX = 0x06090011              #: the index exists, the sub-index does not
-    VALUE_RANGE = 0x06090030              #: refused value (a segment the joint cannot follow, a bus load above 70 %, a COB-ID the node cannot take)
+    #: refused value: a segment the joint cannot follow, a bus load above 70 %, a COB-ID the node cannot take
+    VALUE_RANGE = 0x06090030
     VALUE_TOO_HIGH = 0x06090031
     VALUE_TOO_LOW = 0x06090032
     DEVICE_STATE = 0x08000022             #: the device cannot take it now (segment queue full, reaction active)

@@ -20,7 +20,7 @@ import numpy as np
 
 import cocotb
 from cocotb.simtime import get_sim_time
-from cocotb.triggers import FallingEdge, ReadOnly, RisingEdge
+from cocotb.triggers import FallingEdge, ReadOnly, RisingEdge, with_timeout
 
 from cocotb_common import start_clock
 from cocotb_pipeline import ad7476, encoders
@@ -77,8 +77,10 @@ async def top_stream(dut):
         await FallingEdge(dut.clk)
         for address, word in requests.get(-1, ()):
             statuses.append(await bus_write(dut, address, word))
+        update_ps = int(stimulus["period_cycles"]) * period_ps
         for k in range(updates):
-            await RisingEdge(dut.update_done)
+            # an update every period: a missing one fails the run instead of hanging it
+            await with_timeout(RisingEdge(dut.update_done), 3 * update_ps, "ps")
             await ReadOnly()
             for kind, handles in ports.items():
                 for j in range(n):

@@ -26,12 +26,11 @@ from jointguard.hdl.isa import Opcode
 from jointguard.host_tools.bitexact_node import BitExactNode
 from jointguard.host_tools.node_bus import NodeOnBus
 from jointguard.protocol.device_files import dbc_text, eds_text
-from jointguard.protocol.dictionary import REGISTER
+from jointguard.protocol.dictionary import COMPUTED_KEYS, REGISTER
 from jointguard.protocol.messages import COB_ID_INVALID, Cia402State, NmtState, SdoAbort
 from jointguard.protocol.registers import REACTION_LEVELS, REACTION_NAMES, object_of
 
 CLOCK_HZ = 1_000_000          # 1000 clocks per millisecond
-_LIVE = ("error_register", "statusword", "cycle_period_us", "mode_display")
 _channels = itertools.count()
 
 
@@ -95,7 +94,7 @@ def test_canopen_reads_and_writes_every_object(master):
     p = model.profile
     special = {}
     for entry in p.objects.values():
-        if not entry.readable or entry.volatile or entry.key in _LIVE:
+        if not entry.readable or entry.volatile or entry.key in COMPUTED_KEYS:
             continue
         assert _sdo(remote, entry).raw == _expected(model, entry), (hex(entry.index), entry.subindex, entry.name)
     written = 0

@@ -322,3 +322,45 @@ def test_bad_settings_are_refused():
         EmulatorSettings(robot, duration_s=0)
     with pytest.raises(EmulatorError, match="timing"):
         EmulatorSettings(robot, timing="fast")
+
+
+def test_a_failed_bus_stops_the_run_cleanly():
+    """The bus server goes away mid-run: the emulator stops by itself and says why."""
+    import threading
+    with BusServer(0) as server:
+        emu = Emulator(EmulatorSettings(load_robot(ROBOT), scenario="free", timing="lockstep"), server.config)
+        emu.__enter__()
+        thread = threading.Thread(target=emu.run)
+        thread.start()
+    thread.join(30)
+    emu.__exit__(None, None, None)
+    assert not thread.is_alive()
+    assert emu.result().summary["bus_errors"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--fpga", "hdl"], "--fpga hdl is not available"),
+    (["--interface", "udp_multicast"], "leaves the loopback"),
+    (["--node-id", "0"], "node-ID 0"),
+    (["--duration", "-1"], "--duration -1"),
+])
+def test_emulate_command_refuses_bad_input_in_one_line(argv, message, capsys):
+    from jointguard.cli import main
+    assert main(["emulate", "--robot", ROBOT, *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+
+
+def test_emulate_command_with_a_bus_config_file(tmp_path, capsys):
+    """``--bus-config`` (python-can's file format) chooses the bus; a realtime run with a
+    duration ends by itself and writes the run file."""
+    from jointguard.cli import main
+    config = tmp_path / "bus.ini"
+    config.write_text("[default]\ninterface = virtual\nchannel = emulate-cli\n")
+    assert main(["emulate", "--robot", ROBOT, "--bus-config", str(config), "--duration", "0.05",
+                 "--out", str(tmp_path / "run"), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["bus"] == "interface=virtual channel=emulate-cli" and summary["updates"] == 50
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["updates"] == 50
+    assert (tmp_path / "run" / "timeseries.csv").read_text().count("\n") == 51
+    assert b"701#00" in (tmp_path / "run" / "frames.log").read_bytes()       # the boot-up, sent

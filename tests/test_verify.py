@@ -44,3 +44,13 @@ def test_an_unseen_urdf_arm_verifies_with_no_code_change():
     robot = robot_from_urdf(example_robot_data_dir() / "so_arm_description/urdf/so100.urdf")
     report = verify(robot, updates=30)
     assert report["hdl_vs_model_mismatches"] == 0 and report["within_bound"]
+
+
+def test_cxxrtl_gives_the_amaranth_simulators_report():
+    """``--simulator cxxrtl`` (the command line's default where g++ exists) runs the same
+    pipeline, device models and comparison: the same report, update for update."""
+    robot = load_robot("paper-2r")
+    amaranth = verify(robot, updates=20, seed=3, simulator="amaranth")
+    compiled = verify(robot, updates=20, seed=3, simulator="cxxrtl")
+    assert amaranth.pop("simulator") == "amaranth" and compiled.pop("simulator") == "cxxrtl"
+    assert compiled == amaranth
