@@ -34,7 +34,7 @@ from .adc import Ad7476Bus
 from .quadrature import EncoderSignature
 from .top import JointGuardTop
 
-__all__ = ["BoardTop"]
+__all__ = ["BoardTop", "FpgaBoard"]
 
 
 class BoardTop(wiring.Component):
@@ -104,6 +104,80 @@ class BoardTop(wiring.Component):
         commands = Cat(*(top.current_command[j] for j in range(n)))
         frame = Signal(len(commands))
         with m.If(top.update_done):
+            m.d.sync += frame.eq(commands)
+        with m.Else():
+            m.d.sync += frame.eq(frame[1:])
+        m.d.comb += self.command_sdo.eq(frame[0])
+        return m
+
+
+class FpgaBoard(wiring.Component):
+    """Board-level wrapper of the whole FPGA, :class:`~jointguard.hdl.fpga.JointGuardFpga` (top +
+    CAN node), for implementation.
+
+    The CAN node's frame streams are where a bit-level CAN controller (an SJA1000-compatible core
+    and its transceiver on two pins) would attach; here they go through two serial shift
+    registers, so that synthesis keeps the node whole without 80-bit ports on pins.  An RX frame
+    (``CanFrame``: id 11, dlc 4, data 64 bits, LSB first) is shifted in on ``can_sdi`` and offered
+    to the node at a rising edge of ``can_load`` (``can_busy`` while the node has not taken it);
+    a TX frame the node offers is loaded into the response register (``can_tx_valid`` pulses) and
+    shifted out on ``can_sdo``.  The current commands leave as in :class:`BoardTop`.
+
+    Attributes
+    ----------
+    adc : Out(Ad7476Bus(n)); encoder : In(EncoderSignature) array of n; drive_enable : Out(1)
+    can_sdi, can_load : In(1); can_busy, can_sdo, can_tx_valid : Out(1)
+    command_sdo : Out(1)
+    """
+
+    def __init__(self, fpga):
+        self.fpga = fpga
+        n = fpga.top.program.n_dof
+        super().__init__({
+            "adc": Out(Ad7476Bus(n)),
+            "encoder": In(EncoderSignature).array(n),
+            "drive_enable": Out(1),
+            "can_sdi": In(1),
+            "can_load": In(1),
+            "can_busy": Out(1),
+            "can_sdo": Out(1),
+            "can_tx_valid": Out(1),
+            "command_sdo": Out(1),
+        })
+
+    def elaborate(self, platform):
+        m = Module()
+        m.submodules.fpga = fpga = self.fpga
+        n = fpga.top.program.n_dof
+        wiring.connect(m, wiring.flipped(self.adc), fpga.adc)
+        for j in range(n):
+            wiring.connect(m, wiring.flipped(self.encoder[j]), fpga.encoder[j])
+        m.d.comb += self.drive_enable.eq(fpga.drive_enable)
+
+        rx = fpga.can_rx
+        width = len(rx.payload.as_value())
+        shift_in = Signal(width)
+        m.d.sync += shift_in.eq(Cat(shift_in[1:], self.can_sdi))
+        load = Signal()
+        m.d.sync += load.eq(self.can_load)
+        with m.If(self.can_load & ~load):
+            m.d.sync += [rx.payload.eq(shift_in), rx.valid.eq(1)]
+        with m.Elif(rx.ready):
+            m.d.sync += rx.valid.eq(0)
+        m.d.comb += self.can_busy.eq(rx.valid)
+
+        tx = fpga.can_tx
+        shift_out = Signal(width)
+        m.d.comb += tx.ready.eq(1)
+        with m.If(tx.valid):
+            m.d.sync += shift_out.eq(tx.payload)
+        with m.Else():
+            m.d.sync += shift_out.eq(shift_out[1:])
+        m.d.comb += [self.can_sdo.eq(shift_out[0]), self.can_tx_valid.eq(tx.valid)]
+
+        commands = Cat(*(fpga.current_command[j] for j in range(n)))
+        frame = Signal(len(commands))
+        with m.If(fpga.top.update_done):
             m.d.sync += frame.eq(commands)
         with m.Else():
             m.d.sync += frame.eq(frame[1:])

@@ -62,12 +62,15 @@ class FpgaDesign:
     register_map: RegisterMap
     clock_hz: int
 
+    def new_frontend(self) -> SensorFrontEnd:
+        """A new front end of this design (an elaboratable is used once: one per netlist)."""
+        return SensorFrontEnd.from_robot(self.robot, clock_hz=self.clock_hz, update_hz=self.config.update_hz)
+
     def top(self):
-        """A new ``hdl.top.JointGuardTop`` of this design, with a front end of its own (an
-        elaboratable is used once: make one per simulation or netlist)."""
+        """A new ``hdl.top.JointGuardTop`` of this design, with a front end of its own (one per
+        simulation or netlist)."""
         from jointguard.hdl.top import JointGuardTop
-        frontend = SensorFrontEnd.from_robot(self.robot, clock_hz=self.clock_hz, update_hz=self.config.update_hz)
-        return JointGuardTop(frontend, self.program, self.control, self.register_map)
+        return JointGuardTop(self.new_frontend(), self.program, self.control, self.register_map)
 
 
 def build_fpga(robot, config: ObserverConfig | None = None, *, clock_hz: float = FPGA_CLOCK_HZ, program=None,

@@ -13,7 +13,6 @@ import pathlib
 from dataclasses import dataclass
 
 from jointguard.board import FPGA_CLOCK_HZ
-from jointguard.hdl.frontend import SensorFrontEnd
 from jointguard.protocol.busload import LOAD_LIMIT_PERCENT, BusLoadError, bus_load
 from jointguard.protocol.device_files import dbc_text, eds_text, packing_json
 from jointguard.protocol.dictionary import DeviceProfile, device_profile
@@ -42,8 +41,7 @@ class RobotDevice:
         front end of its own (as ``FpgaDesign.top``)."""
         from jointguard.hdl.fpga import JointGuardFpga
         d = self.design
-        frontend = SensorFrontEnd.from_robot(d.robot, clock_hz=d.clock_hz, update_hz=d.config.update_hz)
-        return JointGuardFpga(frontend, d.program, d.control, d.register_map, self.profile, d.clock_hz)
+        return JointGuardFpga(d.new_frontend(), d.program, d.control, d.register_map, self.profile, d.clock_hz)
 
 
 def robot_device(robot, *, clock_hz: float = FPGA_CLOCK_HZ, node_id: int = 1, config=None,

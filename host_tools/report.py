@@ -29,12 +29,12 @@ import time
 from amaranth.back import rtlil, verilog
 
 from jointguard.board import FPGA_CLOCK_HZ
-from jointguard.hdl.board import BoardTop
+from jointguard.hdl.board import BoardTop, FpgaBoard
 from jointguard.sim.observer_config import ObserverConfig
 from jointguard.sim.robot import Robot, load_robot
 
 from .export import component_ports, module_name
-from .fpga import build_fpga
+from .protocol_export import robot_device
 
 __all__ = ["hdl_report", "parse_nextpnr_report", "run_flow", "write_rtlil", "DEVICES", "ReportError"]
 
@@ -243,7 +243,7 @@ def _summary(path: dict | None) -> dict | None:
 
 
 def hdl_report(robot: Robot | str | pathlib.Path, device: str = "25k", *, clock_hz: float = TARGET_CLOCK_HZ,
-               config: ObserverConfig | None = None, package: str = DEFAULT_PACKAGE, work_dir=None, seed: int = 1,
+               config: ObserverConfig | None = None, with_node: bool = True, package: str = DEFAULT_PACKAGE, work_dir=None, seed: int = 1,
                router: str = DEFAULT_ROUTER, pnr_timeout_s: float | None = DEFAULT_PNR_TIMEOUT_S) -> dict:
     """Synthesize, place and route the whole FPGA of ``robot`` for an ECP5 ``device``.
 
@@ -254,6 +254,8 @@ def hdl_report(robot: Robot | str | pathlib.Path, device: str = "25k", *, clock_
     clock_hz : the system clock (Hz); also nextpnr's target frequency.
     config : the observer configuration (default the robot file's ``ObserverConfig``, as
         ``hdl export``); its update rate sets the front end's schedule.
+    with_node : the whole FPGA, top + CAN node (``hdl.fpga.JointGuardFpga`` in
+        ``hdl.board.FpgaBoard``); False: the top alone (``hdl.board.BoardTop``).
     package : nextpnr package name.
     work_dir : where the Verilog, netlist, logs and report go (default a temporary directory,
         removed afterwards).
@@ -285,14 +287,15 @@ def hdl_report(robot: Robot | str | pathlib.Path, device: str = "25k", *, clock_
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2 ** 31:
         raise ValueError(f"seed {seed!r}; expected an integer 0 .. 2**31 - 1 (nextpnr's placement seed)")
     robot = robot if isinstance(robot, Robot) else load_robot(robot)
-    design = build_fpga(robot, config, clock_hz=clock_hz)
+    device = robot_device(robot, clock_hz=clock_hz, config=config)
+    design = device.design
     program = design.program
     top = module_name("board", robot.name)
     with tempfile.TemporaryDirectory(prefix="jointguard-report-") as scratch:
         work = pathlib.Path(work_dir) if work_dir is not None else pathlib.Path(scratch)
         # RTLIL first: the same netlist without the Verilog round trip; the Verilog Amaranth
         # writes from it is the fallback where Yosys's ABC9 leaves conflicting drivers (run_flow)
-        board = BoardTop(design.top())
+        board = FpgaBoard(device.fpga()) if with_node else BoardTop(design.top())
         source = write_rtlil(board, work / f"{top}.il", top)
         fallback = work / f"{top}.v"
         fallback.write_text(verilog.convert(board, name=top, ports=component_ports(board)))
@@ -312,6 +315,7 @@ def hdl_report(robot: Robot | str | pathlib.Path, device: str = "25k", *, clock_
         "cycles_per_update": cycles,
         "program_sha256": program.sha256,
         "register_map_size": len(design.register_map),
+        "design": "top + CAN node" if with_node else "top",
         "update_rate_hz": round(clock_hz / cycles, 1),
         "robot": robot.name,
         "package": package,

@@ -115,7 +115,8 @@ def _cmd_hdl_report(args) -> int:
         # options not given keep hdl_report's defaults (one definition, in host_tools.report)
         given = {key: value for key, value in (("device", args.device), ("seed", args.seed), ("router", args.router),
                                                ("pnr_timeout_s", args.pnr_timeout)) if value is not None}
-        report = hdl_report(robot, work_dir=args.work_dir, config=_observer_config(args, robot), **given)
+        report = hdl_report(robot, work_dir=args.work_dir, config=_observer_config(args, robot),
+                            with_node=not args.no_node, **given)
     except ReportError as exc:                  # a tool failed: not the user's input (exit 1)
         print(f"jointguard: error: {exc}", file=sys.stderr)
         return 1
@@ -257,6 +258,7 @@ def _parser() -> argparse.ArgumentParser:
                         help="stop nextpnr after this many seconds (default 1800; router2 can fail to converge)")
     report.add_argument("--work-dir", default=None,
                         help="keep the RTLIL, Verilog, netlist, logs and nextpnr's report here (default: a temporary directory)")
+    report.add_argument("--no-node", action="store_true", help="the top alone, without the CAN node")
     report.add_argument("--json", action="store_true")
     report.set_defaults(func=_cmd_hdl_report)
 

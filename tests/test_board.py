@@ -95,3 +95,53 @@ def test_board_converts_to_verilog():
     rmap, board = _board()
     text = verilog.convert(board, name="jointguard_board")
     assert "module jointguard_board" in text and "host_sdi" in text and "command_sdo" in text
+
+
+def test_fpga_board_serial_can_port():
+    """The whole FPGA's board (top + CAN node): the node's boot-up heartbeat leaves on the serial
+    TX port, and an SDO upload of the device id shifted in gets its expedited answer."""
+    from jointguard.hdl.board import FpgaBoard
+    from jointguard.host_tools.protocol_export import robot_device
+    from jointguard.protocol.messages import HEARTBEAT_BASE, SDO_RX_BASE, SDO_TX_BASE, SdoCommand
+    from jointguard.protocol.registers import object_of
+
+    device = robot_device("paper-2r", clock_hz=CLOCK_HZ)
+    node_id = device.profile.node_id
+    board = FpgaBoard(device.fpga())
+    index, sub = object_of(device.register_map.lookup("device_id"))
+    frame_bits = 11 + 4 + 64
+    received = []
+
+    def frame(cob_id, payload: bytes) -> int:
+        return cob_id | 8 << 11 | int.from_bytes(payload.ljust(8, b"\0"), "little") << 15      # SDO: DLC 8
+
+    async def bench(ctx):
+        async def collect(cycles):
+            word, left = 0, 0
+            for _ in range(cycles):
+                if ctx.get(board.can_tx_valid):
+                    left, word = frame_bits, 0
+                await ctx.tick()
+                if left:
+                    word |= ctx.get(board.can_sdo) << (frame_bits - left)
+                    left -= 1
+                    if not left:
+                        received.append((word & 0x7FF, word >> 11 & 0xF, (word >> 15).to_bytes(8, "little")))
+        await collect(400)
+        request = frame(SDO_RX_BASE + node_id, bytes([SdoCommand.UPLOAD_REQUEST, index & 0xFF, index >> 8, sub]))
+        for k in range(frame_bits):
+            ctx.set(board.can_sdi, request >> k & 1)
+            await ctx.tick()
+        ctx.set(board.can_load, 1)
+        await ctx.tick()
+        ctx.set(board.can_load, 0)
+        await collect(400)
+
+    sim = Simulator(board)
+    sim.add_clock(1 / CLOCK_HZ)
+    sim.add_testbench(bench)
+    sim.run()
+    assert (HEARTBEAT_BASE + node_id, 1, bytes(8)) in received                 # boot-up
+    answers = [data for cob, dlc, data in received if cob == SDO_TX_BASE + node_id]
+    assert answers and answers[0][0] & 0xF3 == SdoCommand.UPLOAD_RESPONSE
+    assert int.from_bytes(answers[0][4:8], "little") == DEVICE_ID
