@@ -69,7 +69,7 @@ from amaranth.lib.wiring import In, Out
 from jointguard.protocol.registers import REACTION_NAMES, Status
 
 from .qformat import CURRENT_A, POSITION_COUNTS, VELOCITY_CPS, QFormat
-from .trajectory import SETPOINT_COUNTS, JointLimits, TrajectoryInterpolator, segment_layout
+from .trajectory import CHECK_CYCLES, SETPOINT_COUNTS, JointLimits, TrajectoryInterpolator, segment_layout
 
 __all__ = ["JointControl", "ControlConfig", "KP_FORMAT", "KD_FORMAT", "KR_FORMAT", "INV_KT_FORMAT", "TORQUE_NM",
            "REACTION_NONE", "REACTION_STOP", "REACTION_ZERO_G", "REACTION_REFLEX", "REACTION_CUT_TORQUE",
@@ -97,7 +97,6 @@ LIMIT_REGISTERS = ("acceleration_limit", "position_min", "position_max", "veloci
 _GAIN_REGISTERS = ("kp", "kd", "kr")
 _REACTION_REGISTERS = ("contact_reaction", "collision_reaction", "fault_reaction")
 _LIMIT_FIELDS = ("acceleration_max", "position_min", "position_max", "velocity_max")
-_MUL = 42
 
 
 @dataclass(frozen=True)
@@ -215,9 +214,10 @@ class ControlConfig:
 
     @property
     def cycles_bound(self) -> int:
-        """Upper bound of ``start`` → ``done`` (clocks): the trajectory (at most 47 per joint,
-        a starting segment's division included) and the loop (6 per joint), plus the hand-overs."""
-        return 53 * self.n + 8
+        """Upper bound of ``start`` → ``done`` (clocks): a segment check still running
+        (``trajectory.CHECK_CYCLES``), the trajectory (at most 47 per joint, a starting segment's
+        division included) and the loop (6 per joint), plus the hand-overs."""
+        return 53 * self.n + 8 + CHECK_CYCLES
 
 
 def _reaction_code(name: str) -> int:
@@ -390,15 +390,14 @@ class JointControl(wiring.Component):
                                            (enter & (enter_code == REACTION_CUT_TORQUE))))
 
         # ---------------------------------------------------------------- loop datapath
+        # on the trajectory's multiplier, idle then; no segment check starts while busy
         j = Signal(range(n + 1))
-        ma = Signal(signed(_MUL))
-        mb = Signal(signed(_MUL))
-        prod = Signal(signed(2 * _MUL))
-        m.d.comb += prod.eq(ma * mb)
+        ma, mb, prod = traj.mul_a, traj.mul_b, traj.mul_product
+        m.d.comb += traj.segment_hold.eq(self.busy)
         err = Signal(signed(41))
         derr = Signal(signed(34))
-        tau_p = Signal(signed(_MUL + 2))
-        tau_r = Signal(signed(_MUL + 2))
+        tau_p = Signal(signed(len(ma) + 2))
+        tau_r = Signal(signed(len(ma) + 2))
         tau = Signal(signed(TORQUE_NM.width))
         inv_kt = Array(Const(c, unsigned(32)) for c in cfg.inv_kt)
         i_lim = Array(Const(c, signed(CURRENT_A.width)) for c in cfg.current_limit)
@@ -410,7 +409,7 @@ class JointControl(wiring.Component):
         sp_vel = Array(traj.velocity)
         e_raw = Signal(signed(50))
         m.d.comb += e_raw.eq(sp_pos[j] - (positions[j] << 16))
-        g20 = Signal(signed(_MUL + 24))
+        g20 = Signal(signed(len(ma) + 24))
         m.d.comb += g20.eq(align(gravities[j], cfg.gravity_frac, 20))
         tmax = TORQUE_NM.max_int
         m.d.sync += [self.done.eq(0), traj.start.eq(0), traj.abort.eq(0)]
@@ -455,7 +454,7 @@ class JointControl(wiring.Component):
                 m.next = "TAU"
             with m.State("TAU"):
                 m.d.comb += self.busy.eq(1)
-                total = Signal(signed(_MUL + 26))
+                total = Signal(signed(len(ma) + 26))
                 with m.Switch(self.reaction):
                     with m.Case(REACTION_ZERO_G):
                         m.d.comb += total.eq(g20)
@@ -469,7 +468,7 @@ class JointControl(wiring.Component):
                 m.next = "CURRENT"
             with m.State("CURRENT"):
                 m.d.comb += [self.busy.eq(1), ma.eq(tau), mb.eq(inv_kt[j])]
-                amps = Signal(signed(_MUL + 4))
+                amps = Signal(signed(len(ma) + 4))
                 m.d.comb += amps.eq(_rnd(prod, 37))
                 for jj in range(n):
                     with m.If(j == jj):

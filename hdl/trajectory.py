@@ -20,15 +20,19 @@ segment's target, or the hold position) to ``target`` along ``q(s) = q0 + Δ·(1
 (T = N / update rate).
 
 Refusal (``status``: a reason code, latched until the next segment; ``refused`` pulses): a
-segment is checked in one clock and, if refused, changes nothing — the running motion and the
-queue are untouched.  In order: :data:`REFUSE_JOINT` (no such joint), :data:`REFUSE_INHIBITED`
+segment is checked over :data:`CHECK_CYCLES` clocks through the shared multiplier (``ready``
+stays low while the check runs; ``inhibit`` is taken in the first) and, if refused, changes
+nothing — the running motion and the queue are untouched.  In order: :data:`REFUSE_JOINT` (no such joint), :data:`REFUSE_INHIBITED`
 (``inhibit`` high: a reaction is active), :data:`REFUSE_QUEUE_FULL` (a segment is pending),
 :data:`REFUSE_DURATION` (N = 0), :data:`REFUSE_POSITION` (target outside the joint's limits),
 :data:`REFUSE_VELOCITY` (``15·|Δ|·rate·2^8 > 8·v_max·N``, v_max in ``VELOCITY_CPS``),
 :data:`REFUSE_ACCELERATION` (``|Δ|·C_A·rate² > a_max·N²·2^16``, ``C_A = ⌈(10/√3)·2^16⌉``, a_max
-in counts/s²).  Integer inequalities: the same in the HDL and the model, no division.
+in counts/s²).  Integer inequalities: the same in the HDL and the model, no division.  The
+products, one per clock: ``v_max·N`` (< 2^47), ``|Δ|·15·rate·2^8`` (< 2^64), ``N²`` (< 2^32),
+``a_max·N²`` (< 2^63), ``|Δ|·C_A·rate²`` (in two 41-bit pieces of the constant when it needs
+more than 41 bits: one clock more); every operand fits the multiplier's 42 signed bits.
 
-Arithmetic each update (per joint, one shared multiplier; ``rnd(x, f)`` = round half up of x/2^f)
+Arithmetic each update (per joint, one multiplier, shared with the checks and lent to the outside; ``rnd(x, f)`` = round half up of x/2^f)
 ------------------------------------------------------------------------------------------------
 At the start of a segment: ``inv = ⌊2^32/N⌋`` (restoring divider, 33 clocks, UQ1.32) and the
 speed scale ``rate = rnd(rnd(Δ·inv, 16)·update_hz, 8)`` (counts/s, Q.8; |Δ|/N is bounded by the
@@ -43,6 +47,13 @@ position (the last target, or the ``hold_position`` taken at ``abort``) and velo
 ``abort`` (sampled with ``start``): drop the running and the pending segment and hold
 ``hold_position`` (counts) from this update on.  ``busy`` while an update runs; ``done`` pulses
 when the setpoints of all joints are valid; about ``16·n`` clocks, +35 per starting segment.
+A ``start`` that comes while a segment is being checked (with its ``abort``) is kept and runs
+when the check is done (at most :data:`CHECK_CYCLES` clocks later).
+
+The multiplier (``MULTIPLIER_BITS`` × ``MULTIPLIER_BITS`` signed, full product) computes
+``mul_a·mul_b`` → ``mul_product`` (combinational) for the outside whenever the trajectory is
+neither updating nor checking a segment: ``hdl.joint_control`` runs its loop on it after the
+trajectory's ``done``, with ``segment_hold`` high so that no check starts meanwhile.
 """
 
 from __future__ import annotations
@@ -57,6 +68,7 @@ from amaranth.lib.wiring import In, Out
 from .qformat import POSITION_COUNTS, VELOCITY_CPS, QFormat
 
 __all__ = ["TrajectoryInterpolator", "JointLimits", "segment_layout", "SETPOINT_COUNTS", "ACCEL_PEAK_Q16",
+           "MULTIPLIER_BITS", "CHECK_CYCLES",
            "REFUSE_NONE", "REFUSE_JOINT", "REFUSE_INHIBITED", "REFUSE_QUEUE_FULL", "REFUSE_DURATION",
            "REFUSE_POSITION", "REFUSE_VELOCITY", "REFUSE_ACCELERATION", "REFUSAL_NAMES"]
 
@@ -76,7 +88,10 @@ segment_layout = data.StructLayout({"joint": unsigned(8), "target": signed(32), 
 
 _FRAC = 32
 _ONE = 1 << _FRAC
-_MUL_BITS = 42
+#: Operand width (signed) of the one multiplier.
+MULTIPLIER_BITS = 42
+#: Clocks from a segment's ``valid`` to its transfer (``ready``), at most: the check.
+CHECK_CYCLES = 8
 
 
 @dataclass(frozen=True)
@@ -123,8 +138,10 @@ class TrajectoryInterpolator(wiring.Component):
     Interface attributes
     --------------------
     segment : In(stream.Signature(segment_layout))
-        Segment writes; ``ready`` while no update runs.  Checked and queued (or refused) in the
-        clock it is taken.
+        Segment writes; checked while ``valid`` is held (no update running, ``segment_hold``
+        low), then ``ready`` for one clock: the transfer, in which it is queued (or refused).
+    segment_hold : In(1)
+        Start no segment check (the outside is using the multiplier).
     status : Out(3), refused : Out(1), accepted : Out(1)
         Reason code of the last segment (``REFUSE_*``); one-clock pulses.
     inhibit : In(1)
@@ -141,6 +158,8 @@ class TrajectoryInterpolator(wiring.Component):
         Setpoints (counts Q31.16, counts/s); valid at ``done``.
     moving : Out(n), pending : Out(n)
         Joint j runs a segment / has one queued (after the last update).
+    mul_a, mul_b : In(signed(MULTIPLIER_BITS)); mul_product : Out(signed(2·MULTIPLIER_BITS))
+        The multiplier, for the outside while the trajectory is idle (module docstring).
     busy : Out(1), done : Out(1)
     """
 
@@ -162,6 +181,7 @@ class TrajectoryInterpolator(wiring.Component):
         self.n = n = len(limits)
         super().__init__({
             "segment": In(stream.Signature(segment_layout)),
+            "segment_hold": In(1),
             "status": Out(3),
             "refused": Out(1),
             "accepted": Out(1),
@@ -180,6 +200,9 @@ class TrajectoryInterpolator(wiring.Component):
             "pending": Out(n),
             "busy": Out(1),
             "done": Out(1),
+            "mul_a": In(signed(MULTIPLIER_BITS)),
+            "mul_b": In(signed(MULTIPLIER_BITS)),
+            "mul_product": Out(signed(2 * MULTIPLIER_BITS)),
         })
 
     def elaborate(self, platform):
@@ -194,7 +217,7 @@ class TrajectoryInterpolator(wiring.Component):
         start_pos = per_joint(signed(32), "q0")
         delta = per_joint(signed(34), "delta")
         inv = per_joint(unsigned(33), "inv")
-        rate = per_joint(signed(_MUL_BITS), "rate")
+        rate = per_joint(signed(MULTIPLIER_BITS), "rate")
         length = per_joint(unsigned(16), "n_updates")
         k = per_joint(unsigned(16), "k")
         active = per_joint(1, "active")
@@ -208,7 +231,6 @@ class TrajectoryInterpolator(wiring.Component):
 
         # ---------------------------------------------------------------- segment check
         seg = self.segment.payload
-        m.d.comb += self.segment.ready.eq(~self.busy & ~self.start)
         m.d.sync += [self.refused.eq(0), self.accepted.eq(0)]
         pos_min = Array(self.position_min[jj] for jj in range(n))
         pos_max = Array(self.position_max[jj] for jj in range(n))
@@ -218,20 +240,23 @@ class TrajectoryInterpolator(wiring.Component):
         m.d.comb += jsel.eq(Mux(seg.joint < n, seg.joint, 0))
         origin = Signal(signed(32))
         m.d.comb += origin.eq(Mux(queued[jsel], q_target[jsel], hold[jsel]))
-        d_abs = Signal(unsigned(34))
         d_seg = Signal(signed(34))
-        m.d.comb += [d_seg.eq(seg.target - origin), d_abs.eq(Mux(d_seg < 0, -d_seg, d_seg))]
+        m.d.comb += d_seg.eq(seg.target - origin)
         dur = seg.duration
+        # taken when the check starts; the products and their verdicts (module docstring)
+        d_abs = Signal(unsigned(32))                    # |target − origin| < 2^32 counts
+        inhibited = Signal()
+        bound = Signal(unsigned(64))                    # v_max·N, then N², then a_max·N²
+        partial = Signal(unsigned(64))                  # |Δ|·(C_A >> 41), if C_A has more bits
         too_fast = Signal()
         too_sharp = Signal()
-        m.d.comb += [
-            too_fast.eq(d_abs * (15 * f_hz * 256) > ((v_max[jsel] * dur) << 3)),
-            too_sharp.eq(d_abs * (ACCEL_PEAK_Q16 * f_hz * f_hz) > ((a_max[jsel] * (dur * dur)) << 16)),
-        ]
+        piece = MULTIPLIER_BITS - 1
+        accel_const = ACCEL_PEAK_Q16 * f_hz * f_hz
+        accel_low, accel_high = accel_const & ((1 << piece) - 1), accel_const >> piece
         reason = Signal(3)
         with m.If(seg.joint >= n):
             m.d.comb += reason.eq(REFUSE_JOINT)
-        with m.Elif(self.inhibit):
+        with m.Elif(inhibited):
             m.d.comb += reason.eq(REFUSE_INHIBITED)
         with m.Elif(queued[jsel]):
             m.d.comb += reason.eq(REFUSE_QUEUE_FULL)
@@ -243,20 +268,13 @@ class TrajectoryInterpolator(wiring.Component):
             m.d.comb += reason.eq(REFUSE_VELOCITY)
         with m.Elif(too_sharp):
             m.d.comb += reason.eq(REFUSE_ACCELERATION)
-        with m.If(self.segment.valid & self.segment.ready):
-            m.d.sync += self.status.eq(reason)
-            with m.If(reason == REFUSE_NONE):
-                m.d.sync += [self.accepted.eq(1), queued[jsel].eq(1), q_target[jsel].eq(seg.target),
-                             q_length[jsel].eq(dur)]
-            with m.Else():
-                m.d.sync += self.refused.eq(1)
 
         # ---------------------------------------------------------------- update sequencer
         j = Signal(range(n + 1))
-        ma = Signal(signed(_MUL_BITS))
-        mb = Signal(signed(_MUL_BITS))
-        prod = Signal(signed(2 * _MUL_BITS))
-        m.d.comb += prod.eq(ma * mb)
+        ma = Signal(signed(MULTIPLIER_BITS))
+        mb = Signal(signed(MULTIPLIER_BITS))
+        prod = Signal(signed(2 * MULTIPLIER_BITS))
+        m.d.comb += [prod.eq(ma * mb), self.mul_product.eq(prod)]
         s = Signal(signed(35))
         s2 = Signal(signed(35))
         s3 = Signal(signed(35))
@@ -264,20 +282,64 @@ class TrajectoryInterpolator(wiring.Component):
         blend = Signal(signed(36))
         u = Signal(signed(35))
         vel = Signal(signed(36))
-        acc = Signal(signed(_MUL_BITS + 2))
+        acc = Signal(signed(MULTIPLIER_BITS + 2))
         rem = Signal(unsigned(18))
         quo = Signal(unsigned(33))
         bit = Signal(range(34))
         m.d.sync += self.done.eq(0)
+        start_pending = Signal()                        # a start (and its abort) during a check
+        abort_pending = Signal()
+        with m.If(self.start & ~self.busy):
+            m.d.sync += [start_pending.eq(1), abort_pending.eq(abort_pending | self.abort)]
 
         with m.FSM():
             with m.State("IDLE"):
-                with m.If(self.start):
-                    m.d.sync += j.eq(0)
-                    with m.If(self.abort):
+                m.d.comb += [ma.eq(self.mul_a), mb.eq(self.mul_b)]
+                with m.If(self.start | start_pending):
+                    m.d.sync += [j.eq(0), start_pending.eq(0), abort_pending.eq(0)]
+                    with m.If(self.abort | abort_pending):
                         for jj in range(n):
                             m.d.sync += [active[jj].eq(0), queued[jj].eq(0), hold[jj].eq(self.hold_position[jj])]
                     m.next = "JOINT"
+                with m.Elif(self.segment.valid & ~self.segment_hold):
+                    m.d.sync += [d_abs.eq(Mux(d_seg < 0, -d_seg, d_seg)), inhibited.eq(self.inhibit)]
+                    m.next = "CHECK_V"
+            with m.State("CHECK_V"):
+                m.d.comb += [ma.eq(v_max[jsel]), mb.eq(dur)]
+                m.d.sync += bound.eq(prod)
+                m.next = "CHECK_VD"
+            with m.State("CHECK_VD"):
+                m.d.comb += [ma.eq(d_abs), mb.eq(15 * f_hz * 256)]
+                m.d.sync += too_fast.eq(prod[:65] > (bound << 3))
+                m.next = "CHECK_NN"
+            with m.State("CHECK_NN"):
+                m.d.comb += [ma.eq(dur), mb.eq(dur)]
+                m.d.sync += bound.eq(prod)
+                m.next = "CHECK_A"
+            with m.State("CHECK_A"):
+                m.d.comb += [ma.eq(a_max[jsel]), mb.eq(bound[:32])]
+                m.d.sync += bound.eq(prod)
+                m.next = "CHECK_AH" if accel_high else "CHECK_AD"
+            if accel_high:
+                with m.State("CHECK_AH"):
+                    m.d.comb += [ma.eq(d_abs), mb.eq(accel_high)]
+                    m.d.sync += partial.eq(prod)
+                    m.next = "CHECK_AD"
+            with m.State("CHECK_AD"):
+                m.d.comb += [ma.eq(d_abs), mb.eq(accel_low)]
+                lhs = (partial << piece) + prod[:32 + piece] if accel_high else prod[:32 + piece]
+                m.d.sync += too_sharp.eq(lhs > (bound << 16))
+                m.next = "VERDICT"
+            with m.State("VERDICT"):
+                m.d.comb += self.segment.ready.eq(1)
+                with m.If(self.segment.valid):
+                    m.d.sync += self.status.eq(reason)
+                    with m.If(reason == REFUSE_NONE):
+                        m.d.sync += [self.accepted.eq(1), queued[jsel].eq(1), q_target[jsel].eq(seg.target),
+                                     q_length[jsel].eq(dur)]
+                    with m.Else():
+                        m.d.sync += self.refused.eq(1)
+                m.next = "IDLE"
             with m.State("JOINT"):
                 m.d.comb += self.busy.eq(1)
                 with m.If(j == n):

@@ -25,7 +25,7 @@ from jointguard.hdl.qformat import CURRENT_A, POSITION_COUNTS, VELOCITY_CPS
 from jointguard.hdl.trajectory import segment_layout
 
 from .bitexact import ObserverOutputs
-from .engine_sim import pulse, read_engine_outputs, run_testbench, write_registers
+from .engine_sim import offer, pulse, read_engine_outputs, run_testbench, write_registers
 from .program import ObserverProgram
 
 __all__ = ["EngineWithControl", "ControlStep", "ControlOutputs", "simulate_engine_and_control",
@@ -194,8 +194,8 @@ def simulate_engine_and_control(program: ObserverProgram, config: ControlConfig,
                                   step.control_writes, tick)
             statuses = []
             for joint, target, duration in step.segments:
-                ctx.set(dut.segment.payload, {"joint": int(joint), "target": int(target), "duration": int(duration)})
-                await pulse(ctx, dut.segment.valid, tick)
+                await offer(ctx, dut.segment, {"joint": int(joint), "target": int(target), "duration": int(duration)},
+                            tick)
                 statuses.append(ctx.get(dut.segment_status))
             if step.reaction_reset:
                 await pulse(ctx, dut.reaction_reset, tick)

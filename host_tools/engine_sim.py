@@ -18,7 +18,7 @@ from jointguard.hdl.observer_engine import ObserverEngine
 from .bitexact import ObserverOutputs
 from .program import ObserverProgram
 
-__all__ = ["EngineStep", "simulate_engine", "read_engine_outputs", "run_testbench", "pulse", "write_registers"]
+__all__ = ["EngineStep", "simulate_engine", "read_engine_outputs", "run_testbench", "pulse", "offer", "write_registers"]
 
 
 @dataclass(frozen=True)
@@ -53,6 +53,18 @@ async def pulse(ctx, signal, tick=None) -> None:
     ctx.set(signal, 1)
     await (ctx.tick() if tick is None else tick(ctx))
     ctx.set(signal, 0)
+
+
+async def offer(ctx, port, payload, tick=None) -> None:
+    """Offer ``payload`` on the stream ``port``: ``valid`` held until the clock edge at which
+    ``ready`` is high too (the transfer), then dropped (``tick`` as :func:`pulse`)."""
+    ctx.set(port.payload, payload)
+    ctx.set(port.valid, 1)
+    taken = False
+    while not taken:
+        taken = ctx.get(port.ready)
+        await (ctx.tick() if tick is None else tick(ctx))
+    ctx.set(port.valid, 0)
 
 
 async def write_registers(ctx, address, data, strobe, writes, tick=None) -> None:

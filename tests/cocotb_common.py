@@ -47,6 +47,18 @@ async def pulse(dut, handle) -> None:
     await FallingEdge(dut.clk)
 
 
+async def offer(dut, valid, ready) -> None:
+    """Hold a stream's ``valid`` high until a rising edge with ``ready`` high (the transfer;
+    ``ready`` is registered logic, read between edges); starts and ends between clock edges."""
+    valid.value = 1
+    taken = False
+    while not taken:
+        taken = bool(ready.value)
+        await RisingEdge(dut.clk)
+        await FallingEdge(dut.clk)
+    valid.value = 0
+
+
 async def apply_strobes(dut, strobes, k: int) -> None:
     """Before update ``k``, between clock edges: pulse ``clear``, then the register writes, one
     per clock (the order of ``host_tools.engine_sim``).  Ends between clock edges."""

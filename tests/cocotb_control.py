@@ -29,7 +29,7 @@ import cocotb
 from cocotb.simtime import get_sim_time
 from cocotb.triggers import FallingEdge, RisingEdge
 
-from cocotb_common import port_writer, pulse, run_update, signed_value, start_clock
+from cocotb_common import offer, port_writer, pulse, run_update, signed_value, start_clock
 
 
 def _segment_word(joint: int, target: int, duration: int) -> int:
@@ -89,7 +89,7 @@ async def control_stream(dut):
                 await pulse(dut, dut.clear)
             for word in segments.get(k, ()):
                 dut.segment__payload.value = word
-                await pulse(dut, dut.segment__valid)
+                await offer(dut, dut.segment__valid, dut.segment__ready)
                 status.append(int(dut.segment_status.value))
             if k in resets:
                 await pulse(dut, dut.reaction_reset)

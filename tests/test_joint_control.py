@@ -11,6 +11,7 @@ from jointguard.hdl.joint_control import (REACTION_NAMES, REACTION_NONE, REACTIO
                                           ControlConfig, JointControl)
 from jointguard.hdl.qformat import CURRENT_A
 from jointguard.host_tools.bitexact_control import BitExactJointControl
+from jointguard.host_tools.engine_sim import offer
 from jointguard.host_tools.compiler import compile_observer
 from jointguard.sim.robot import load_robot
 from configs import config_for
@@ -40,10 +41,7 @@ def run_hdl(config, steps):
         for step in steps:
             statuses = []
             for joint, target, duration in step.get("segments", ()):
-                ctx.set(dut.segment.payload, {"joint": joint, "target": target, "duration": duration})
-                ctx.set(dut.segment.valid, 1)
-                await ctx.tick()
-                ctx.set(dut.segment.valid, 0)
+                await offer(ctx, dut.segment, {"joint": joint, "target": target, "duration": duration})
                 await ctx.tick()
                 statuses.append(ctx.get(dut.segment_status))
             for address, code in step.get("writes", ()):

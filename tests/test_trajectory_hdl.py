@@ -11,6 +11,7 @@ from jointguard.hdl.qformat import VELOCITY_CPS
 from jointguard.hdl.trajectory import (REFUSE_ACCELERATION, REFUSE_NONE, REFUSE_POSITION, REFUSE_QUEUE_FULL,
                                        REFUSE_VELOCITY, SETPOINT_COUNTS, JointLimits, TrajectoryInterpolator)
 from jointguard.host_tools.bitexact_control import BitExactTrajectory
+from jointguard.host_tools.engine_sim import offer
 from jointguard.sim.robot import load_robot
 from jointguard.sim.trajectory import Quintic
 
@@ -32,10 +33,7 @@ def run(lims, schedule, updates):
     async def bench(ctx):
         for k in range(updates):
             for joint, target, duration in schedule.get(k, ()):
-                ctx.set(dut.segment.payload, {"joint": joint, "target": target, "duration": duration})
-                ctx.set(dut.segment.valid, 1)
-                await ctx.tick()
-                ctx.set(dut.segment.valid, 0)
+                await offer(ctx, dut.segment, {"joint": joint, "target": target, "duration": duration})
                 await ctx.tick()
                 hdl_status.append(ctx.get(dut.status))
                 model_status.append(model.push(joint, target, duration))
