@@ -26,6 +26,10 @@ Control law (joint j, one update; ``rnd(x, f)`` = round half up of x/2^f)
 
     τ   = 0                "cut-torque" (and ``drive_enable`` low)
 
+The four products per joint (Kp·e, Kd·ė, K_R·r, τ·inv_kt) run one per clock on the trajectory's
+multiplier (``TrajectoryInterpolator.mul_*``, 42 × 42 bit signed), which is idle after its
+``done``; ``segment_hold`` keeps a segment check from starting while the loop runs.
+
 Reactions (registers ``contact_reaction``, ``collision_reaction``, ``fault_reaction``: :data:`REACTION_NAMES`)
 --------------------------------------------------------------------------------------------------------------
 At ``start`` the flags that rose since the last update (``contact``/``collision``, any joint,
@@ -215,9 +219,9 @@ class ControlConfig:
     @property
     def cycles_bound(self) -> int:
         """Upper bound of ``start`` → ``done`` (clocks): a segment check still running
-        (``trajectory.CHECK_CYCLES``), the trajectory (at most 47 per joint, a starting segment's
+        (``trajectory.CHECK_CYCLES``), the trajectory (at most 48 per joint, a starting segment's
         division included) and the loop (6 per joint), plus the hand-overs."""
-        return 53 * self.n + 8 + CHECK_CYCLES
+        return 54 * self.n + 8 + CHECK_CYCLES
 
 
 def _reaction_code(name: str) -> int:
@@ -469,11 +473,12 @@ class JointControl(wiring.Component):
             with m.State("CURRENT"):
                 m.d.comb += [self.busy.eq(1), ma.eq(tau), mb.eq(inv_kt[j])]
                 amps = Signal(signed(len(ma) + 4))
-                m.d.comb += amps.eq(_rnd(prod, 37))
+                limit = Signal(signed(CURRENT_A.width))
+                m.d.comb += [amps.eq(_rnd(prod, 37)), limit.eq(i_lim[j])]
+                clamped = Mux(amps > limit, limit, Mux(amps < -limit, -limit, amps))   # one clamp for all joints
                 for jj in range(n):
                     with m.If(j == jj):
-                        m.d.sync += self.current_command[jj].eq(
-                            Mux(amps > i_lim[jj], i_lim[jj], Mux(amps < -i_lim[jj], -i_lim[jj], amps)))
+                        m.d.sync += self.current_command[jj].eq(clamped)
                 m.d.sync += j.eq(j + 1)
                 m.next = "ERROR"
         return m

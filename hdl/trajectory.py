@@ -46,7 +46,7 @@ position (the last target, or the ``hold_position`` taken at ``abort``) and velo
 
 ``abort`` (sampled with ``start``): drop the running and the pending segment and hold
 ``hold_position`` (counts) from this update on.  ``busy`` while an update runs; ``done`` pulses
-when the setpoints of all joints are valid; about ``16·n`` clocks, +35 per starting segment.
+when the setpoints of all joints are valid; about ``17·n`` clocks, +35 per starting segment.
 A ``start`` that comes while a segment is being checked (with its ``abort``) is kept and runs
 when the check is done (at most :data:`CHECK_CYCLES` clocks later).
 
@@ -157,7 +157,8 @@ class TrajectoryInterpolator(wiring.Component):
     position : Out(SETPOINT_COUNTS).array(n), velocity : Out(VELOCITY_CPS).array(n)
         Setpoints (counts Q31.16, counts/s); valid at ``done``.
     moving : Out(n), pending : Out(n)
-        Joint j runs a segment / has one queued (after the last update).
+        Joint j runs a segment / has one queued (after the last update; while an update runs
+        these and the setpoints rotate through the joints).
     mul_a, mul_b : In(signed(MULTIPLIER_BITS)); mul_product : Out(signed(2·MULTIPLIER_BITS))
         The multiplier, for the outside while the trajectory is idle (module docstring).
     busy : Out(1), done : Out(1)
@@ -209,9 +210,11 @@ class TrajectoryInterpolator(wiring.Component):
         m = Module()
         n, f_hz = self.n, self.update_hz
 
-        def per_joint(shape, name, init=0):
-            return Array(Signal(shape, name=f"{name}{j}", init=init if not callable(init) else init(j))
-                         for j in range(n))
+        # Per-joint state: a ring of n slots that the update rotates once per joint (ROTATE), so
+        # that the joint being computed is always slot 0 (no multiplexer per field); at rest
+        # (idle, checking) slot j holds joint j.
+        def per_joint(shape, name):
+            return [Signal(shape, name=f"{name}{j}") for j in range(n)]
 
         hold = per_joint(signed(32), "end")               # end of the queue's running part / hold
         start_pos = per_joint(signed(32), "q0")
@@ -224,8 +227,10 @@ class TrajectoryInterpolator(wiring.Component):
         queued = per_joint(1, "queued")
         q_target = per_joint(signed(32), "pending_target")
         q_length = per_joint(unsigned(16), "pending_n")
-        out_pos = Array(self.position)
-        out_vel = Array(self.velocity)
+        out_pos = list(self.position)
+        out_vel = list(self.velocity)
+        rings = (hold, start_pos, delta, inv, rate, length, k, active, queued, q_target, q_length, out_pos, out_vel)
+        queued_sel, q_target_sel, q_length_sel, hold_sel = Array(queued), Array(q_target), Array(q_length), Array(hold)
         m.d.comb += [self.moving[j].eq(active[j]) for j in range(n)]
         m.d.comb += [self.pending[j].eq(queued[j]) for j in range(n)]
 
@@ -239,7 +244,7 @@ class TrajectoryInterpolator(wiring.Component):
         jsel = Signal(range(max(n, 2)))
         m.d.comb += jsel.eq(Mux(seg.joint < n, seg.joint, 0))
         origin = Signal(signed(32))
-        m.d.comb += origin.eq(Mux(queued[jsel], q_target[jsel], hold[jsel]))
+        m.d.comb += origin.eq(Mux(queued_sel[jsel], q_target_sel[jsel], hold_sel[jsel]))
         d_seg = Signal(signed(34))
         m.d.comb += d_seg.eq(seg.target - origin)
         dur = seg.duration
@@ -258,7 +263,7 @@ class TrajectoryInterpolator(wiring.Component):
             m.d.comb += reason.eq(REFUSE_JOINT)
         with m.Elif(inhibited):
             m.d.comb += reason.eq(REFUSE_INHIBITED)
-        with m.Elif(queued[jsel]):
+        with m.Elif(queued_sel[jsel]):
             m.d.comb += reason.eq(REFUSE_QUEUE_FULL)
         with m.Elif(dur == 0):
             m.d.comb += reason.eq(REFUSE_DURATION)
@@ -335,8 +340,8 @@ class TrajectoryInterpolator(wiring.Component):
                 with m.If(self.segment.valid):
                     m.d.sync += self.status.eq(reason)
                     with m.If(reason == REFUSE_NONE):
-                        m.d.sync += [self.accepted.eq(1), queued[jsel].eq(1), q_target[jsel].eq(seg.target),
-                                     q_length[jsel].eq(dur)]
+                        m.d.sync += [self.accepted.eq(1), queued_sel[jsel].eq(1), q_target_sel[jsel].eq(seg.target),
+                                     q_length_sel[jsel].eq(dur)]
                     with m.Else():
                         m.d.sync += self.refused.eq(1)
                 m.next = "IDLE"
@@ -345,42 +350,44 @@ class TrajectoryInterpolator(wiring.Component):
                 with m.If(j == n):
                     m.d.sync += self.done.eq(1)
                     m.next = "IDLE"
-                with m.Elif(~active[j] & queued[j]):           # the pending segment starts
-                    m.d.sync += [start_pos[j].eq(hold[j]), delta[j].eq(q_target[j] - hold[j]),
-                                 hold[j].eq(q_target[j]), length[j].eq(q_length[j]), k[j].eq(0),
-                                 active[j].eq(1), queued[j].eq(0),
+                with m.Elif(~active[0] & queued[0]):           # the pending segment starts
+                    m.d.sync += [start_pos[0].eq(hold[0]), delta[0].eq(q_target[0] - hold[0]),
+                                 hold[0].eq(q_target[0]), length[0].eq(q_length[0]), k[0].eq(0),
+                                 active[0].eq(1), queued[0].eq(0),
                                  rem.eq(0), quo.eq(0), bit.eq(33)]
                     m.next = "DIVIDE"
-                with m.Elif(active[j] & (k[j] + 1 >= length[j])):   # last update: the target exactly
-                    m.d.sync += [active[j].eq(0), k[j].eq(length[j]),
-                                 out_pos[j].eq(hold[j] << 16), out_vel[j].eq(0), j.eq(j + 1)]
-                with m.Elif(active[j]):
-                    m.d.sync += k[j].eq(k[j] + 1)
+                with m.Elif(active[0] & (k[0] + 1 >= length[0])):   # last update: the target exactly
+                    m.d.sync += [active[0].eq(0), k[0].eq(length[0]),
+                                 out_pos[0].eq(hold[0] << 16), out_vel[0].eq(0)]
+                    m.next = "ROTATE"
+                with m.Elif(active[0]):
+                    m.d.sync += k[0].eq(k[0] + 1)
                     m.next = "S"
                 with m.Else():
-                    m.d.sync += [out_pos[j].eq(hold[j] << 16), out_vel[j].eq(0), j.eq(j + 1)]
+                    m.d.sync += [out_pos[0].eq(hold[0] << 16), out_vel[0].eq(0)]
+                    m.next = "ROTATE"
             with m.State("DIVIDE"):                             # inv = floor(2^32 / N), one bit per clock
                 m.d.comb += self.busy.eq(1)
                 trial = Signal(unsigned(19))
                 numerator_bit = Signal()
                 m.d.comb += [numerator_bit.eq(bit == 33), trial.eq((rem << 1) | numerator_bit)]
-                with m.If(trial >= length[j]):
-                    m.d.sync += [rem.eq(trial - length[j]), quo.eq((quo << 1) | 1)]
+                with m.If(trial >= length[0]):
+                    m.d.sync += [rem.eq(trial - length[0]), quo.eq((quo << 1) | 1)]
                 with m.Else():
                     m.d.sync += [rem.eq(trial), quo.eq(quo << 1)]
                 m.d.sync += bit.eq(bit - 1)
                 with m.If(bit == 1):
                     m.next = "RATE"
             with m.State("RATE"):
-                m.d.comb += [self.busy.eq(1), ma.eq(delta[j]), mb.eq(quo)]
-                m.d.sync += [inv[j].eq(quo), acc.eq(_rnd(prod, 16))]
+                m.d.comb += [self.busy.eq(1), ma.eq(delta[0]), mb.eq(quo)]
+                m.d.sync += [inv[0].eq(quo), acc.eq(_rnd(prod, 16))]
                 m.next = "RATE_HZ"
             with m.State("RATE_HZ"):
                 m.d.comb += [self.busy.eq(1), ma.eq(acc), mb.eq(f_hz)]
-                m.d.sync += rate[j].eq(_rnd(prod, 8))
+                m.d.sync += rate[0].eq(_rnd(prod, 8))
                 m.next = "JOINT"                                # now active: evaluates k = 1
             with m.State("S"):
-                m.d.comb += [self.busy.eq(1), ma.eq(k[j]), mb.eq(inv[j])]
+                m.d.comb += [self.busy.eq(1), ma.eq(k[0]), mb.eq(inv[0])]
                 m.d.sync += s.eq(prod)
                 m.next = "S2"
             with m.State("S2"):
@@ -410,11 +417,17 @@ class TrajectoryInterpolator(wiring.Component):
                 m.d.sync += vel.eq((sq << 5) - (sq << 1))
                 m.next = "POSITION"
             with m.State("POSITION"):
-                m.d.comb += [self.busy.eq(1), ma.eq(delta[j]), mb.eq(blend)]
-                m.d.sync += out_pos[j].eq((start_pos[j] << 16) + _rnd(prod, 16))
+                m.d.comb += [self.busy.eq(1), ma.eq(delta[0]), mb.eq(blend)]
+                m.d.sync += out_pos[0].eq((start_pos[0] << 16) + _rnd(prod, 16))
                 m.next = "VELOCITY"
             with m.State("VELOCITY"):
-                m.d.comb += [self.busy.eq(1), ma.eq(rate[j]), mb.eq(vel)]
-                m.d.sync += [out_vel[j].eq(_rnd(prod, _FRAC)), j.eq(j + 1)]
+                m.d.comb += [self.busy.eq(1), ma.eq(rate[0]), mb.eq(vel)]
+                m.d.sync += out_vel[0].eq(_rnd(prod, _FRAC))
+                m.next = "ROTATE"
+            with m.State("ROTATE"):                             # joint j + 1 into slot 0
+                m.d.comb += self.busy.eq(1)
+                for ring in rings:
+                    m.d.sync += [ring[i].eq(ring[(i + 1) % n]) for i in range(n)]
+                m.d.sync += j.eq(j + 1)
                 m.next = "JOINT"
         return m
