@@ -45,7 +45,7 @@ from amaranth.hdl import Const, Module, Mux, Signal, signed, unsigned
 from amaranth.lib import wiring
 from amaranth.lib.wiring import In, Out
 
-from jointguard.protocol.registers import DATA_BITS, RegisterMap, Status
+from jointguard.protocol.registers import DATA_BITS, MAX_JOINTS, RegisterMap, Status
 
 from .adc import Ad7476Bus
 from .frontend import FrontEndRegister, SensorFrontEnd
@@ -66,6 +66,8 @@ _REFUSALS = {REFUSE_NONE: Status.OK, REFUSE_JOINT: Status.BAD_ADDRESS, REFUSE_IN
 #: Bus status of each trajectory refusal code (``REFUSE_*``, index = code).
 REFUSAL_STATUS = tuple(_REFUSALS[code] for code in range(len(_REFUSALS)))
 
+#: Low address bits holding the joint field (``protocol.registers``: ``block << 4 | joint``).
+_JOINT_BITS = (MAX_JOINTS - 1).bit_length()
 #: Telemetry words of the engine's W-bit outputs (residual, gravity) are this wide.
 TELEMETRY_BITS = 32
 
@@ -304,11 +306,21 @@ class JointGuardTop(wiring.Component):
                     m.next = "DECODE"
             with m.State("DECODE"):
                 m.next = "ACK"
-                with m.Switch(address):
-                    for reg in rmap:
-                        with m.Case(reg.address):
-                            self._decode(m, reg, is_write, data, status, read_data, from_engine, params, sources,
-                                         commands, homes, targets, seg_joint, seg_duration)
+                # decoded by block, then by joint field: 4 + 12 address bits compared per case,
+                # not 16 per register
+                blocks = {}
+                for reg in rmap:
+                    blocks.setdefault(reg.address >> _JOINT_BITS, []).append(reg)
+                with m.Switch(address[_JOINT_BITS:]):
+                    for block, regs in blocks.items():
+                        with m.Case(block):
+                            with m.Switch(address[:_JOINT_BITS]):
+                                for reg in regs:
+                                    with m.Case(reg.address & ((1 << _JOINT_BITS) - 1)):
+                                        self._decode(m, reg, is_write, data, status, read_data, from_engine, params,
+                                                     sources, commands, homes, targets, seg_joint, seg_duration)
+                                with m.Default():
+                                    m.d.sync += status.eq(Status.BAD_ADDRESS)
                     with m.Default():
                         m.d.sync += status.eq(Status.BAD_ADDRESS)
             with m.State("SEGMENT"):
