@@ -26,9 +26,10 @@ Control law (joint j, one update; ``rnd(x, f)`` = round half up of x/2^f)
 
     τ   = 0                "cut-torque" (and ``drive_enable`` low)
 
-The four products per joint (Kp·e, Kd·ė, K_R·r, τ·inv_kt) run one per clock on the trajectory's
-multiplier (``TrajectoryInterpolator.mul_*``, 42 × 42 bit signed), which is idle after its
-``done``; ``segment_hold`` keeps a segment check from starting while the loop runs.
+The four products per joint (Kp·e, Kd·ė, K_R·r, τ·inv_kt) run on the trajectory's multiplier
+(``TrajectoryInterpolator.mul_*``, 42 × 42 bit signed, exact, ``MULTIPLY_CYCLES`` clocks a
+product), which is idle after its ``done``; ``segment_hold`` keeps a segment check from starting
+while the loop runs.
 
 Reactions (registers ``contact_reaction``, ``collision_reaction``, ``fault_reaction``: :data:`REACTION_NAMES`)
 --------------------------------------------------------------------------------------------------------------
@@ -73,7 +74,8 @@ from amaranth.lib.wiring import In, Out
 from jointguard.protocol.registers import REACTION_NAMES, Status
 
 from .qformat import CURRENT_A, POSITION_COUNTS, VELOCITY_CPS, QFormat
-from .trajectory import CHECK_CYCLES, SETPOINT_COUNTS, JointLimits, TrajectoryInterpolator, segment_layout
+from .trajectory import (CHECK_CYCLES, MULTIPLY_CYCLES, SETPOINT_COUNTS, JointLimits, TrajectoryInterpolator,
+                         multiply_step, segment_layout)
 
 __all__ = ["JointControl", "ControlConfig", "KP_FORMAT", "KD_FORMAT", "KR_FORMAT", "INV_KT_FORMAT", "TORQUE_NM",
            "REACTION_NONE", "REACTION_STOP", "REACTION_ZERO_G", "REACTION_REFLEX", "REACTION_CUT_TORQUE",
@@ -219,9 +221,10 @@ class ControlConfig:
     @property
     def cycles_bound(self) -> int:
         """Upper bound of ``start`` → ``done`` (clocks): a segment check still running
-        (``trajectory.CHECK_CYCLES``), the trajectory (at most 48 per joint, a starting segment's
-        division included) and the loop (6 per joint), plus the hand-overs."""
-        return 54 * self.n + 8 + CHECK_CYCLES
+        (``trajectory.CHECK_CYCLES``), the trajectory (per joint at most 37 clocks and 11 products
+        of ``trajectory.MULTIPLY_CYCLES``, a starting segment's division included) and the loop
+        (2 clocks and 4 products per joint), plus the hand-overs."""
+        return (39 + 15 * MULTIPLY_CYCLES) * self.n + 8 + CHECK_CYCLES
 
 
 def _reaction_code(name: str) -> int:
@@ -397,11 +400,14 @@ class JointControl(wiring.Component):
         # on the trajectory's multiplier, idle then; no segment check starts while busy
         j = Signal(range(n + 1))
         ma, mb, prod = traj.mul_a, traj.mul_b, traj.mul_product
+        waiting = Signal()
         m.d.comb += traj.segment_hold.eq(self.busy)
         err = Signal(signed(41))
         derr = Signal(signed(34))
-        tau_p = Signal(signed(len(ma) + 2))
-        tau_r = Signal(signed(len(ma) + 2))
+        # wide enough for any register codes, as the model's integers: |Kp·e|/2^24 < 2^47,
+        # |Kd·ė|/2^20 < 2^45, |K_R·r| < 2^(W + 19)
+        tau_p = Signal(signed(49))
+        tau_r = Signal(signed(cfg.word_width + 21))
         tau = Signal(signed(TORQUE_NM.width))
         inv_kt = Array(Const(c, unsigned(32)) for c in cfg.inv_kt)
         i_lim = Array(Const(c, signed(CURRENT_A.width)) for c in cfg.current_limit)
@@ -446,19 +452,22 @@ class JointControl(wiring.Component):
                     m.next = "KP"
             with m.State("KP"):
                 m.d.comb += [self.busy.eq(1), ma.eq(kp[j]), mb.eq(err)]
-                m.d.sync += tau_p.eq(_rnd(prod, 24))
-                m.next = "KD"
+                with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
+                    m.d.sync += tau_p.eq(_rnd(prod, 24))
+                    m.next = "KD"
             with m.State("KD"):
                 m.d.comb += [self.busy.eq(1), ma.eq(kd[j]), mb.eq(derr)]
-                m.d.sync += tau_p.eq(tau_p + _rnd(prod, 20))
-                m.next = "KR"
+                with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
+                    m.d.sync += tau_p.eq(tau_p + _rnd(prod, 20))
+                    m.next = "KR"
             with m.State("KR"):
                 m.d.comb += [self.busy.eq(1), ma.eq(kr[j]), mb.eq(residuals[j])]
-                m.d.sync += tau_r.eq(_rnd(prod, 16 + cfg.residual_frac - 20))
-                m.next = "TAU"
+                with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
+                    m.d.sync += tau_r.eq(_rnd(prod, 16 + cfg.residual_frac - 20))
+                    m.next = "TAU"
             with m.State("TAU"):
                 m.d.comb += self.busy.eq(1)
-                total = Signal(signed(len(ma) + 26))
+                total = Signal(signed(max(len(g20), len(tau_p), len(tau_r)) + 1))
                 with m.Switch(self.reaction):
                     with m.Case(REACTION_ZERO_G):
                         m.d.comb += total.eq(g20)
@@ -472,13 +481,14 @@ class JointControl(wiring.Component):
                 m.next = "CURRENT"
             with m.State("CURRENT"):
                 m.d.comb += [self.busy.eq(1), ma.eq(tau), mb.eq(inv_kt[j])]
-                amps = Signal(signed(len(ma) + 4))
-                limit = Signal(signed(CURRENT_A.width))
-                m.d.comb += [amps.eq(_rnd(prod, 37)), limit.eq(i_lim[j])]
-                clamped = Mux(amps > limit, limit, Mux(amps < -limit, -limit, amps))   # one clamp for all joints
-                for jj in range(n):
-                    with m.If(j == jj):
-                        m.d.sync += self.current_command[jj].eq(clamped)
-                m.d.sync += j.eq(j + 1)
-                m.next = "ERROR"
+                with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
+                    amps = Signal(signed(len(ma) + 4))
+                    limit = Signal(signed(CURRENT_A.width))
+                    m.d.comb += [amps.eq(_rnd(prod, 37)), limit.eq(i_lim[j])]
+                    clamped = Mux(amps > limit, limit, Mux(amps < -limit, -limit, amps))   # one clamp for all joints
+                    for jj in range(n):
+                        with m.If(j == jj):
+                            m.d.sync += self.current_command[jj].eq(clamped)
+                    m.d.sync += j.eq(j + 1)
+                    m.next = "ERROR"
         return m

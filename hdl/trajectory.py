@@ -20,20 +20,23 @@ segment's target, or the hold position) to ``target`` along ``q(s) = q0 + Δ·(1
 (T = N / update rate).
 
 Refusal (``status``: a reason code, latched until the next segment; ``refused`` pulses): a
-segment is checked over :data:`CHECK_CYCLES` clocks through the shared multiplier (``ready``
-stays low while the check runs; ``inhibit`` is taken in the first) and, if refused, changes
-nothing — the running motion and the queue are untouched.  In order: :data:`REFUSE_JOINT` (no such joint), :data:`REFUSE_INHIBITED`
-(``inhibit`` high: a reaction is active), :data:`REFUSE_QUEUE_FULL` (a segment is pending),
+segment is checked over at most :data:`CHECK_CYCLES` clocks through the multiplier (``ready``
+stays low while the check runs; ``inhibit`` is taken in its first clock) and, if refused,
+changes nothing — the running motion and the queue are untouched.  In order:
+:data:`REFUSE_JOINT` (no such joint), :data:`REFUSE_INHIBITED` (``inhibit`` high: a reaction is active), :data:`REFUSE_QUEUE_FULL` (a segment is pending),
 :data:`REFUSE_DURATION` (N = 0), :data:`REFUSE_POSITION` (target outside the joint's limits),
 :data:`REFUSE_VELOCITY` (``15·|Δ|·rate·2^8 > 8·v_max·N``, v_max in ``VELOCITY_CPS``),
 :data:`REFUSE_ACCELERATION` (``|Δ|·C_A·rate² > a_max·N²·2^16``, ``C_A = ⌈(10/√3)·2^16⌉``, a_max
 in counts/s²).  Integer inequalities: the same in the HDL and the model, no division.  The
-products, one per clock: ``v_max·N`` (< 2^47), ``|Δ|·15·rate·2^8`` (< 2^64), ``N²`` (< 2^32),
+products, one after the other: ``v_max·N`` (< 2^47), ``|Δ|·15·rate·2^8`` (< 2^64), ``N²`` (< 2^32),
 ``a_max·N²`` (< 2^63), ``|Δ|·C_A·rate²`` (in two 41-bit pieces of the constant when it needs
-more than 41 bits: one clock more); every operand fits the multiplier's 42 signed bits.
+more than 41 bits: one product more); every operand fits the multiplier's 42 signed bits.
 
-Arithmetic each update (per joint, one multiplier, shared with the checks and lent to the outside; ``rnd(x, f)`` = round half up of x/2^f)
-------------------------------------------------------------------------------------------------
+Arithmetic each update (per joint; ``rnd(x, f)`` = round half up of x/2^f)
+----------------------------------------------------------------------------
+One multiplier (42 × 42 bit signed, exact), shared with the checks and lent to the outside: the
+sum of 3 × 3 limb products, one 18 × 18 product (one MULT18X18D) per clock, accumulated in a
+register; a product takes ``MULTIPLY_CYCLES`` clocks of the state that needs it.
 At the start of a segment: ``inv = ⌊2^32/N⌋`` (restoring divider, 33 clocks, UQ1.32) and the
 speed scale ``rate = rnd(rnd(Δ·inv, 16)·update_hz, 8)`` (counts/s, Q.8; |Δ|/N is bounded by the
 velocity check, so it fits 41 bits).  Then, with 32 fraction bits (UQ0.32 / Q4.32):
@@ -46,7 +49,8 @@ position (the last target, or the ``hold_position`` taken at ``abort``) and velo
 
 ``abort`` (sampled with ``start``): drop the running and the pending segment and hold
 ``hold_position`` (counts) from this update on.  ``busy`` while an update runs; ``done`` pulses
-when the setpoints of all joints are valid; about ``17·n`` clocks, +35 per starting segment.
+when the setpoints of all joints are valid: 2 clocks per joint at rest, ``2 + 9·MULTIPLY_CYCLES``
+per moving one, ``35 + 2·MULTIPLY_CYCLES`` more per starting segment.
 A ``start`` that comes while a segment is being checked (with its ``abort``) is kept and runs
 when the check is done (at most :data:`CHECK_CYCLES` clocks later).
 
@@ -59,6 +63,7 @@ trajectory's ``done``, with ``segment_hold`` high so that no check starts meanwh
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 from amaranth.hdl import Array, Const, Module, Mux, Signal, signed, unsigned
@@ -68,7 +73,7 @@ from amaranth.lib.wiring import In, Out
 from .qformat import POSITION_COUNTS, VELOCITY_CPS, QFormat
 
 __all__ = ["TrajectoryInterpolator", "JointLimits", "segment_layout", "SETPOINT_COUNTS", "ACCEL_PEAK_Q16",
-           "MULTIPLIER_BITS", "CHECK_CYCLES",
+           "MULTIPLIER_BITS", "MULTIPLY_CYCLES", "CHECK_CYCLES", "multiply_step",
            "REFUSE_NONE", "REFUSE_JOINT", "REFUSE_INHIBITED", "REFUSE_QUEUE_FULL", "REFUSE_DURATION",
            "REFUSE_POSITION", "REFUSE_VELOCITY", "REFUSE_ACCELERATION", "REFUSAL_NAMES"]
 
@@ -90,8 +95,14 @@ _FRAC = 32
 _ONE = 1 << _FRAC
 #: Operand width (signed) of the one multiplier.
 MULTIPLIER_BITS = 42
+#: Limbs of an operand in the multiplier: 17-bit unsigned ones and a signed top one.
+_LIMB_BITS = 17
+_LIMBS = -(-(MULTIPLIER_BITS - 1) // _LIMB_BITS)
+#: Clocks an FSM state that multiplies lasts (:func:`multiply_step`): the start, one limb
+#: product per clock, the product's use.
+MULTIPLY_CYCLES = _LIMBS ** 2 + 2
 #: Clocks from a segment's ``valid`` to its transfer (``ready``), at most: the check.
-CHECK_CYCLES = 8
+CHECK_CYCLES = 2 + 6 * MULTIPLY_CYCLES
 
 
 @dataclass(frozen=True)
@@ -127,6 +138,56 @@ def _rnd(x, f):
     return ((x >> (f - 1)) + 1) >> 1
 
 
+
+def _sequential_multiplier(m, a, b, start, done):
+    """The product of the signed ``a`` and ``b`` (``MULTIPLIER_BITS`` each, taken at ``start``)
+    as a register of 2·MULTIPLIER_BITS bits, exact: the sum of the _LIMBS² limb products (one
+    18 × 18 bit product per clock, shifted and accumulated); ``done`` pulses when it is final
+    (``_LIMBS² + 1`` clocks after ``start``) and it holds until the next ``start``."""
+    a_r, b_r = Signal.like(a), Signal.like(b)
+    acc = Signal(signed(2 * MULTIPLIER_BITS))
+    ia, kb = Signal(range(_LIMBS)), Signal(range(_LIMBS))
+    running = Signal()
+
+    def limbs(x):
+        return [x[_LIMB_BITS * i:_LIMB_BITS * (i + 1)] for i in range(_LIMBS - 1)] + \
+               [x[_LIMB_BITS * (_LIMBS - 1):].as_signed()]
+
+    la, lb = Signal(signed(_LIMB_BITS + 1)), Signal(signed(_LIMB_BITS + 1))
+    m.d.comb += [la.eq(Array(limbs(a_r))[ia]), lb.eq(Array(limbs(b_r))[kb])]
+    partial = Signal(signed(2 * _LIMB_BITS + 2))
+    m.d.comb += partial.eq(la * lb)
+    shifted = Signal(signed(2 * MULTIPLIER_BITS))
+    with m.Switch(ia + kb):
+        for w in range(2 * _LIMBS - 1):
+            with m.Case(w):
+                m.d.comb += shifted.eq(partial << (_LIMB_BITS * w))
+    m.d.sync += done.eq(0)
+    with m.If(start):
+        m.d.sync += [a_r.eq(a), b_r.eq(b), acc.eq(0), ia.eq(0), kb.eq(0), running.eq(1)]
+    with m.Elif(running):
+        m.d.sync += acc.eq(acc + shifted)
+        with m.If(kb == _LIMBS - 1):
+            m.d.sync += [kb.eq(0), ia.eq(ia + 1)]
+            with m.If(ia == _LIMBS - 1):
+                m.d.sync += [running.eq(0), done.eq(1)]
+        with m.Else():
+            m.d.sync += kb.eq(kb + 1)
+    return acc
+
+
+@contextmanager
+def multiply_step(m, waiting, start, done):
+    """Inside an FSM state whose operands are driven: start the multiplier on entry, then run
+    the body (the product's use and ``m.next``) in the clock its ``done`` pulses."""
+    with m.If(~waiting):
+        m.d.comb += start.eq(1)
+        m.d.sync += waiting.eq(1)
+    with m.Elif(done):
+        m.d.sync += waiting.eq(0)
+        yield
+
+
 class TrajectoryInterpolator(wiring.Component):
     """Quintic segment interpolator for ``n`` joints (module docstring).
 
@@ -159,8 +220,11 @@ class TrajectoryInterpolator(wiring.Component):
     moving : Out(n), pending : Out(n)
         Joint j runs a segment / has one queued (after the last update; while an update runs
         these and the setpoints rotate through the joints).
-    mul_a, mul_b : In(signed(MULTIPLIER_BITS)); mul_product : Out(signed(2·MULTIPLIER_BITS))
-        The multiplier, for the outside while the trajectory is idle (module docstring).
+    mul_a, mul_b : In(signed(MULTIPLIER_BITS)); mul_start : In(1); mul_product : Out(signed(2·MULTIPLIER_BITS));
+    mul_done : Out(1)
+        The multiplier, for the outside while the trajectory is idle (module docstring):
+        operands taken at ``mul_start``, the product valid from the ``mul_done`` pulse (10
+        clocks later) until the next start (:func:`multiply_step`).
     busy : Out(1), done : Out(1)
     """
 
@@ -204,6 +268,8 @@ class TrajectoryInterpolator(wiring.Component):
             "mul_a": In(signed(MULTIPLIER_BITS)),
             "mul_b": In(signed(MULTIPLIER_BITS)),
             "mul_product": Out(signed(2 * MULTIPLIER_BITS)),
+            "mul_start": In(1),
+            "mul_done": Out(1),
         })
 
     def elaborate(self, platform):
@@ -278,8 +344,11 @@ class TrajectoryInterpolator(wiring.Component):
         j = Signal(range(n + 1))
         ma = Signal(signed(MULTIPLIER_BITS))
         mb = Signal(signed(MULTIPLIER_BITS))
-        prod = Signal(signed(2 * MULTIPLIER_BITS))
-        m.d.comb += [prod.eq(ma * mb), self.mul_product.eq(prod)]
+        mul_start = Signal()
+        mul_done = Signal()
+        waiting = Signal()
+        prod = _sequential_multiplier(m, ma, mb, mul_start, mul_done)
+        m.d.comb += [self.mul_product.eq(prod), self.mul_done.eq(mul_done)]
         s = Signal(signed(35))
         s2 = Signal(signed(35))
         s3 = Signal(signed(35))
@@ -299,7 +368,7 @@ class TrajectoryInterpolator(wiring.Component):
 
         with m.FSM():
             with m.State("IDLE"):
-                m.d.comb += [ma.eq(self.mul_a), mb.eq(self.mul_b)]
+                m.d.comb += [ma.eq(self.mul_a), mb.eq(self.mul_b), mul_start.eq(self.mul_start)]
                 with m.If(self.start | start_pending):
                     m.d.sync += [j.eq(0), start_pending.eq(0), abort_pending.eq(0)]
                     with m.If(self.abort | abort_pending):
@@ -311,30 +380,36 @@ class TrajectoryInterpolator(wiring.Component):
                     m.next = "CHECK_V"
             with m.State("CHECK_V"):
                 m.d.comb += [ma.eq(v_max[jsel]), mb.eq(dur)]
-                m.d.sync += bound.eq(prod)
-                m.next = "CHECK_VD"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += bound.eq(prod)
+                    m.next = "CHECK_VD"
             with m.State("CHECK_VD"):
                 m.d.comb += [ma.eq(d_abs), mb.eq(15 * f_hz * 256)]
-                m.d.sync += too_fast.eq(prod[:65] > (bound << 3))
-                m.next = "CHECK_NN"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += too_fast.eq(prod[:65] > (bound << 3))
+                    m.next = "CHECK_NN"
             with m.State("CHECK_NN"):
                 m.d.comb += [ma.eq(dur), mb.eq(dur)]
-                m.d.sync += bound.eq(prod)
-                m.next = "CHECK_A"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += bound.eq(prod)
+                    m.next = "CHECK_A"
             with m.State("CHECK_A"):
                 m.d.comb += [ma.eq(a_max[jsel]), mb.eq(bound[:32])]
-                m.d.sync += bound.eq(prod)
-                m.next = "CHECK_AH" if accel_high else "CHECK_AD"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += bound.eq(prod)
+                    m.next = "CHECK_AH" if accel_high else "CHECK_AD"
             if accel_high:
                 with m.State("CHECK_AH"):
                     m.d.comb += [ma.eq(d_abs), mb.eq(accel_high)]
-                    m.d.sync += partial.eq(prod)
-                    m.next = "CHECK_AD"
+                    with multiply_step(m, waiting, mul_start, mul_done):
+                        m.d.sync += partial.eq(prod)
+                        m.next = "CHECK_AD"
             with m.State("CHECK_AD"):
                 m.d.comb += [ma.eq(d_abs), mb.eq(accel_low)]
-                lhs = (partial << piece) + prod[:32 + piece] if accel_high else prod[:32 + piece]
-                m.d.sync += too_sharp.eq(lhs > (bound << 16))
-                m.next = "VERDICT"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    lhs = (partial << piece) + prod[:32 + piece] if accel_high else prod[:32 + piece]
+                    m.d.sync += too_sharp.eq(lhs > (bound << 16))
+                    m.next = "VERDICT"
             with m.State("VERDICT"):
                 m.d.comb += self.segment.ready.eq(1)
                 with m.If(self.segment.valid):
@@ -380,50 +455,61 @@ class TrajectoryInterpolator(wiring.Component):
                     m.next = "RATE"
             with m.State("RATE"):
                 m.d.comb += [self.busy.eq(1), ma.eq(delta[0]), mb.eq(quo)]
-                m.d.sync += [inv[0].eq(quo), acc.eq(_rnd(prod, 16))]
-                m.next = "RATE_HZ"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += [inv[0].eq(quo), acc.eq(_rnd(prod, 16))]
+                    m.next = "RATE_HZ"
             with m.State("RATE_HZ"):
                 m.d.comb += [self.busy.eq(1), ma.eq(acc), mb.eq(f_hz)]
-                m.d.sync += rate[0].eq(_rnd(prod, 8))
-                m.next = "JOINT"                                # now active: evaluates k = 1
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += rate[0].eq(_rnd(prod, 8))
+                    m.next = "JOINT"                                # now active: evaluates k = 1
             with m.State("S"):
                 m.d.comb += [self.busy.eq(1), ma.eq(k[0]), mb.eq(inv[0])]
-                m.d.sync += s.eq(prod)
-                m.next = "S2"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += s.eq(prod)
+                    m.next = "S2"
             with m.State("S2"):
                 m.d.comb += [self.busy.eq(1), ma.eq(s), mb.eq(s)]
-                m.d.sync += s2.eq(_rnd(prod, _FRAC))
-                m.next = "S3"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += s2.eq(_rnd(prod, _FRAC))
+                    m.next = "S3"
             with m.State("S3"):
                 m.d.comb += [self.busy.eq(1), ma.eq(s2), mb.eq(s)]
-                m.d.sync += s3.eq(_rnd(prod, _FRAC))
-                m.next = "H"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += s3.eq(_rnd(prod, _FRAC))
+                    m.next = "H"
             with m.State("H"):
                 m.d.comb += [self.busy.eq(1), ma.eq((s << 2) + (s << 1) - 15 * _ONE), mb.eq(s)]
-                m.d.sync += h.eq(_rnd(prod, _FRAC) + 10 * _ONE)
-                m.next = "B"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += h.eq(_rnd(prod, _FRAC) + 10 * _ONE)
+                    m.next = "B"
             with m.State("B"):
                 m.d.comb += [self.busy.eq(1), ma.eq(h), mb.eq(s3)]
-                m.d.sync += blend.eq(_rnd(prod, _FRAC))
-                m.next = "U"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += blend.eq(_rnd(prod, _FRAC))
+                    m.next = "U"
             with m.State("U"):
                 m.d.comb += [self.busy.eq(1), ma.eq(s), mb.eq(_ONE - s)]
-                m.d.sync += u.eq(_rnd(prod, _FRAC))
-                m.next = "U2"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += u.eq(_rnd(prod, _FRAC))
+                    m.next = "U2"
             with m.State("U2"):
                 m.d.comb += [self.busy.eq(1), ma.eq(u), mb.eq(u)]
-                sq = Signal(signed(36))
-                m.d.comb += sq.eq(_rnd(prod, _FRAC))
-                m.d.sync += vel.eq((sq << 5) - (sq << 1))
-                m.next = "POSITION"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    sq = Signal(signed(36))
+                    m.d.comb += sq.eq(_rnd(prod, _FRAC))
+                    m.d.sync += vel.eq((sq << 5) - (sq << 1))
+                    m.next = "POSITION"
             with m.State("POSITION"):
                 m.d.comb += [self.busy.eq(1), ma.eq(delta[0]), mb.eq(blend)]
-                m.d.sync += out_pos[0].eq((start_pos[0] << 16) + _rnd(prod, 16))
-                m.next = "VELOCITY"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += out_pos[0].eq((start_pos[0] << 16) + _rnd(prod, 16))
+                    m.next = "VELOCITY"
             with m.State("VELOCITY"):
                 m.d.comb += [self.busy.eq(1), ma.eq(rate[0]), mb.eq(vel)]
-                m.d.sync += out_vel[0].eq(_rnd(prod, _FRAC))
-                m.next = "ROTATE"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += out_vel[0].eq(_rnd(prod, _FRAC))
+                    m.next = "ROTATE"
             with m.State("ROTATE"):                             # joint j + 1 into slot 0
                 m.d.comb += self.busy.eq(1)
                 for ring in rings:

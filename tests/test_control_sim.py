@@ -137,6 +137,9 @@ def test_amaranth_start_of_the_run(paper_2r):
     got = np.array([o.current_codes for o in outputs])
     assert np.array_equal(got, rec.command[:updates])
     assert all(c == rec.program.cycles_per_update() for c in info["cycles"])
+    assert max(info["control_cycles"]) <= rec.config.cycles_bound      # what the top's fit check assumes
+    print(f"control: {min(info['control_cycles'])}..{max(info['control_cycles'])} cycles per update "
+          f"(bound {rec.config.cycles_bound})")
 
 
 def test_closed_loop_with_the_hdl_controller():

@@ -352,8 +352,8 @@ def _replay_window(paper_sheet_run, before: int, after: int, settle: int):
     return replay
 
 
-#: The replay's clock: the paper-2r update path (about 1020 clocks) fits 1200 per update.
-REPLAY_CLOCK_HZ = 1_200_000
+#: The replay's clock: the paper-2r update path (observer 904 + control bound 484 clocks) fits 1500 per update.
+REPLAY_CLOCK_HZ = 1_500_000
 
 
 def test_whole_top_matches_the_bit_exact_model_on_a_closed_loop_run(paper_sheet_run):
