@@ -52,8 +52,9 @@ class Notifier:
             return False
         message = "\n".join(fields)
         try:
-            self._socket.sendto(message.encode(), self.address)
-        except OSError:
+            # never block the daemon on its supervisor: a full queue drops the datagram
+            self._socket.sendto(message.encode(), socket.MSG_DONTWAIT, self.address)
+        except OSError:                  # BlockingIOError (queue full), no listener, ...
             return False
         self.sent.append(message)
         return True

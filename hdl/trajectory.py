@@ -20,16 +20,23 @@ segment's target, or the hold position) to ``target`` along ``q(s) = q0 + Δ·(1
 (T = N / update rate).
 
 Refusal (``status``: a reason code, latched until the next segment; ``refused`` pulses): a
-segment is checked in one clock and, if refused, changes nothing — the running motion and the
-queue are untouched.  In order: :data:`REFUSE_JOINT` (no such joint), :data:`REFUSE_INHIBITED`
-(``inhibit`` high: a reaction is active), :data:`REFUSE_QUEUE_FULL` (a segment is pending),
+segment is checked over at most :data:`CHECK_CYCLES` clocks through the multiplier (``ready``
+stays low while the check runs; ``inhibit`` is taken in its first clock) and, if refused,
+changes nothing — the running motion and the queue are untouched.  In order:
+:data:`REFUSE_JOINT` (no such joint), :data:`REFUSE_INHIBITED` (``inhibit`` high: a reaction is active), :data:`REFUSE_QUEUE_FULL` (a segment is pending),
 :data:`REFUSE_DURATION` (N = 0), :data:`REFUSE_POSITION` (target outside the joint's limits),
 :data:`REFUSE_VELOCITY` (``15·|Δ|·rate·2^8 > 8·v_max·N``, v_max in ``VELOCITY_CPS``),
 :data:`REFUSE_ACCELERATION` (``|Δ|·C_A·rate² > a_max·N²·2^16``, ``C_A = ⌈(10/√3)·2^16⌉``, a_max
-in counts/s²).  Integer inequalities: the same in the HDL and the model, no division.
+in counts/s²).  Integer inequalities: the same in the HDL and the model, no division.  The
+products, one after the other: ``v_max·N`` (< 2^47), ``|Δ|·15·rate·2^8`` (< 2^64), ``N²`` (< 2^32),
+``a_max·N²`` (< 2^63), ``|Δ|·C_A·rate²`` (in two 41-bit pieces of the constant when it needs
+more than 41 bits: one product more); every operand fits the multiplier's 42 signed bits.
 
-Arithmetic each update (per joint, one shared multiplier; ``rnd(x, f)`` = round half up of x/2^f)
-------------------------------------------------------------------------------------------------
+Arithmetic each update (per joint; ``rnd(x, f)`` = round half up of x/2^f)
+----------------------------------------------------------------------------
+One multiplier (42 × 42 bit signed, exact), shared with the checks and lent to the outside: the
+sum of 3 × 3 limb products, one 18 × 18 product (one MULT18X18D) per clock, accumulated in a
+register; a product takes ``MULTIPLY_CYCLES`` clocks of the state that needs it.
 At the start of a segment: ``inv = ⌊2^32/N⌋`` (restoring divider, 33 clocks, UQ1.32) and the
 speed scale ``rate = rnd(rnd(Δ·inv, 16)·update_hz, 8)`` (counts/s, Q.8; |Δ|/N is bounded by the
 velocity check, so it fits 41 bits).  Then, with 32 fraction bits (UQ0.32 / Q4.32):
@@ -42,12 +49,21 @@ position (the last target, or the ``hold_position`` taken at ``abort``) and velo
 
 ``abort`` (sampled with ``start``): drop the running and the pending segment and hold
 ``hold_position`` (counts) from this update on.  ``busy`` while an update runs; ``done`` pulses
-when the setpoints of all joints are valid; about ``16·n`` clocks, +35 per starting segment.
+when the setpoints of all joints are valid: 2 clocks per joint at rest, ``2 + 9·MULTIPLY_CYCLES``
+per moving one, ``35 + 2·MULTIPLY_CYCLES`` more per starting segment.
+A ``start`` that comes while a segment is being checked (with its ``abort``) is kept and runs
+when the check is done (at most :data:`CHECK_CYCLES` clocks later).
+
+The multiplier (``MULTIPLIER_BITS`` × ``MULTIPLIER_BITS`` signed, full product) computes
+``mul_a·mul_b`` → ``mul_product`` (combinational) for the outside whenever the trajectory is
+neither updating nor checking a segment: ``hdl.joint_control`` runs its loop on it after the
+trajectory's ``done``, with ``segment_hold`` high so that no check starts meanwhile.
 """
 
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 from amaranth.hdl import Array, Module, Mux, Signal, signed, unsigned
@@ -57,6 +73,7 @@ from amaranth.lib.wiring import In, Out
 from .qformat import POSITION_COUNTS, VELOCITY_CPS, QFormat
 
 __all__ = ["TrajectoryInterpolator", "JointLimits", "segment_layout", "SETPOINT_COUNTS", "ACCEL_PEAK_Q16",
+           "MULTIPLIER_BITS", "MULTIPLY_CYCLES", "CHECK_CYCLES", "multiply_step",
            "REFUSE_NONE", "REFUSE_JOINT", "REFUSE_INHIBITED", "REFUSE_QUEUE_FULL", "REFUSE_DURATION",
            "REFUSE_POSITION", "REFUSE_VELOCITY", "REFUSE_ACCELERATION", "REFUSAL_NAMES"]
 
@@ -76,7 +93,16 @@ segment_layout = data.StructLayout({"joint": unsigned(8), "target": signed(32), 
 
 _FRAC = 32
 _ONE = 1 << _FRAC
-_MUL_BITS = 42
+#: Operand width (signed) of the one multiplier.
+MULTIPLIER_BITS = 42
+#: Limbs of an operand in the multiplier: 17-bit unsigned ones and a signed top one.
+_LIMB_BITS = 17
+_LIMBS = -(-(MULTIPLIER_BITS - 1) // _LIMB_BITS)
+#: Clocks an FSM state that multiplies lasts (:func:`multiply_step`): the start, one limb
+#: product per clock, the product's use.
+MULTIPLY_CYCLES = _LIMBS ** 2 + 2
+#: Clocks from a segment's ``valid`` to its transfer (``ready``), at most: the check.
+CHECK_CYCLES = 2 + 6 * MULTIPLY_CYCLES
 
 
 @dataclass(frozen=True)
@@ -112,6 +138,56 @@ def _rnd(x, f):
     return ((x >> (f - 1)) + 1) >> 1
 
 
+
+def _sequential_multiplier(m, a, b, start, done):
+    """The product of the signed ``a`` and ``b`` (``MULTIPLIER_BITS`` each, taken at ``start``)
+    as a register of 2·MULTIPLIER_BITS bits, exact: the sum of the _LIMBS² limb products (one
+    18 × 18 bit product per clock, shifted and accumulated); ``done`` pulses when it is final
+    (``_LIMBS² + 1`` clocks after ``start``) and it holds until the next ``start``."""
+    a_r, b_r = Signal.like(a), Signal.like(b)
+    acc = Signal(signed(2 * MULTIPLIER_BITS))
+    ia, kb = Signal(range(_LIMBS)), Signal(range(_LIMBS))
+    running = Signal()
+
+    def limbs(x):
+        return [x[_LIMB_BITS * i:_LIMB_BITS * (i + 1)] for i in range(_LIMBS - 1)] + \
+               [x[_LIMB_BITS * (_LIMBS - 1):].as_signed()]
+
+    la, lb = Signal(signed(_LIMB_BITS + 1)), Signal(signed(_LIMB_BITS + 1))
+    m.d.comb += [la.eq(Array(limbs(a_r))[ia]), lb.eq(Array(limbs(b_r))[kb])]
+    partial = Signal(signed(2 * _LIMB_BITS + 2))
+    m.d.comb += partial.eq(la * lb)
+    shifted = Signal(signed(2 * MULTIPLIER_BITS))
+    with m.Switch(ia + kb):
+        for w in range(2 * _LIMBS - 1):
+            with m.Case(w):
+                m.d.comb += shifted.eq(partial << (_LIMB_BITS * w))
+    m.d.sync += done.eq(0)
+    with m.If(start):
+        m.d.sync += [a_r.eq(a), b_r.eq(b), acc.eq(0), ia.eq(0), kb.eq(0), running.eq(1)]
+    with m.Elif(running):
+        m.d.sync += acc.eq(acc + shifted)
+        with m.If(kb == _LIMBS - 1):
+            m.d.sync += [kb.eq(0), ia.eq(ia + 1)]
+            with m.If(ia == _LIMBS - 1):
+                m.d.sync += [running.eq(0), done.eq(1)]
+        with m.Else():
+            m.d.sync += kb.eq(kb + 1)
+    return acc
+
+
+@contextmanager
+def multiply_step(m, waiting, start, done):
+    """Inside an FSM state whose operands are driven: start the multiplier on entry, then run
+    the body (the product's use and ``m.next``) in the clock its ``done`` pulses."""
+    with m.If(~waiting):
+        m.d.comb += start.eq(1)
+        m.d.sync += waiting.eq(1)
+    with m.Elif(done):
+        m.d.sync += waiting.eq(0)
+        yield
+
+
 class TrajectoryInterpolator(wiring.Component):
     """Quintic segment interpolator for ``n`` joints (module docstring).
 
@@ -123,8 +199,10 @@ class TrajectoryInterpolator(wiring.Component):
     Interface attributes
     --------------------
     segment : In(stream.Signature(segment_layout))
-        Segment writes; ``ready`` while no update runs.  Checked and queued (or refused) in the
-        clock it is taken.
+        Segment writes; checked while ``valid`` is held (no update running, ``segment_hold``
+        low), then ``ready`` for one clock: the transfer, in which it is queued (or refused).
+    segment_hold : In(1)
+        Start no segment check (the outside is using the multiplier).
     status : Out(3), refused : Out(1), accepted : Out(1)
         Reason code of the last segment (``REFUSE_*``); one-clock pulses.
     inhibit : In(1)
@@ -140,7 +218,13 @@ class TrajectoryInterpolator(wiring.Component):
     position : Out(SETPOINT_COUNTS).array(n), velocity : Out(VELOCITY_CPS).array(n)
         Setpoints (counts Q31.16, counts/s); valid at ``done``.
     moving : Out(n), pending : Out(n)
-        Joint j runs a segment / has one queued (after the last update).
+        Joint j runs a segment / has one queued (after the last update; while an update runs
+        these and the setpoints rotate through the joints).
+    mul_a, mul_b : In(signed(MULTIPLIER_BITS)); mul_start : In(1); mul_product : Out(signed(2·MULTIPLIER_BITS));
+    mul_done : Out(1)
+        The multiplier, for the outside while the trajectory is idle (module docstring):
+        operands taken at ``mul_start``, the product valid from the ``mul_done`` pulse (10
+        clocks later) until the next start (:func:`multiply_step`).
     busy : Out(1), done : Out(1)
     """
 
@@ -162,6 +246,7 @@ class TrajectoryInterpolator(wiring.Component):
         self.n = n = len(limits)
         super().__init__({
             "segment": In(stream.Signature(segment_layout)),
+            "segment_hold": In(1),
             "status": Out(3),
             "refused": Out(1),
             "accepted": Out(1),
@@ -180,35 +265,43 @@ class TrajectoryInterpolator(wiring.Component):
             "pending": Out(n),
             "busy": Out(1),
             "done": Out(1),
+            "mul_a": In(signed(MULTIPLIER_BITS)),
+            "mul_b": In(signed(MULTIPLIER_BITS)),
+            "mul_product": Out(signed(2 * MULTIPLIER_BITS)),
+            "mul_start": In(1),
+            "mul_done": Out(1),
         })
 
     def elaborate(self, platform):
         m = Module()
         n, f_hz = self.n, self.update_hz
 
-        def per_joint(shape, name, init=0):
-            return Array(Signal(shape, name=f"{name}{j}", init=init if not callable(init) else init(j))
-                         for j in range(n))
+        # Per-joint state: a ring of n slots that the update rotates once per joint (ROTATE), so
+        # that the joint being computed is always slot 0 (no multiplexer per field); at rest
+        # (idle, checking) slot j holds joint j.
+        def per_joint(shape, name):
+            return [Signal(shape, name=f"{name}{j}") for j in range(n)]
 
         hold = per_joint(signed(32), "end")               # end of the queue's running part / hold
         start_pos = per_joint(signed(32), "q0")
         delta = per_joint(signed(34), "delta")
         inv = per_joint(unsigned(33), "inv")
-        rate = per_joint(signed(_MUL_BITS), "rate")
+        rate = per_joint(signed(MULTIPLIER_BITS), "rate")
         length = per_joint(unsigned(16), "n_updates")
         k = per_joint(unsigned(16), "k")
         active = per_joint(1, "active")
         queued = per_joint(1, "queued")
         q_target = per_joint(signed(32), "pending_target")
         q_length = per_joint(unsigned(16), "pending_n")
-        out_pos = Array(self.position)
-        out_vel = Array(self.velocity)
+        out_pos = list(self.position)
+        out_vel = list(self.velocity)
+        rings = (hold, start_pos, delta, inv, rate, length, k, active, queued, q_target, q_length, out_pos, out_vel)
+        queued_sel, q_target_sel, q_length_sel, hold_sel = Array(queued), Array(q_target), Array(q_length), Array(hold)
         m.d.comb += [self.moving[j].eq(active[j]) for j in range(n)]
         m.d.comb += [self.pending[j].eq(queued[j]) for j in range(n)]
 
         # ---------------------------------------------------------------- segment check
         seg = self.segment.payload
-        m.d.comb += self.segment.ready.eq(~self.busy & ~self.start)
         m.d.sync += [self.refused.eq(0), self.accepted.eq(0)]
         pos_min = Array(self.position_min[jj] for jj in range(n))
         pos_max = Array(self.position_max[jj] for jj in range(n))
@@ -217,23 +310,26 @@ class TrajectoryInterpolator(wiring.Component):
         jsel = Signal(range(max(n, 2)))
         m.d.comb += jsel.eq(Mux(seg.joint < n, seg.joint, 0))
         origin = Signal(signed(32))
-        m.d.comb += origin.eq(Mux(queued[jsel], q_target[jsel], hold[jsel]))
-        d_abs = Signal(unsigned(34))
+        m.d.comb += origin.eq(Mux(queued_sel[jsel], q_target_sel[jsel], hold_sel[jsel]))
         d_seg = Signal(signed(34))
-        m.d.comb += [d_seg.eq(seg.target - origin), d_abs.eq(Mux(d_seg < 0, -d_seg, d_seg))]
+        m.d.comb += d_seg.eq(seg.target - origin)
         dur = seg.duration
+        # taken when the check starts; the products and their verdicts (module docstring)
+        d_abs = Signal(unsigned(32))                    # |target − origin| < 2^32 counts
+        inhibited = Signal()
+        bound = Signal(unsigned(64))                    # v_max·N, then N², then a_max·N²
+        partial = Signal(unsigned(64))                  # |Δ|·(C_A >> 41), if C_A has more bits
         too_fast = Signal()
         too_sharp = Signal()
-        m.d.comb += [
-            too_fast.eq(d_abs * (15 * f_hz * 256) > ((v_max[jsel] * dur) << 3)),
-            too_sharp.eq(d_abs * (ACCEL_PEAK_Q16 * f_hz * f_hz) > ((a_max[jsel] * (dur * dur)) << 16)),
-        ]
+        piece = MULTIPLIER_BITS - 1
+        accel_const = ACCEL_PEAK_Q16 * f_hz * f_hz
+        accel_low, accel_high = accel_const & ((1 << piece) - 1), accel_const >> piece
         reason = Signal(3)
         with m.If(seg.joint >= n):
             m.d.comb += reason.eq(REFUSE_JOINT)
-        with m.Elif(self.inhibit):
+        with m.Elif(inhibited):
             m.d.comb += reason.eq(REFUSE_INHIBITED)
-        with m.Elif(queued[jsel]):
+        with m.Elif(queued_sel[jsel]):
             m.d.comb += reason.eq(REFUSE_QUEUE_FULL)
         with m.Elif(dur == 0):
             m.d.comb += reason.eq(REFUSE_DURATION)
@@ -243,20 +339,16 @@ class TrajectoryInterpolator(wiring.Component):
             m.d.comb += reason.eq(REFUSE_VELOCITY)
         with m.Elif(too_sharp):
             m.d.comb += reason.eq(REFUSE_ACCELERATION)
-        with m.If(self.segment.valid & self.segment.ready):
-            m.d.sync += self.status.eq(reason)
-            with m.If(reason == REFUSE_NONE):
-                m.d.sync += [self.accepted.eq(1), queued[jsel].eq(1), q_target[jsel].eq(seg.target),
-                             q_length[jsel].eq(dur)]
-            with m.Else():
-                m.d.sync += self.refused.eq(1)
 
         # ---------------------------------------------------------------- update sequencer
         j = Signal(range(n + 1))
-        ma = Signal(signed(_MUL_BITS))
-        mb = Signal(signed(_MUL_BITS))
-        prod = Signal(signed(2 * _MUL_BITS))
-        m.d.comb += prod.eq(ma * mb)
+        ma = Signal(signed(MULTIPLIER_BITS))
+        mb = Signal(signed(MULTIPLIER_BITS))
+        mul_start = Signal()
+        mul_done = Signal()
+        waiting = Signal()
+        prod = _sequential_multiplier(m, ma, mb, mul_start, mul_done)
+        m.d.comb += [self.mul_product.eq(prod), self.mul_done.eq(mul_done)]
         s = Signal(signed(35))
         s2 = Signal(signed(35))
         s3 = Signal(signed(35))
@@ -264,95 +356,164 @@ class TrajectoryInterpolator(wiring.Component):
         blend = Signal(signed(36))
         u = Signal(signed(35))
         vel = Signal(signed(36))
-        acc = Signal(signed(_MUL_BITS + 2))
+        acc = Signal(signed(MULTIPLIER_BITS + 2))
         rem = Signal(unsigned(18))
         quo = Signal(unsigned(33))
         bit = Signal(range(34))
         m.d.sync += self.done.eq(0)
+        start_pending = Signal()                        # a start (and its abort) during a check
+        abort_pending = Signal()
+        with m.If(self.start & ~self.busy):
+            m.d.sync += [start_pending.eq(1), abort_pending.eq(abort_pending | self.abort)]
 
         with m.FSM():
             with m.State("IDLE"):
-                with m.If(self.start):
-                    m.d.sync += j.eq(0)
-                    with m.If(self.abort):
+                m.d.comb += [ma.eq(self.mul_a), mb.eq(self.mul_b), mul_start.eq(self.mul_start)]
+                with m.If(self.start | start_pending):
+                    m.d.sync += [j.eq(0), start_pending.eq(0), abort_pending.eq(0)]
+                    with m.If(self.abort | abort_pending):
                         for jj in range(n):
                             m.d.sync += [active[jj].eq(0), queued[jj].eq(0), hold[jj].eq(self.hold_position[jj])]
                     m.next = "JOINT"
+                with m.Elif(self.segment.valid & ~self.segment_hold):
+                    m.d.sync += [d_abs.eq(Mux(d_seg < 0, -d_seg, d_seg)), inhibited.eq(self.inhibit)]
+                    m.next = "CHECK_V"
+            with m.State("CHECK_V"):
+                m.d.comb += [ma.eq(v_max[jsel]), mb.eq(dur)]
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += bound.eq(prod)
+                    m.next = "CHECK_VD"
+            with m.State("CHECK_VD"):
+                m.d.comb += [ma.eq(d_abs), mb.eq(15 * f_hz * 256)]
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += too_fast.eq(prod[:65] > (bound << 3))
+                    m.next = "CHECK_NN"
+            with m.State("CHECK_NN"):
+                m.d.comb += [ma.eq(dur), mb.eq(dur)]
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += bound.eq(prod)
+                    m.next = "CHECK_A"
+            with m.State("CHECK_A"):
+                m.d.comb += [ma.eq(a_max[jsel]), mb.eq(bound[:32])]
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += bound.eq(prod)
+                    m.next = "CHECK_AH" if accel_high else "CHECK_AD"
+            if accel_high:
+                with m.State("CHECK_AH"):
+                    m.d.comb += [ma.eq(d_abs), mb.eq(accel_high)]
+                    with multiply_step(m, waiting, mul_start, mul_done):
+                        m.d.sync += partial.eq(prod)
+                        m.next = "CHECK_AD"
+            with m.State("CHECK_AD"):
+                m.d.comb += [ma.eq(d_abs), mb.eq(accel_low)]
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    lhs = (partial << piece) + prod[:32 + piece] if accel_high else prod[:32 + piece]
+                    m.d.sync += too_sharp.eq(lhs > (bound << 16))
+                    m.next = "VERDICT"
+            with m.State("VERDICT"):
+                m.d.comb += self.segment.ready.eq(1)
+                with m.If(self.segment.valid):
+                    m.d.sync += self.status.eq(reason)
+                    with m.If(reason == REFUSE_NONE):
+                        m.d.sync += [self.accepted.eq(1), queued_sel[jsel].eq(1), q_target_sel[jsel].eq(seg.target),
+                                     q_length_sel[jsel].eq(dur)]
+                    with m.Else():
+                        m.d.sync += self.refused.eq(1)
+                m.next = "IDLE"
             with m.State("JOINT"):
                 m.d.comb += self.busy.eq(1)
                 with m.If(j == n):
                     m.d.sync += self.done.eq(1)
                     m.next = "IDLE"
-                with m.Elif(~active[j] & queued[j]):           # the pending segment starts
-                    m.d.sync += [start_pos[j].eq(hold[j]), delta[j].eq(q_target[j] - hold[j]),
-                                 hold[j].eq(q_target[j]), length[j].eq(q_length[j]), k[j].eq(0),
-                                 active[j].eq(1), queued[j].eq(0),
+                with m.Elif(~active[0] & queued[0]):           # the pending segment starts
+                    m.d.sync += [start_pos[0].eq(hold[0]), delta[0].eq(q_target[0] - hold[0]),
+                                 hold[0].eq(q_target[0]), length[0].eq(q_length[0]), k[0].eq(0),
+                                 active[0].eq(1), queued[0].eq(0),
                                  rem.eq(0), quo.eq(0), bit.eq(33)]
                     m.next = "DIVIDE"
-                with m.Elif(active[j] & (k[j] + 1 >= length[j])):   # last update: the target exactly
-                    m.d.sync += [active[j].eq(0), k[j].eq(length[j]),
-                                 out_pos[j].eq(hold[j] << 16), out_vel[j].eq(0), j.eq(j + 1)]
-                with m.Elif(active[j]):
-                    m.d.sync += k[j].eq(k[j] + 1)
+                with m.Elif(active[0] & (k[0] + 1 >= length[0])):   # last update: the target exactly
+                    m.d.sync += [active[0].eq(0), k[0].eq(length[0]),
+                                 out_pos[0].eq(hold[0] << 16), out_vel[0].eq(0)]
+                    m.next = "ROTATE"
+                with m.Elif(active[0]):
+                    m.d.sync += k[0].eq(k[0] + 1)
                     m.next = "S"
                 with m.Else():
-                    m.d.sync += [out_pos[j].eq(hold[j] << 16), out_vel[j].eq(0), j.eq(j + 1)]
+                    m.d.sync += [out_pos[0].eq(hold[0] << 16), out_vel[0].eq(0)]
+                    m.next = "ROTATE"
             with m.State("DIVIDE"):                             # inv = floor(2^32 / N), one bit per clock
                 m.d.comb += self.busy.eq(1)
                 trial = Signal(unsigned(19))
                 numerator_bit = Signal()
                 m.d.comb += [numerator_bit.eq(bit == 33), trial.eq((rem << 1) | numerator_bit)]
-                with m.If(trial >= length[j]):
-                    m.d.sync += [rem.eq(trial - length[j]), quo.eq((quo << 1) | 1)]
+                with m.If(trial >= length[0]):
+                    m.d.sync += [rem.eq(trial - length[0]), quo.eq((quo << 1) | 1)]
                 with m.Else():
                     m.d.sync += [rem.eq(trial), quo.eq(quo << 1)]
                 m.d.sync += bit.eq(bit - 1)
                 with m.If(bit == 1):
                     m.next = "RATE"
             with m.State("RATE"):
-                m.d.comb += [self.busy.eq(1), ma.eq(delta[j]), mb.eq(quo)]
-                m.d.sync += [inv[j].eq(quo), acc.eq(_rnd(prod, 16))]
-                m.next = "RATE_HZ"
+                m.d.comb += [self.busy.eq(1), ma.eq(delta[0]), mb.eq(quo)]
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += [inv[0].eq(quo), acc.eq(_rnd(prod, 16))]
+                    m.next = "RATE_HZ"
             with m.State("RATE_HZ"):
                 m.d.comb += [self.busy.eq(1), ma.eq(acc), mb.eq(f_hz)]
-                m.d.sync += rate[j].eq(_rnd(prod, 8))
-                m.next = "JOINT"                                # now active: evaluates k = 1
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += rate[0].eq(_rnd(prod, 8))
+                    m.next = "JOINT"                                # now active: evaluates k = 1
             with m.State("S"):
-                m.d.comb += [self.busy.eq(1), ma.eq(k[j]), mb.eq(inv[j])]
-                m.d.sync += s.eq(prod)
-                m.next = "S2"
+                m.d.comb += [self.busy.eq(1), ma.eq(k[0]), mb.eq(inv[0])]
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += s.eq(prod)
+                    m.next = "S2"
             with m.State("S2"):
                 m.d.comb += [self.busy.eq(1), ma.eq(s), mb.eq(s)]
-                m.d.sync += s2.eq(_rnd(prod, _FRAC))
-                m.next = "S3"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += s2.eq(_rnd(prod, _FRAC))
+                    m.next = "S3"
             with m.State("S3"):
                 m.d.comb += [self.busy.eq(1), ma.eq(s2), mb.eq(s)]
-                m.d.sync += s3.eq(_rnd(prod, _FRAC))
-                m.next = "H"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += s3.eq(_rnd(prod, _FRAC))
+                    m.next = "H"
             with m.State("H"):
                 m.d.comb += [self.busy.eq(1), ma.eq((s << 2) + (s << 1) - 15 * _ONE), mb.eq(s)]
-                m.d.sync += h.eq(_rnd(prod, _FRAC) + 10 * _ONE)
-                m.next = "B"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += h.eq(_rnd(prod, _FRAC) + 10 * _ONE)
+                    m.next = "B"
             with m.State("B"):
                 m.d.comb += [self.busy.eq(1), ma.eq(h), mb.eq(s3)]
-                m.d.sync += blend.eq(_rnd(prod, _FRAC))
-                m.next = "U"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += blend.eq(_rnd(prod, _FRAC))
+                    m.next = "U"
             with m.State("U"):
                 m.d.comb += [self.busy.eq(1), ma.eq(s), mb.eq(_ONE - s)]
-                m.d.sync += u.eq(_rnd(prod, _FRAC))
-                m.next = "U2"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += u.eq(_rnd(prod, _FRAC))
+                    m.next = "U2"
             with m.State("U2"):
                 m.d.comb += [self.busy.eq(1), ma.eq(u), mb.eq(u)]
-                sq = Signal(signed(36))
-                m.d.comb += sq.eq(_rnd(prod, _FRAC))
-                m.d.sync += vel.eq((sq << 5) - (sq << 1))
-                m.next = "POSITION"
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    sq = Signal(signed(36))
+                    m.d.comb += sq.eq(_rnd(prod, _FRAC))
+                    m.d.sync += vel.eq((sq << 5) - (sq << 1))
+                    m.next = "POSITION"
             with m.State("POSITION"):
-                m.d.comb += [self.busy.eq(1), ma.eq(delta[j]), mb.eq(blend)]
-                m.d.sync += out_pos[j].eq((start_pos[j] << 16) + _rnd(prod, 16))
-                m.next = "VELOCITY"
+                m.d.comb += [self.busy.eq(1), ma.eq(delta[0]), mb.eq(blend)]
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += out_pos[0].eq((start_pos[0] << 16) + _rnd(prod, 16))
+                    m.next = "VELOCITY"
             with m.State("VELOCITY"):
-                m.d.comb += [self.busy.eq(1), ma.eq(rate[j]), mb.eq(vel)]
-                m.d.sync += [out_vel[j].eq(_rnd(prod, _FRAC)), j.eq(j + 1)]
+                m.d.comb += [self.busy.eq(1), ma.eq(rate[0]), mb.eq(vel)]
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    m.d.sync += out_vel[0].eq(_rnd(prod, _FRAC))
+                    m.next = "ROTATE"
+            with m.State("ROTATE"):                             # joint j + 1 into slot 0
+                m.d.comb += self.busy.eq(1)
+                for ring in rings:
+                    m.d.sync += [ring[i].eq(ring[(i + 1) % n]) for i in range(n)]
+                m.d.sync += j.eq(j + 1)
                 m.next = "JOINT"
         return m

@@ -627,6 +627,16 @@ def test_watchdog_at_half_watchdog_usec_and_stopping(tmp_path, eds_file, monkeyp
     monkeypatch.setenv("WATCHDOG_USEC", "200000")
     monkeypatch.delenv("WATCHDOG_PID", raising=False)
     got = []
+    reading = threading.Event()
+
+    def read():
+        while not reading.is_set():
+            try:
+                got.append(server.recv(4096).decode())
+            except socket.timeout:
+                pass
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
     with NodeHarness(channel):
         daemon = JointGuardDaemon(config)
         runner = threading.Thread(target=daemon.run, daemon=True)
@@ -638,13 +648,10 @@ def test_watchdog_at_half_watchdog_usec_and_stopping(tmp_path, eds_file, monkeyp
             daemon.request_stop()
             runner.join(2.0)
             daemon.close()
-    try:
-        while True:
-            got.append(server.recv(4096).decode())
-    except socket.timeout:
-        pass
-    finally:
-        server.close()
+    time.sleep(0.2)
+    reading.set()
+    reader.join(1.0)
+    server.close()
     ready = next(k for k, d in enumerate(got) if d.startswith("READY=1"))
     watchdogs = [k for k, d in enumerate(got) if d == "WATCHDOG=1"]
     assert all(k > ready for k in watchdogs) and 7 <= len(watchdogs) <= 12, got

@@ -244,7 +244,7 @@ def test_sigkill_mid_move_node_reaches_its_safe_state_and_restart_resynchronizes
         emu = _emulator(server.config, tmp_path / "run")
         pids.append(emu.pid)
         watcher = _Watcher(server.config)
-        second = None
+        first = second = None
         try:
             time.sleep(2.0)
             first = _daemon(config, "first")
@@ -287,6 +287,8 @@ def test_sigkill_mid_move_node_reaches_its_safe_state_and_restart_resynchronizes
             assert reset["state"] == "ready", reset
         finally:
             watcher.close()
+            if first is not None:
+                stop(first, signal.SIGKILL)            # already killed unless the test failed before
             if second is not None:
                 assert stop(second) == 0
             stop(emu)

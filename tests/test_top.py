@@ -351,9 +351,9 @@ def _replay_window(paper_sheet_run, before: int, after: int, settle: int):
     return replay
 
 
-#: The replay's clock: the paper-2r update path (about 1020 clocks) fits 1250 per update (and the
-#: clock period is a whole, even number of picoseconds, as cocotb's clock needs).
-REPLAY_CLOCK_HZ = 1_250_000
+#: The replay's clock: the paper-2r update path (observer 904 + control bound 484 clocks) fits 2000
+#: per update (and the clock period is a whole, even number of picoseconds, as cocotb's clock needs).
+REPLAY_CLOCK_HZ = 2_000_000
 
 
 def test_whole_top_matches_the_bit_exact_model_on_a_closed_loop_run(paper_sheet_run):
