@@ -287,15 +287,15 @@ def hdl_report(robot: Robot | str | pathlib.Path, device: str = "25k", *, clock_
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2 ** 31:
         raise ValueError(f"seed {seed!r}; expected an integer 0 .. 2**31 - 1 (nextpnr's placement seed)")
     robot = robot if isinstance(robot, Robot) else load_robot(robot)
-    device = robot_device(robot, clock_hz=clock_hz, config=config)
-    design = device.design
+    built = robot_device(robot, clock_hz=clock_hz, config=config)
+    design = built.design
     program = design.program
     top = module_name("board", robot.name)
     with tempfile.TemporaryDirectory(prefix="jointguard-report-") as scratch:
         work = pathlib.Path(work_dir) if work_dir is not None else pathlib.Path(scratch)
         # RTLIL first: the same netlist without the Verilog round trip; the Verilog Amaranth
         # writes from it is the fallback where Yosys's ABC9 leaves conflicting drivers (run_flow)
-        board = FpgaBoard(device.fpga()) if with_node else BoardTop(design.top())
+        board = FpgaBoard(built.fpga()) if with_node else BoardTop(design.top())
         source = write_rtlil(board, work / f"{top}.il", top)
         fallback = work / f"{top}.v"
         fallback.write_text(verilog.convert(board, name=top, ports=component_ports(board)))

@@ -73,7 +73,7 @@ def _hashes(robot_name, options, tmp_path, capsys, monkeypatch, *, with_verify: 
     from jointguard.host_tools import report as report_module
 
     def fake_flow(source, top, work, **kw):
-        assert source.exists() and top in source.read_text()
+        assert source.exists() and top in source.read_text() and kw["device"] == "25k"
         return {"luts": 1, "ffs": 1, "multipliers": 1, "brams": 1, "fmax_mhz": 60.0,
                 "available": {"luts": 24288, "ffs": 24288, "multipliers": 28, "brams": 56},
                 "clocks": {}, "critical_path": None, "meets_timing": True, "yosys_cells": {}, "tool_time_s": {},
