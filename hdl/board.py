@@ -73,9 +73,7 @@ class BoardTop(wiring.Component):
         m = Module()
         m.submodules.top = top = self.top
         n = top.program.n_dof
-        wiring.connect(m, wiring.flipped(self.adc), top.adc)
-        for j in range(n):
-            wiring.connect(m, wiring.flipped(self.encoder[j]), top.encoder[j])
+        _connect_sensors(m, self, top, n)
         m.d.comb += [
             top.fault.eq(self.fault), self.drive_enable.eq(top.drive_enable), self.contact.eq(top.contact),
             self.collision.eq(top.collision), self.collision_event.eq(top.collision_event),
@@ -100,15 +98,27 @@ class BoardTop(wiring.Component):
             m.d.sync += response.eq(response[1:])
         m.d.comb += [self.host_sdo.eq(response[0]), self.host_ack.eq(top.host.ack)]
 
-        # ---------------------------------------------------------------- serial command port
-        commands = Cat(*(top.current_command[j] for j in range(n)))
-        frame = Signal(len(commands))
-        with m.If(top.update_done):
-            m.d.sync += frame.eq(commands)
-        with m.Else():
-            m.d.sync += frame.eq(frame[1:])
-        m.d.comb += self.command_sdo.eq(frame[0])
+        _serial_command_port(m, top, self.command_sdo)
         return m
+
+
+def _connect_sensors(m, board, inner, n: int) -> None:
+    """The ADC and encoder pins of ``board`` to ``inner`` (the top or the whole FPGA)."""
+    wiring.connect(m, wiring.flipped(board.adc), inner.adc)
+    for j in range(n):
+        wiring.connect(m, wiring.flipped(board.encoder[j]), inner.encoder[j])
+
+
+def _serial_command_port(m, top, sdo) -> None:
+    """At ``update_done`` the current commands of all joints (CURRENT_A codes, joint 0 first,
+    LSB first) are loaded into a shift register that ``sdo`` shifts out one bit per clock."""
+    commands = Cat(*(top.current_command[j] for j in range(top.program.n_dof)))
+    frame = Signal(len(commands))
+    with m.If(top.update_done):
+        m.d.sync += frame.eq(commands)
+    with m.Else():
+        m.d.sync += frame.eq(frame[1:])
+    m.d.comb += sdo.eq(frame[0])
 
 
 class FpgaBoard(wiring.Component):
@@ -149,9 +159,7 @@ class FpgaBoard(wiring.Component):
         m = Module()
         m.submodules.fpga = fpga = self.fpga
         n = fpga.top.program.n_dof
-        wiring.connect(m, wiring.flipped(self.adc), fpga.adc)
-        for j in range(n):
-            wiring.connect(m, wiring.flipped(self.encoder[j]), fpga.encoder[j])
+        _connect_sensors(m, self, fpga, n)
         m.d.comb += self.drive_enable.eq(fpga.drive_enable)
 
         rx = fpga.can_rx
@@ -175,11 +183,5 @@ class FpgaBoard(wiring.Component):
             m.d.sync += shift_out.eq(shift_out[1:])
         m.d.comb += [self.can_sdo.eq(shift_out[0]), self.can_tx_valid.eq(tx.valid)]
 
-        commands = Cat(*(fpga.current_command[j] for j in range(n)))
-        frame = Signal(len(commands))
-        with m.If(fpga.top.update_done):
-            m.d.sync += frame.eq(commands)
-        with m.Else():
-            m.d.sync += frame.eq(frame[1:])
-        m.d.comb += self.command_sdo.eq(frame[0])
+        _serial_command_port(m, fpga.top, self.command_sdo)
         return m
