@@ -23,8 +23,12 @@ __all__ = ["cmd_daemon", "cmd_ctl", "add_daemon_parser", "add_ctl_parser", "sock
 def cmd_daemon(args) -> int:
     from .config import load_config
     from .master import BringUpError
-    from .service import JointGuardDaemon
+    from .service import DaemonError, JointGuardDaemon
     config = load_config(args.config)              # ConfigError (ValueError): exit 2, nothing sent
+    waypoints = None
+    if getattr(args, "waypoints", None):
+        from .motion import read_waypoints
+        waypoints = read_waypoints(args.waypoints, config.n_joints)     # MotionError (ValueError): exit 2
     faulthandler.register(signal.SIGUSR1)           # kill -USR1 PID: every thread's stack on stderr
     daemon = JointGuardDaemon(config)
 
@@ -37,10 +41,14 @@ def cmd_daemon(args) -> int:
     previous = {s: signal.signal(s, stop) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         try:
-            daemon.start()
+            daemon.start(waypoints)
         except BringUpError as exc:
             daemon.events.write("bring_up_failed", error=str(exc))
             print(f"jointguard daemon: bring-up stopped: {exc}", file=sys.stderr)
+            return 1
+        except DaemonError as exc:              # the move given with --waypoints was refused
+            daemon.events.write("start_failed", error=str(exc))
+            print(f"jointguard daemon: {exc}", file=sys.stderr)
             return 1
         daemon.run()
     finally:
@@ -170,6 +178,9 @@ def add_daemon_parser(sub) -> None:
     """``daemon`` under the top-level subparsers ``sub``."""
     daemon = sub.add_parser("daemon", help="the CANopen master of the FPGA node: bring-up, motion, reactions, logs")
     daemon.add_argument("--config", required=True, help="TOML file (see daemon/example.toml)")
+    daemon.add_argument("--waypoints", default=None,
+                        help="file: one line of joint positions (rad) per waypoint, moved to once the node is up "
+                             "(as ctl move --waypoints; in lockstep before the first SYNC)")
     daemon.set_defaults(func=cmd_daemon)
 
 

@@ -104,6 +104,7 @@ class DaemonConfig:
     mcap: bool
     socket_path: pathlib.Path
     bringup_timeout_s: float = 5.0
+    lockstep: bool = False
     extra: dict = field(default_factory=dict)
 
     @property
@@ -321,6 +322,7 @@ def load_config(path) -> DaemonConfig:
     divider = _int_in(tele, "telemetry", "divider", tpdo_type.min or 1, tpdo_type.max or 1, default=1, unit="SYNCs")
     if divider & (divider - 1):
         raise ConfigError(f"config: telemetry.divider = {divider}; expected a power of two 1 .. {tpdo_type.max}")
+    lockstep = _take(tele, "telemetry", "lockstep", bool, default=False)
 
     values = _node_values("observer", data.get("observer", {}), od, n, eds_name)
     values += _node_values("drive", data.get("drive", {}), od, n, eds_name)
@@ -386,4 +388,5 @@ def load_config(path) -> DaemonConfig:
         velocity_limit_rad_s=[float(v) for v in vel], acceleration_limit_rad_s2=[float(a) for a in acc],
         reactions=reactions, fault_reaction=fault, backoff_rad=float(backoff), admittance_gain=[float(a) for a in adm],
         admittance_speed_limit_rad_s=float(adm_limit), log_dir=log_dir, bus_log_format=fmt,
-        bus_log_max_bytes=max_bytes, mcap=mcap, socket_path=socket_path, bringup_timeout_s=float(bringup_timeout))
+        bus_log_max_bytes=max_bytes, mcap=mcap, socket_path=socket_path, bringup_timeout_s=float(bringup_timeout),
+        lockstep=lockstep)

@@ -31,6 +31,7 @@ Bring-up (:func:`bring_up`)
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -42,7 +43,7 @@ from jointguard.protocol.messages import (HEARTBEAT_BASE, MODE_SEGMENTS, STATE_S
                                           Cia402State, NmtCommand, NmtState, SdoAbort)
 
 __all__ = ["object_by_name", "BringUpError", "HeartbeatConsumer", "CyclicProducer", "BringUpResult", "bring_up", "state_of_statusword",
-           "abort_text", "sdo_write_checked"]
+           "abort_text", "sdo_write_checked", "serialize_sdo"]
 
 log = logging.getLogger("jointguard.daemon")
 
@@ -74,10 +75,14 @@ def state_of_statusword(word: int) -> Cia402State:
 
 class HeartbeatConsumer:
     """Consumer of the node's heartbeat (module docstring).  ``check()`` is called by the
-    daemon's supervision loop (every few ms); callbacks run in that thread."""
+    daemon's supervision loop (every few ms); callbacks run in that thread.  ``clock`` (s) is
+    the time the timeout counts in: the wall clock, or in lockstep the simulated time of the
+    SYNCs sent (the emulated node's heartbeats come per simulated time)."""
 
-    def __init__(self, network: canopen.Network, node_id: int, timeout_s: float, on_lost, on_back):
+    def __init__(self, network: canopen.Network, node_id: int, timeout_s: float, on_lost, on_back,
+                 clock=time.monotonic):
         self.node_id, self.timeout_s = node_id, timeout_s
+        self.clock = clock
         self.on_lost, self.on_back = on_lost, on_back
         self.last_seen: float | None = None
         self.state: NmtState | None = None
@@ -91,7 +96,7 @@ class HeartbeatConsumer:
         if not data:
             return
         with self._lock:
-            self.last_seen = time.monotonic()
+            self.last_seen = self.clock()
             try:
                 self.state = NmtState(data[0] & 0x7F)
             except ValueError:
@@ -111,11 +116,11 @@ class HeartbeatConsumer:
     def check(self) -> None:
         with self._lock:
             back, self._back_pending = self._back_pending, False
-            expired = (self.last_seen is not None and not self.lost
-                       and time.monotonic() - self.last_seen > self.timeout_s)
+            now = self.clock()
+            expired = (self.last_seen is not None and not self.lost and now - self.last_seen > self.timeout_s)
             if expired:
                 self.lost = True
-            silent_s = None if self.last_seen is None else time.monotonic() - self.last_seen
+            silent_s = None if self.last_seen is None else now - self.last_seen
         if back:
             self.on_back()
         if expired:
@@ -125,16 +130,41 @@ class HeartbeatConsumer:
 class CyclicProducer:
     """SYNC every ``sync_period_s`` and the daemon's heartbeat (NMT state operational) every
     ``heartbeat_s``, on absolute deadlines from one thread; ``sync_count`` SYNCs sent.
-    A send that fails (bus gone) is counted in ``send_errors`` and retried at the next period."""
+    A send that fails (bus gone) is counted in ``send_errors`` and retried at the next period.
 
-    def __init__(self, network: canopen.Network, master_id: int, sync_period_s: float, heartbeat_s: float):
+    With a ``gate`` (``daemon.lockstep.LockstepGate``) and a ``barrier`` (a callable that
+    returns once the node has handled every frame sent before it: an SDO upload) the SYNCs
+    follow the node instead of the wall clock (``daemon.lockstep``): SYNC, barrier, the gate
+    advanced and idle, then the next SYNC; the heartbeat goes every ``heartbeat_every`` SYNCs
+    (before the SYNC), and :attr:`sim_time_s` is the simulated time the SYNCs have run.  A
+    barrier without answer is repeated until the node answers (``stalls`` counts the silences)."""
+
+    def __init__(self, network: canopen.Network, master_id: int, sync_period_s: float, heartbeat_s: float,
+                 gate=None, barrier=None):
         self.network, self.master_id = network, master_id
         self.sync_period_s, self.heartbeat_s = sync_period_s, heartbeat_s
+        self.gate, self.barrier = gate, barrier
         self.sync_enabled = False
         self.sync_count = 0
         self.send_errors = 0
+        self.stalls = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="jointguard-cyclic", daemon=True)
+
+    @property
+    def lockstep(self) -> bool:
+        return self.gate is not None and self.gate.active
+
+    @property
+    def heartbeat_every(self) -> int:
+        """Lockstep: SYNCs per daemon heartbeat (at least one heartbeat per ``heartbeat_s`` of
+        simulated time)."""
+        return max(1, math.floor(self.heartbeat_s / self.sync_period_s + 1e-9))
+
+    @property
+    def sim_time_s(self) -> float:
+        """Lockstep: the simulated time the SYNCs sent have run, s."""
+        return self.sync_count * self.sync_period_s
 
     def start(self) -> "CyclicProducer":
         self._thread.start()
@@ -142,23 +172,74 @@ class CyclicProducer:
 
     def stop(self) -> None:
         self._stop.set()
+        if self.gate is not None:
+            self.gate.close()
         if self._thread.is_alive():
             self._thread.join(2.0)
 
-    def _send(self, fn) -> None:
+    def _send(self, fn) -> bool:
         try:
             fn()
+            return True
         except Exception:                          # the bus is gone: supervision reconnects
             self.send_errors += 1
+            return False
+
+    def _beat(self) -> None:
+        self._send(lambda: self.network.send_message(HEARTBEAT_BASE + self.master_id, bytes([NmtState.OPERATIONAL])))
 
     def _run(self) -> None:
+        if self.lockstep:
+            self._run_lockstep()
+        else:
+            self._run_wall_clock()
+
+    def _run_lockstep(self) -> None:
+        held_s = 0.0
+        while not self._stop.is_set():
+            if not self.sync_enabled:
+                self._stop.wait(0.005)
+                continue
+            if not self.gate.wait_idle(self._stop, 1.0):        # the daemon's own work of this period first
+                held_s += 1.0
+                if not self._stop.is_set():
+                    log.warning("lockstep: SYNC %d held for %.0f s by the daemon's own work (%d holders)",
+                                self.sync_count + 1, held_s, self.gate.busy)
+                continue
+            held_s = 0.0
+            if self.sync_count % self.heartbeat_every == 0:
+                self._beat()
+            if not self._send(self.network.sync.transmit):
+                self._stop.wait(0.1)              # the bus is gone: supervision sees send_errors
+                continue
+            self.sync_count += 1
+            self._wait_for_node()
+            self.gate.advance()
+
+    def _wait_for_node(self) -> None:
+        """Lockstep: the barrier, repeated until the node answers (it may take its time: a slow
+        emulator) or the producer stops; each silence is logged and counted in ``stalls``."""
+        silent_s = 0.0
+        while not self._stop.is_set():
+            start = time.monotonic()
+            try:
+                self.barrier()
+                return
+            except Exception as exc:              # no SDO answer yet; a bus failure shows in the supervision
+                self.stalls += 1
+                silent_s += time.monotonic() - start
+                log.warning("lockstep: no answer from the node %.0f s after SYNC %d (%s); waiting",
+                            silent_s, self.sync_count, " ".join(str(exc).split()))
+                if self._stop.wait(0.05):
+                    return
+
+    def _run_wall_clock(self) -> None:
         now = time.monotonic()
         next_sync, next_beat = now + self.sync_period_s, now
         while not self._stop.is_set():
             now = time.monotonic()
             if now >= next_beat:
-                self._send(lambda: self.network.send_message(HEARTBEAT_BASE + self.master_id,
-                                                             bytes([NmtState.OPERATIONAL])))
+                self._beat()
                 next_beat += self.heartbeat_s
                 if next_beat < now:
                     next_beat = now + self.heartbeat_s
@@ -172,6 +253,22 @@ class CyclicProducer:
             wait = min(next_sync, next_beat) - time.monotonic()
             if wait > 0:
                 self._stop.wait(wait)
+
+
+def serialize_sdo(node: canopen.RemoteNode) -> threading.RLock:
+    """One SDO transfer at a time on ``node`` (the ``canopen`` client has one response queue and
+    no lock: two threads' transfers would take each other's answers).  Every expedited
+    transfer is one ``request_response``; it runs under the returned lock."""
+    lock = threading.RLock()
+    client = node.sdo
+    unlocked = client.request_response
+
+    def request_response(request):
+        with lock:
+            return unlocked(request)
+
+    client.request_response = request_response
+    return lock
 
 
 def object_by_name(od, name: str, joint: int | None = None):

@@ -22,6 +22,12 @@ own part, in a worker thread (the notifier thread only queues the event):
 Reaction latency: from the event frame's timestamp to the daemon's first reaction frame (both
 on the bus's clock, the bus log has both) — kept in ``latencies_s``.
 
+Lockstep (``[telemetry] lockstep = true``, for an emulator run with ``--lockstep``): SYNCs
+follow the node, not the wall clock (``daemon.lockstep``): every wait for simulated time (a
+segment's duration, the FPGA leaving its reaction) counts SYNC periods, and what the daemon
+sends in reply to period k acts in period k + 1; the node's heartbeat timeout counts simulated
+time.  A move given at start (``start(waypoints)``) begins before the first SYNC.
+
 Supervision: a node heartbeat older than ``heartbeat.node_timeout_ms`` → state ``fault``
 (a line on stderr, an event, ``STATUS=``); a failed send or a dead notifier (bus server gone) →
 ``disconnected``, reconnection every second, then the bring-up again (which resynchronizes
@@ -48,8 +54,9 @@ from jointguard.protocol.registers import REACTION_NAMES
 
 from .config import DaemonConfig
 from .logs import RunLogs
+from .lockstep import REALTIME_GATE, LockstepGate
 from .master import (BringUpError, CyclicProducer, HeartbeatConsumer, bring_up, enable_operation, object_by_name,
-                     read_by_name, state_of_statusword, write_by_name)
+                     read_by_name, serialize_sdo, state_of_statusword, write_by_name)
 from .motion import MotionError, Segment, backoff_target, plan_move, read_waypoints
 from .notify import Notifier, watchdog_interval_s
 from .telemetry import CollisionEvent, JointSample, Telemetry
@@ -61,6 +68,7 @@ log = logging.getLogger("jointguard.daemon")
 #: The daemon's states.
 STATES = ("starting", "ready", "moving", "reacting", "holding", "admittance", "fault", "disconnected", "stopping")
 _PATH_POINTS = 20_000
+_LOCKSTEP_SDO_TIMEOUT_S = 3.0       # lockstep: how long an SDO answer may take (the node runs its period first)
 
 
 class DaemonError(RuntimeError):
@@ -117,6 +125,8 @@ class JointGuardDaemon:
         self._stop = threading.Event()
         self._closed = False
         self._events: queue.Queue = queue.Queue()
+        self._worker_lock = threading.Lock()
+        self._worker_active = False            # the reaction worker holds the lockstep gate
         self._pending_event: CollisionEvent | None = None
         self._reaction_thread: threading.Thread | None = None
         self._motion_thread: threading.Thread | None = None
@@ -125,6 +135,7 @@ class JointGuardDaemon:
         self._recording_path = False
         self._admittance_target: list | None = None
         self._reconnect_at = 0.0
+        self._reset_at = None                  # (lockstep period, wall time) of the last reaction_reset
         self.logs = RunLogs(config.log_dir, config.bus_log_format, config.bus_log_max_bytes, config.mcap)
         self.events = self.logs.events
         self._bus_log = _LockedListener(self.logs.bus_listener)
@@ -132,11 +143,18 @@ class JointGuardDaemon:
         self.network.listeners.append(self._bus_log)
         self.node = canopen.RemoteNode(config.node_id, config.od)
         self.network.add_node(self.node)
+        serialize_sdo(self.node)
+        self.gate = LockstepGate() if config.lockstep else REALTIME_GATE
         self.telemetry = Telemetry(config.n_joints, config.counts_per_rad, self._on_sample, self._on_event)
-        self.heartbeat = HeartbeatConsumer(self.network, config.node_id, config.node_heartbeat_timeout_ms / 1000,
-                                           self._on_heartbeat_lost, self._on_heartbeat_back)
         self.cyclic = CyclicProducer(self.network, config.master_id, config.sync_period_s,
-                                     config.daemon_heartbeat_ms / 1000)
+                                     config.daemon_heartbeat_ms / 1000, gate=self.gate if config.lockstep else None,
+                                     barrier=self._barrier)
+        clock = (lambda: self.cyclic.sim_time_s) if config.lockstep else time.monotonic
+        self.heartbeat = HeartbeatConsumer(self.network, config.node_id, config.node_heartbeat_timeout_ms / 1000,
+                                           self._on_heartbeat_lost, self._on_heartbeat_back, clock=clock)
+        if config.lockstep:
+            # a SYNC period of an emulated node can take long (a slow model): the barrier waits
+            self.node.sdo.RESPONSE_TIMEOUT = _LOCKSTEP_SDO_TIMEOUT_S
         self._send_errors_seen = 0
         self._watchdog_s = watchdog_interval_s()
         self._next_watchdog = 0.0
@@ -165,8 +183,24 @@ class JointGuardDaemon:
             self._pending_event = None
             self.latencies_s.append(msg.timestamp - event.frame_time)
 
+    def _barrier(self) -> None:
+        """Lockstep: returns when the node has handled every frame sent before (an SDO upload
+        of the error register, 0x1001)."""
+        self.node.sdo.upload(0x1001, 0)
+
     # ------------------------------------------------------------------ start
-    def start(self) -> "JointGuardDaemon":
+    def start(self, waypoints=None) -> "JointGuardDaemon":
+        """Bring the node up, open the control socket; then ``waypoints`` (joint positions,
+        rad: a list of waypoints), if given, are moved to as by ``ctl move`` — in lockstep
+        before the first SYNC."""
+        self.gate.hold()                       # lockstep: no SYNC before the start is complete
+        try:
+            self._start(waypoints)
+        finally:
+            self.gate.release()
+        return self
+
+    def _start(self, waypoints) -> None:
         c = self.config
         self._event("configuration", file=str(c.path), bus=describe(c.bus), node_id=c.node_id, eds=str(c.eds_path),
                     values={v.key: {"value": v.value, "raw": v.raw, "unit": v.unit,
@@ -184,8 +218,9 @@ class JointGuardDaemon:
         self._reaction_thread.start()
         self.notifier.ready(f"{self.state}: node {c.node_id} on {describe(c.bus)}")
         self._say(f"ready: node {c.node_id} {'resynchronized' if self.bringup.resynchronized else 'brought up'} "
-                  f"on {describe(c.bus)}; control socket {c.socket_path}")
-        return self
+                  f"on {describe(c.bus)}{', lockstep' if c.lockstep else ''}; control socket {c.socket_path}")
+        if waypoints:
+            self.move(waypoints=waypoints)
 
     def _bring_up(self) -> None:
         c = self.config
@@ -201,6 +236,8 @@ class JointGuardDaemon:
             self.network.subscribe(cob, self.telemetry.on_frame)
         self.network.subscribe(0x80 + c.node_id, self._on_emcy)
         self._read_thresholds()
+        if not result.resynchronized:
+            self._mark_reset()                 # bring-up wrote reaction_reset
         self.cyclic.sync_enabled = True
         word = result.statusword
         power = state_of_statusword(word)
@@ -248,7 +285,11 @@ class JointGuardDaemon:
             self._admittance_step(sample)
 
     def _on_event(self, event: CollisionEvent) -> None:
-        self._events.put(event)
+        with self._worker_lock:
+            if not self._worker_active:        # lockstep: the idle worker handles it before the next SYNC
+                self._worker_active = True     # (a worker that is busy or parked takes it when it gets there)
+                self.gate.hold()
+            self._events.put(event)
 
     def _on_emcy(self, can_id: int, data, timestamp: float) -> None:
         data = bytes(data)
@@ -291,6 +332,11 @@ class JointGuardDaemon:
                 self._event("reaction_failed", level=event.level_name, error=str(exc))
                 self._set_state("holding", f"the daemon's reaction failed ({' '.join(str(exc).split())}); "
                                            "the FPGA's stays (ctl reset)")
+            finally:
+                with self._worker_lock:
+                    if self._events.empty():
+                        self._worker_active = False
+                        self.gate.release()
 
     def _react(self, event: CollisionEvent) -> None:
         level = event.level_name
@@ -330,7 +376,19 @@ class JointGuardDaemon:
     def _wait_reaction_left(self, timeout_s: float = 1.0) -> None:
         """Until the statusword shows no reaction.  Another joint's flag rising meanwhile makes
         the FPGA enter its reaction again (a contact spreads over joints): reaction_reset is
-        repeated every 50 ms, for at most ``timeout_s``."""
+        repeated every 50 ms, for at most ``timeout_s`` (in lockstep: of simulated time, the
+        statusword read once a SYNC period)."""
+        if self.gate.active:
+            period = self.config.sync_period_s
+            every = max(1, math.ceil(0.05 / period))
+            for n in range(math.ceil(timeout_s / period) + 1):
+                if not self._read_object("statusword") >> 8 & 1:
+                    return
+                if n and n % every == 0:
+                    self._write_object("reaction_reset", 1, verify=False)
+                if not self.gate.wait_periods(1, self._stop):
+                    raise DaemonError("stopped while waiting for the node to leave its reaction")
+            raise DaemonError(f"the node stays in its reaction {timeout_s:g} s (simulated) after reaction_reset")
         start = time.monotonic()
         last_reset = start
         while time.monotonic() - start < timeout_s:
@@ -382,15 +440,43 @@ class JointGuardDaemon:
             pdo.transmit()
 
     # ------------------------------------------------------------------ motion
-    def _plan_from_here(self, target_rad) -> Segment:
+    def _position_counts(self) -> list:
+        """The joints' positions (counts): the last telemetry, else (before the first SYNC: a
+        move given at start in lockstep) read by SDO."""
         sample = self.telemetry.latest
-        if sample is None:
+        if sample is not None:
+            return list(sample.position_counts)
+        if not self.gate.active:
             raise DaemonError("no telemetry from the node yet; expected SYNC TPDOs")
+        return [self._read_object("position", j) for j in range(self.config.n_joints)]
+
+    def _plan_from_here(self, target_rad) -> Segment:
         c = self.config
-        return plan_move(sample.position_counts, target_rad, c.counts_per_rad, c.velocity_limit_rad_s,
+        return plan_move(self._position_counts(), target_rad, c.counts_per_rad, c.velocity_limit_rad_s,
                          c.acceleration_limit_rad_s2, c.update_hz, self._od_var("segment_duration", 0).max)
 
+    def _mark_reset(self) -> None:
+        self._reset_at = (self.gate.period, time.monotonic())
+
+    def _after_reset(self) -> None:
+        """A segment must reach the node at least one update after ``reaction_reset``: the
+        update that leaves the reaction aborts the trajectory (the FPGA holds the measured
+        position) and would drop a segment queued before it.  Lockstep: the next SYNC period;
+        else two update periods of wall clock."""
+        if self._reset_at is None:
+            return
+        period, wall = self._reset_at
+        self._reset_at = None
+        if self.gate.active:
+            if self.gate.period == period:
+                self.gate.wait_periods(1, self._stop)
+            return
+        wait = wall + 2.0 / self.config.update_hz - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+
     def _send_segment(self, segment: Segment) -> None:
+        self._after_reset()
         segment_pdos = [p for p in self.node.rpdo.map.values() if p.enabled and p.trans_type is not None
                         and p.trans_type > 240]
         for pdo in segment_pdos:
@@ -407,6 +493,9 @@ class JointGuardDaemon:
     def _wait_updates(self, updates: int, abort: threading.Event) -> bool:
         """Until the node has run ``updates`` updates (counted in telemetry sets); False if aborted."""
         c = self.config
+        if self.gate.active:                  # lockstep: SYNC periods, one more for the last TPDO
+            return self.gate.wait_periods(math.ceil(updates / c.sync_period_updates) + 1, abort) \
+                and not self._stop.is_set()
         per_sample = c.sync_period_updates * c.telemetry_divider
         start = self.telemetry.sample_count
         needed = math.ceil(updates / per_sample) + 1
@@ -415,7 +504,7 @@ class JointGuardDaemon:
                 return False
         return True
 
-    def move(self, targets_rad=None, waypoints_file=None) -> dict:
+    def move(self, targets_rad=None, waypoints_file=None, waypoints=None) -> dict:
         """Start a move (one target or a waypoint file); returns the plan.  Refused while
         reacting, holding, in fault or moving."""
         with self._lock:
@@ -423,7 +512,9 @@ class JointGuardDaemon:
                 raise DaemonError(f"move refused: the daemon is {self.state}"
                                   + (f" ({self.state_detail})" if self.state_detail else "") + "; expected ready")
             n = self.config.n_joints
-            waypoints = read_waypoints(waypoints_file, n) if waypoints_file else [list(targets_rad)]
+            if waypoints is None:
+                waypoints = read_waypoints(waypoints_file, n) if waypoints_file else [list(targets_rad)]
+            waypoints = [list(w) for w in waypoints]
             if any(len(w) != n for w in waypoints):
                 raise MotionError(f"move target has {len(waypoints[0])} joint positions; expected {n}")
             first = self._plan_from_here(waypoints[0])
@@ -431,6 +522,7 @@ class JointGuardDaemon:
             self._path.clear()
             self._recording_path = True
             self.state = "moving"
+            self.gate.hold()                   # lockstep: the first segment goes before the next SYNC
         self._event("move", waypoints_rad=waypoints, first_duration_updates=first.duration_updates)
         self.notifier.status(f"moving to {waypoints[-1]}")
         self._motion_thread = threading.Thread(target=self._run_motion, args=(waypoints,), name="jointguard-motion",
@@ -441,7 +533,7 @@ class JointGuardDaemon:
     def _run_motion(self, waypoints) -> None:
         c = self.config
         try:
-            start = list(self.telemetry.latest.position_counts)
+            start = self._position_counts()
             for waypoint in waypoints:
                 segment = plan_move(start, waypoint, c.counts_per_rad, c.velocity_limit_rad_s,
                                     c.acceleration_limit_rad_s2, c.update_hz, self._od_var("segment_duration", 0).max)
@@ -460,6 +552,7 @@ class JointGuardDaemon:
                 if self.state == "moving":
                     self.state = "ready"
                     self._event("state", state="ready", previous="moving", detail="")
+            self.gate.release()
 
     def stop_motion(self) -> dict:
         """``ctl stop``: abort the daemon's motion and quick-stop the drive (CiA 402)."""
@@ -481,6 +574,7 @@ class JointGuardDaemon:
         if self._read_object("modes_of_operation") != MODE_SEGMENTS:
             self._write_object("modes_of_operation", MODE_SEGMENTS)
         word = enable_operation(self.node)
+        self._mark_reset()
         self._path.clear()
         self._set_state("ready")
         self._event("reset", statusword=word)
@@ -535,6 +629,8 @@ class JointGuardDaemon:
             "nmt": None if self.heartbeat.state is None else self.heartbeat.state.name.lower(),
             "joints": joints, "last_event": self.last_event, "syncs_sent": self.cyclic.sync_count,
             "telemetry_sets": self.telemetry.sample_count, "reaction_latency": self.latency_summary(),
+            "lockstep": self.config.lockstep,
+            "sim_time_s": round(self.cyclic.sim_time_s, 6) if self.config.lockstep else None,
             "reactions": {k: vars(r) for k, r in self.config.reactions.items()},
         }
 
@@ -593,6 +689,7 @@ class JointGuardDaemon:
         self.notifier.stopping("stopping")
         self._stop.set()
         self._motion_abort.set()
+        self.gate.close()
         if self.control is not None:
             self.control.close()
         for thread in (self._motion_thread, self._reaction_thread):

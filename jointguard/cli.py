@@ -273,6 +273,8 @@ def _parser() -> argparse.ArgumentParser:
     from jointguard.daemon.cli import add_ctl_parser, add_daemon_parser
     add_daemon_parser(sub)
     add_ctl_parser(sub)
+    from jointguard.demo_cli import add_demo_parser
+    add_demo_parser(sub)
     return parser
 
 

@@ -19,7 +19,7 @@ from .dynamics import Dynamics
 from .robot import Robot
 from .trajectory import Quintic, RandomExcitation
 
-__all__ = ["SCENARIOS", "Scenario", "ScenarioError", "build_scenario"]
+__all__ = ["SCENARIOS", "Scenario", "ScenarioError", "build_scenario", "MOVE_DURATION_S", "scenario_poses"]
 
 
 class ScenarioError(ValueError):
@@ -143,3 +143,14 @@ def build_scenario(name: str, robot: Robot, dynamics: Dynamics, seed: int = 0,
                              body_mass_kg=region["mass_kg"], region="hand",
                              permissible_force_n=region["permissible_force_n"], **common)
     return Scenario(name, home, move, contact, (), duration, onset)
+
+
+#: Duration of the scenarios' quintic move, s (``_MOVE_S``): what a master must plan for the
+#: planned contact to be met at the same speed.
+MOVE_DURATION_S = _MOVE_S
+
+
+def scenario_poses(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    """(start, goal) poses of the scenarios' move (rad): the robot file's ``home``/``goal``,
+    else the middle of the limits and a quarter of the range (at most 0.6 rad) further."""
+    return _poses(robot)
