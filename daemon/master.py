@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import logging
 import math
+import queue
 import threading
 import time
 from dataclasses import dataclass
@@ -395,20 +396,36 @@ def enable_operation(node) -> int:
     return _read(node, 0x6041)
 
 
+def _drain_late_answers(node: canopen.RemoteNode, quiet_s: float = 0.3) -> None:
+    """Drop the answers a node that came up late still gives to the probes it received while
+    booting (it answers them all, in order): left in the SDO client's queue they would be
+    taken as the answers of the next transfers."""
+    responses = node.sdo.responses
+    while True:
+        try:
+            responses.get(timeout=quiet_s)
+        except queue.Empty:
+            return
+
+
 def bring_up(network: canopen.Network, node: canopen.RemoteNode, config, heartbeat: HeartbeatConsumer,
              on_write=None) -> BringUpResult:
     """Bring the node up or resynchronize with it (module docstring).  ``on_write(key, raw)``
     is called after each verified write (the event log)."""
     deadline = time.monotonic() + config.bringup_timeout_s
+    unanswered = 0
     while True:                                   # a node still booting answers a little later
         try:
             node.sdo[0x1000].raw
             break
         except SdoCommunicationError:
+            unanswered += 1
             if time.monotonic() > deadline:
                 raise BringUpError(f"node {config.node_id} does not answer SDO (0x1000 device type) within "
                                    f"{config.bringup_timeout_s:g} s on {config.bus.get('interface')} "
                                    f"{config.bus.get('channel')}") from None
+    if unanswered:
+        _drain_late_answers(node)
     seen = heartbeat.wait_first(max(0.5, 3 * config.node_heartbeat_ms / 1000))
     word = _read(node, 0x6041)
     if seen:

@@ -683,3 +683,21 @@ def test_waypoint_file_is_sent_as_segments_in_order(tmp_path, eds_file):
     assert j1 == [round(0.01 * CPR), round(0.02 * CPR)] and j2 == [0, round(-0.01 * CPR)]
     kinds = [e["kind"] for e in events_of(config)]
     assert "move" in kinds and "move_done" in kinds
+
+
+def test_late_answers_to_the_boot_probes_are_dropped_before_bring_up_goes_on():
+    """A node that came up late answers every probe it received while booting; those answers
+    must not be taken for the next transfers' (they were: "Node returned a value for 0x1000")."""
+    import queue as queue_module
+    from types import SimpleNamespace
+
+    from jointguard.daemon.master import _drain_late_answers
+    responses = queue_module.Queue()
+    node = SimpleNamespace(sdo=SimpleNamespace(responses=responses))
+    for _ in range(3):
+        responses.put(bytes([0x43, 0x00, 0x10, 0x00, 0x92, 0x01, 0x00, 0x00]))
+    late = threading.Timer(0.1, lambda: responses.put(bytes(8)))     # one more, a little later
+    late.start()
+    _drain_late_answers(node, quiet_s=0.3)
+    late.join()
+    assert responses.empty()
