@@ -416,6 +416,8 @@ class _Demo:
             self.processes.stop_all()
             for server in self.servers:
                 server.stop()
+            for run in runs:                       # a daemon killed before it closed leaves its socket
+                run.sock.unlink(missing_ok=True)
         return self.summary({run.name: run.result() for run in runs})
 
     def summary(self, results: dict) -> dict:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import pathlib
 import signal
 import subprocess
 import sys
@@ -99,6 +100,7 @@ def test_sigterm_stops_the_demo_and_every_process_it_started(tmp_path):
     assert demo.returncode == 130, err.decode()[-2000:]
     assert b"every process it started is stopped" in err
     assert not any(alive(pid) for pid in started)
+    assert not list(pathlib.Path("/tmp").glob(f"jointguard-demo-{demo.pid}-*.sock"))     # control sockets removed
 
 
 def test_the_daemon_configuration_it_writes_is_toml_the_daemon_reads(tmp_path):
