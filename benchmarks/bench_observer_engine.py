@@ -1,12 +1,15 @@
 """Observer engine numbers: bit-exact model speed, HDL simulation speed, cycles per update.
 
-Run: ``python benchmarks/bench_observer_engine.py [--updates N] [--hdl-updates N]``.  For
-paper-2r, ur5 and the Panda URDF (never used in development), both integrations and both friction
-configurations ("paper"/"model", and the closed loop's "stribeck"/"stiction") it prints the
+Run: ``python benchmarks/bench_observer_engine.py [--updates N] [--hdl-updates N] [--synth]``.
+For paper-2r, ur5 and the Panda URDF (never used in development), both integrations and the
+friction configurations ("paper"/"model", the closed loop's "stribeck"/"stiction", the
+"sigmoid", and "sigmoid" with thresholds that follow the motion, "+motion") it prints the
 program size, the engine's cycles per update and the update rate at 50 MHz, the bit-exact
 model's updates/s (hot path, generated Python), the Amaranth simulation's cycles/s, the HDL vs
 bit-exact mismatches, and the largest fixed-vs-float residual error (against the same equations
-on the same codes) next to the compiler's bound.
+on the same codes) next to the compiler's bound.  ``--synth``: also the engine alone through
+``host_tools.report.run_flow`` (Yosys + nextpnr, LFE5U-25F) for paper-2r's "stribeck"/"stiction"
+and "sigmoid" + motion programs: LUTs, FFs, block RAMs, multipliers and Fmax (minutes each).
 """
 
 import argparse
@@ -25,21 +28,50 @@ from jointguard.sim.observer_config import ObserverConfig
 
 CLOCK_HZ = 50e6
 PERIOD_S = 1e-3
+#: (friction kind, rest rule); "sigmoid+motion": with motion-dependent thresholds.
+CONFIGURATIONS = (("paper", "model"), ("stribeck", "stiction"), ("sigmoid", "model"), ("sigmoid+motion", "model"))
+
+
+def _config(robot, integration, kind, rest):
+    config = ObserverConfig.for_robot(robot, update_hz=1 / PERIOD_S, gain_per_s=10.0, integration=integration,
+                                      friction_kind=kind.split("+")[0], rest_friction=rest)
+    if kind.endswith("+motion"):
+        n = robot.n_dof
+        config = config.with_motion_thresholds(
+            np.column_stack([config.contact_threshold_nm, [0.5] * n, [0.05] * n]),
+            np.column_stack([config.collision_threshold_nm, [1.0] * n, [0.1] * n]))
+    return config
+
+
+def _synthesize() -> None:
+    """The engine alone through the report's flow, for the default program and the sigmoid one."""
+    import tempfile
+    from pathlib import Path
+    from jointguard.hdl.observer_engine import ObserverEngine
+    from jointguard.host_tools.report import run_flow, write_rtlil
+    robot = load_robot("paper-2r")
+    for kind, rest in (("stribeck", "stiction"), ("sigmoid+motion", "model")):
+        program = compile_observer(robot, _config(robot, "exact", kind, rest))
+        with tempfile.TemporaryDirectory() as work:
+            source = write_rtlil(ObserverEngine.from_program(program), Path(work) / "engine.il", "engine")
+            got = run_flow(source, "engine", work)
+        print(f"engine alone, paper-2r {kind:15s}: {len(program.instructions)} instructions, "
+              f"{program.cycles_per_update()} cycles | LUT {got['luts']} FF {got['ffs']} BRAM {got['brams']} "
+              f"MULT {got['multipliers']} | Fmax {got['fmax_mhz']:.1f} MHz")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--updates", type=int, default=2000, help="bit-exact updates per robot")
     parser.add_argument("--hdl-updates", type=int, default=20, help="simulated HDL updates per robot")
+    parser.add_argument("--synth", action="store_true", help="also synthesize the engine alone (minutes)")
     args = parser.parse_args()
     robots = [load_robot("paper-2r"), load_robot("ur5"),
               robot_from_urdf(example_robot_data_dir() / "panda_description/urdf/panda.urdf")]
     for robot in robots:
         dyn = Dynamics(robot)
-        for integration, kind, rest in product(("exact", "euler"), ("paper", "stribeck"), ("model", "stiction")):
-            if (kind, rest) not in (("paper", "model"), ("stribeck", "stiction")):
-                continue
-            program = compile_observer(robot, ObserverConfig.for_robot(robot, update_hz=1 / PERIOD_S, gain_per_s=10.0, integration=integration, friction_kind=kind, rest_friction=rest), dynamics=dyn)
+        for integration, (kind, rest) in product(("exact", "euler"), CONFIGURATIONS):
+            program = compile_observer(robot, _config(robot, integration, kind, rest), dynamics=dyn)
             stream = smooth_motion_codes(robot, dyn, args.updates, PERIOD_S, seed=1)
             model = BitExactObserver(program)
             start = time.perf_counter()
@@ -58,11 +90,14 @@ def main() -> None:
             check = BitExactObserver(program)
             mismatches = sum(o.residual_codes != check.update(*c).residual_codes for o, c in zip(outs, hdl_stream))
             cycles = program.cycles_per_update()
-            print(f"{robot.name:9s} {integration:5s} {kind:8s} {rest:8s} {len(program.instructions):5d} instr "
+            print(f"{robot.name:9s} {integration:5s} {kind:14s} {rest:8s} {len(program.instructions):5d} instr "
                   f"{cycles:5d} cycles/update = {CLOCK_HZ / cycles / 1e3:6.1f} kHz at 50 MHz | "
                   f"bit-exact {model_rate:7.0f} updates/s | HDL sim {sum(info['cycles']) / wall:6.0f} cycles/s, "
                   f"{mismatches}/{len(outs)} mismatches | fixed-vs-float {worst:.2e} N·m "
                   f"(bound {max(program.error_bound_nm):.2e})")
+
+    if args.synth:
+        _synthesize()
 
 
 if __name__ == "__main__":

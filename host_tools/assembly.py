@@ -113,7 +113,8 @@ def assemble(robot, config, b: ProgramBuilder, emitted: EmittedObserver) -> Obse
         friction_kind=config.friction_kind, rest_friction=config.rest_friction, stribeck=emitted.stribeck,
         stribeck_velocity_min_rad_s=tuple(limits.stribeck_velocity_min_rad_s),
         gravity_format=emitted.gravity_format, gravity_error_bound_nm=emitted.gravity_error_bound_nm,
-        config=config)
+        config=config, sigmoid=emitted.sigmoid,
+        threshold_error_bound_nm=tuple(tails[i]["threshold_error"] for i in order))
 
 
 def _value_info(v: RangedValue) -> ValueInfo:

@@ -9,8 +9,9 @@ Owns two executable readings of an :class:`~jointguard.host_tools.compiler.Obser
   :meth:`BitExactObserver.update_checked` interprets the program instead and checks every
   written value against the format the compiler gave it (the overflow test).
 * :class:`ProgramFloatObserver` evaluates the compiler's update equations (the module docstring
-  of ``host_tools.compiler``; the counts form of ``sim.observer``, friction model and stick
-  branch included) in floating point with exact sin/cos and e^{−y} and the nominal parameters,
+  of ``host_tools.compiler``; the counts form of ``sim.observer``, friction model, stick branch
+  and motion-dependent thresholds included) in floating point with exact sin/cos, e^{−y} and
+  logistic and the nominal parameters,
   from the same input codes: a reference that isolates the arithmetic from the input rounding
   (``tests/test_fixed_vs_float.py`` compares with ``sim.observer`` itself).
 
@@ -30,6 +31,8 @@ from jointguard.hdl.sincos import cordic_sincos
 from jointguard.hdl.isa import NO_WRITE, Opcode, Space
 # the engine's register-write status codes (``reg_status``: the register bus's)
 from jointguard.hdl.observer_engine import REG_BAD_ADDRESS, REG_OK, REG_OUT_OF_RANGE
+from jointguard.sim.friction import FrictionModel
+from jointguard.sim.observer import motion_threshold_nm
 
 from .program import PARAM_KINDS, ObserverProgram
 
@@ -358,6 +361,8 @@ class ProgramFloatObserver:
         self.band_code = np.array([program.param("zero_velocity_band_cps", i).init_code for i in range(n)])
         self.v_clamp = np.array(program.velocity_range_rad_s) * self.counts_per_rev / (2 * math.pi)
         self.i_clamp = np.array(program.current_range_a)
+        self.sigmoid = (FrictionModel.from_params(program.config.friction, "sigmoid")
+                        if program.friction_kind == "sigmoid" else None)
         kt = self.values["gain_per_s"] * program.sample_period_s
         self.weight = -np.expm1(-kt) if program.integration == "exact" else kt
         self.residual = np.zeros(n)
@@ -376,6 +381,9 @@ class ProgramFloatObserver:
         applied = tau_m + beta
         if prog.friction_compensation == "none":
             friction = np.zeros(self.n)
+        elif prog.friction_kind == "sigmoid":
+            # the curve and the viscous term everywhere (sim.friction), the configured A, α, φ
+            friction = self.sigmoid.torque(qd)
         else:
             val = self.values
             level = val["coulomb_nm"]
@@ -394,5 +402,11 @@ class ProgramFloatObserver:
         self.residual = (1.0 - self.weight) * self.residual + self.weight * disturbance
         self.momentum_prev = p
         detect = self.residual + friction if prog.friction_compensation == "comparison" else self.residual
+        motion = prog.config.motion_thresholds if prog.config is not None else None
+        levels = {}
+        for k, level in enumerate(("contact", "collision")):
+            fixed = self.values[f"{level}_threshold_nm"]
+            levels[f"{level}_threshold_nm"] = fixed if motion is None else motion_threshold_nm(
+                np.column_stack([fixed, motion[k][:, 1:]]), qd, tau_m)
         return {"residual_nm": self.residual.copy(), "detection_nm": detect, "momentum_nms": p, "bias_nm": beta,
-                "friction_nm": friction, "disturbance_nm": disturbance}
+                "friction_nm": friction, "disturbance_nm": disturbance, **levels}

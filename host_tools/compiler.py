@@ -35,12 +35,20 @@ with ``friction=FrictionModel.from_robot(robot, friction_kind)`` and ``rest_fric
     τ̂_f = L·sgn(v) + viscous·q̇                      moving: |v| > band (counts/s)
         = 0                                          at rest, rest_friction = "model" (sim.friction)
         = clamp(a, ±max(τ_s, τ_c))                   at rest, rest_friction = "stiction" (eq. 16)
+    τ̂_f = sgn(z)·A·(SIGMA(|z|) − 1/2)               friction_kind = "sigmoid" (Gaz et al. 2019),
+          + A·(1/2 − σ(αφ)) + viscous·q̇               at rest too (no band, no stick branch),
+          z = clamp(α·q̇ + αφ, ±Y)                    A, α, φ: compile-time constants
     u   = a − τ̂_f                                    ("integrand"; "comparison" and "none": u = a)
     d   = clamp((p − p_prev) · (1/T) − u, ±τ_clamp)  the disturbance estimate (N·m)
     r   = clamp(r + w · (d − r), ±τ_clamp)           = (1 − w) r + w d
     p_prev = p
     x   = r  ("integrand")  or  r + τ̂_f ("comparison")
-    collision_i |= |x| > collision threshold;  contact_i |= |x| > contact threshold
+    collision_i |= |x| > θ_collision;  contact_i |= |x| > θ_contact
+    θ   = threshold register (c0) [+ c1·|q̇| + c2·|τ_m|]  per level; c1, c2 (N·m·s/rad, N·m/N·m):
+                                                 constants of ``ObserverConfig``'s
+                                                 ``*_threshold_motion`` (computed before d, so
+                                                 the tests still follow r at once); c1 = c2 = 0
+                                                 emits nothing: the fixed-threshold program
 
 with ``w = K·T`` ("euler") or ``w = 1 − e^{−KT}`` ("exact"; a Horner polynomial evaluated in the
 program from the run-time register K, truncation error included in the bound).  After reset (and
@@ -58,6 +66,23 @@ polynomial, amplified by at most 2^S by the squarings like every rounding of the
 the cut-off ``e^{−Y}``.  The compiler picks Y, S and D for the fewest instructions at a bound of
 2^−(W−10) (W = 36: S = 8, D = 6, Y = 19.4, bound below 1.5e-8); ``ObserverProgram.stribeck``
 records them.
+
+The sigmoid's logistic ``SIGMA(y) ≈ σ(y) = 1/(1 + e^{−y})`` for ``y = |z| ∈ [0, Y]``
+(:func:`sigmoid_plan`; σ(z) − 1/2 is odd, so σ(z) = 1/2 + sgn(z)·(σ(|z|) − 1/2)): e = EXPNEG(y)
+(the same plan, y = |z| instead of x²; for |z| > Y it keeps e^{−Y}: at most e^{−Y} = 3.7e-9 off),
+then d = 1 + e ∈ [1, 2] and its reciprocal by N Newton steps ``r ← r + r·(1 − d·r)`` from the
+minimax linear seed ``r0 = 16/17 − (8/17)·e`` (|1 − d·r0| <= 1/17).  The engine has no divider;
+these are MUL/ADD/SUB.  Bound, folded into the reported error bound by the range analysis: with
+ε_k = 1 − d·r_k, ``|ε_{k+1}| <= ε_k² + (1 + |ε_k|)(ρ_t + ρ_u) + d·(ρ_v + ρ_r)`` (one LSB ρ for
+each of the step's four roundings; the seed's ε_0 from the quadratic 1 − (1 + e)(c0 + c1·e) at
+the fixed constants, plus its roundings), and ``|r_N − σ(|z|)| <= |ε_N| + err(d)`` (1/d is
+1-Lipschitz for d >= 1; d = rnd(1 + e) >= 1 because e is a square); the sign of an inexact z adds
+A·err(z)/2 (where it can be wrong, |z| <= err(z) and σ' <= 1/4).  W = 36: N = 3, |ε_3| <=
+5.5e-10 with the real roundings; measured |SIGMA − σ| at exact inputs 3.7e-9 (EXPNEG's share
+dominates), and the bound with the velocity input's rounding (α = 60 s/rad: 1.8e-6 on z) 1.9e-6.
+``ObserverProgram.sigmoid`` records the plan and ``logistic_error_bound`` per joint.  A, α and φ
+are constants of the program (the register map is the same for every friction kind): changing
+them is a recompile; the viscous term stays the run-time register.
 
 Instruction set (``hdl.isa``; one ALU; A, B are W-bit operands; ``rnd(X, s)`` = round half up of X/2^s)
 -------------------------------------------------------------------------------------------
@@ -91,13 +116,14 @@ Run-time registers (per joint, :data:`PARAM_KINDS`; writable range ``[0, max]``)
 Every writable code fits a signed 32-bit word (:data:`REGISTER_CODE_MAX`: the host's register
 bus and a CANopen expedited SDO carry 32 bits); a register's format drops fraction bits where its
 range needs it (a threshold of a 600 N·m clamp keeps 21, 4.8e-7 N·m).
-K, the two thresholds, and the friction model: Coulomb τ_c, viscous b, the zero-velocity band
+K, the two thresholds (c0 of the motion-dependent ones), and the friction model: Coulomb τ_c,
+viscous b, the zero-velocity band
 (counts/s), the static (break-away) torque τ_s and the inverse Stribeck velocity 1/v_s (s/rad;
 0 means no decay, so L = τ_s).  The engine has no divider, hence the inverse;
 ``ObserverProgram.param_code("stribeck_velocity_rad_s", j, v_s)`` writes it from v_s, whose
 writable range is ``[stribeck_velocity_min_rad_s, ∞)``.  Every program has all of them, so the
 register map does not depend on the compile options ("paper" ignores 1/v_s; "paper"/"model"
-also τ_s).
+also τ_s; "sigmoid" all but b).
 
 Formats and bounds
 ------------------
@@ -117,6 +143,9 @@ errors are not included).  One event is outside any such bound and excluded: a v
 half an LSB (1/512 counts/s) of ±band, where the float and the fixed observer may disagree on
 "at rest" (and then on the friction by up to the break-away torque).  Branches that cannot
 matter are fine: TEST τ_s > τ_c only picks max(τ_s, τ_c), which is continuous.
+The motion-dependent thresholds have their own bound (``threshold_error_bound_nm``: |θ_fixed −
+θ_exact| with the same input roundings): the flags agree with the float observer's wherever |x|
+is further from θ than the two bounds together.
 The residual bound uses the contraction of the lag (rounding in the state accumulates at most
 1/w times; momentum errors telescope: 2·w·e_p/T) and is evaluated at the programmed gain K; it
 holds while the exact disturbance stays inside ±τ_clamp.
@@ -133,7 +162,7 @@ from jointguard.hdl.qformat import CURRENT_A, VELOCITY_CPS
 from jointguard.sim.observer_config import INTEGRATIONS, FRICTION_COMPENSATIONS, REST_FRICTIONS, ObserverConfig
 
 from .assembly import assemble
-from .emit_observer import JointLimits, ObserverEmitter, stribeck_decay_plan
+from .emit_observer import JointLimits, ObserverEmitter, sigmoid_plan, stribeck_decay_plan
 from .program import (FRICTION_KINDS, PARAM_KINDS, REGISTER_CODE_MAX, InputSpec, Instruction, ObserverCompileError,
                       ObserverProgram, ParamSpec, ValueInfo)
 from .range_analysis import ProgramBuilder
@@ -142,6 +171,7 @@ __all__ = [
     "ObserverCompileError", "Opcode", "Space", "Instruction", "ParamSpec", "InputSpec",
     "ValueInfo", "ObserverProgram", "compile_observer", "PARAM_KINDS", "INTEGRATIONS",
     "FRICTION_COMPENSATIONS", "FRICTION_KINDS", "REST_FRICTIONS", "REGISTER_CODE_MAX", "stribeck_decay_plan",
+    "sigmoid_plan",
 ]
 
 

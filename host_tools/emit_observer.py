@@ -3,12 +3,14 @@
 Owns :class:`ObserverEmitter`, which walks the traced dynamics (``sim.dynamics``: p, β and g as
 one scalar expression DAG) and emits, through a :class:`~.range_analysis.ProgramBuilder`, the
 update documented in ``host_tools.compiler``'s module docstring: clamped inputs, sin/cos, the
-weight w, the friction model (with the Stribeck decay of :func:`stribeck_decay_plan`), the
-residual recursion and its error bound, the threshold tests, and g(q).  Also the validated
+weight w, the friction model (with the Stribeck decay of :func:`stribeck_decay_plan`, or the
+logistic of :func:`sigmoid_plan`), the residual recursion and its error bound, the thresholds
+(fixed, or following the motion) and their tests, and g(q).  Also the validated
 per-joint ranges it is given (:class:`JointLimits`) and what it hands to the assembly
 (:class:`EmittedObserver`).  Formats and error propagation are the builder's; this module adds
 only the bounds the builder cannot see (the residual's contraction, the friction branch at
-rest).  It must not allocate registers (``host_tools.assembly``) or modify the dynamics.
+rest, the Newton reciprocal's convergence, the sigmoid's sign near zero).  It must not allocate
+registers (``host_tools.assembly``) or modify the dynamics.
 """
 
 from __future__ import annotations
@@ -23,7 +25,12 @@ from jointguard.hdl.sincos import CordicParameters
 from .program import PARAM_UNITS, REGISTER_CODE_MAX, InputSpec, ObserverCompileError
 from .range_analysis import ProgramBuilder, RangedValue, product_interval
 
-__all__ = ["JointLimits", "EmittedObserver", "ObserverEmitter", "stribeck_decay_plan"]
+__all__ = ["JointLimits", "EmittedObserver", "ObserverEmitter", "stribeck_decay_plan", "sigmoid_plan"]
+
+#: The seed of the reciprocal 1/d, d = 1 + e in [1, 2]: r0 = 16/17 − (8/17)·e, the minimax linear
+#: approximation, |1 − d·r0| <= 1/17 (equioscillation at d = 1, 1.5, 2).
+_RECIPROCAL_SEED = (16.0 / 17.0, -8.0 / 17.0)
+_SEED_ERROR = 1.0 / 17.0
 
 
 @dataclass(frozen=True)
@@ -74,6 +81,8 @@ class EmittedObserver:
     residual_format, detection_format : formats of the residual and of the thresholded value.
     polynomial_degree : degree of the Horner polynomial of w ("exact"; 0 for "euler").
     stribeck : the EXPNEG plan with ``decay_error_bound`` per joint; empty for "paper".
+    sigmoid : the logistic plan (:func:`sigmoid_plan`) with ``logistic_error_bound`` per joint;
+        empty unless "sigmoid".
     gravity_format, gravity_error_bound_nm : the g(q) outputs (None, () without gravity).
     """
 
@@ -89,6 +98,7 @@ class EmittedObserver:
     stribeck: dict
     gravity_format: QFormat | None
     gravity_error_bound_nm: tuple
+    sigmoid: dict
 
 
 def _register_format(fmt: QFormat, high: float) -> QFormat:
@@ -173,6 +183,33 @@ def stribeck_decay_plan(word_width: int) -> dict:
             "taylor_error": taylor, "cutoff_error": cutoff_error, "error_estimate": estimate}
 
 
+def sigmoid_plan(word_width: int) -> dict:
+    """How the program evaluates the logistic σ(x) = 1/(1 + e^{−x}) of the sigmoid friction
+    (``host_tools.compiler``'s module docstring).
+
+    σ(x) = 1/2 + sgn(x)·(1/(1 + e) − 1/2) with e = e^{−|x|}: the EXPNEG of
+    :func:`stribeck_decay_plan` (its y is |x| here, clamped at Y = ``cutoff``), then the
+    reciprocal of d = 1 + e by ``newton_iterations`` N Newton steps r ← r + r·(1 − d·r) from the
+    seed r0 = ``seed[0]`` + ``seed[1]``·e, whose error ε = 1 − d·r0 is at most ``seed_error``
+    (1/17) and squares each step.  Returns the EXPNEG plan's entries plus ``seed``,
+    ``seed_error``, ``newton_iterations`` and ``newton_error`` (the estimate of |ε_N| with one
+    2^−(W−6) rounding per step): the fewest steps with the estimate at most 2^−(W−10)/4.  The
+    range analysis bounds the real roundings (``logistic_error_bound`` per joint).
+    """
+    w = int(word_width)
+    plan = stribeck_decay_plan(w)
+    target = math.ldexp(1.0, -(w - 10)) / 4
+    steps, eps = 0, _SEED_ERROR
+    while eps > target:
+        eps = eps * eps + math.ldexp(1.0, -(w - 6))
+        steps += 1
+    if plan["squarings"] < 1:       # pragma: no cover - W >= 32 always squares: e >= 0, d >= 1
+        raise ObserverCompileError(f"internal: the sigmoid needs EXPNEG with squarings at word_width = {w}")
+    keep = ("cutoff", "squarings", "degree", "coefficients", "taylor_error", "cutoff_error")
+    return {**{k: plan[k] for k in keep}, "seed": _RECIPROCAL_SEED, "seed_error": _SEED_ERROR,
+            "newton_iterations": steps, "newton_error": eps}
+
+
 class ObserverEmitter:
     """Emits one robot's observer update (and g(q)) into ``builder``, in program order.
 
@@ -206,7 +243,8 @@ class ObserverEmitter:
         self.velocity, self.velocity_cps, self.current, self.trig = [], [], [], {}
         self.weights, self.poly_degree = [], 0
         self.stribeck_plan = stribeck_decay_plan(builder.W) if config.friction_kind == "stribeck" else {}
-        self.decay_errors = []
+        self.sigmoid_plan = sigmoid_plan(builder.W) if config.friction_kind == "sigmoid" else {}
+        self.decay_errors, self.logistic_errors = [], []
         self.mapped: dict[int, RangedValue] = {}
         self.consts: dict[int, RangedValue] = {}
         self.p_index = {node.index: i for i, node in enumerate(dyn.momentum_nodes)}
@@ -237,11 +275,15 @@ class ObserverEmitter:
         if plan:
             plan = {k: v for k, v in plan.items() if k != "coefficients"} | {
                 "coefficients": tuple(plan["coefficients"]), "decay_error_bound": tuple(self.decay_errors)}
+        logistic = self.sigmoid_plan
+        if logistic:
+            logistic = {k: v for k, v in logistic.items() if k != "coefficients"} | {
+                "coefficients": tuple(logistic["coefficients"]), "logistic_error_bound": tuple(self.logistic_errors)}
         return EmittedObserver(
             limits=self.limits, cordic=self.cordic, inputs=self.inputs, params=self.params, state=self.state,
             tails=self.tails, residual_format=self.residual_fmt, detection_format=self.detection_fmt,
             polynomial_degree=self.poly_degree, stribeck=plan, gravity_format=gravity_fmt,
-            gravity_error_bound_nm=gravity_errors)
+            gravity_error_bound_nm=gravity_errors, sigmoid=logistic)
 
     # ---------------------------------------------------------------- inputs, sin/cos, w
     def _inputs(self):
@@ -358,13 +400,10 @@ class ObserverEmitter:
         return v
 
     # ---------------------------------------------------------------- friction
-    def _stribeck_level(self, i, coulomb, static, inverse_vs, qd):
-        """L = τ_c + (τ_s − τ_c)·e^{−(q̇/v_s)²} (the compiler's docstring: EXPNEG)."""
-        b, plan = self.b, self.stribeck_plan
-        x = b.mul(qd, inverse_vs, f"q̇/v_s[{i}]", "")
-        x_cut = b.const(plan["x_cut"], "Stribeck cut-off x_cut", "")
-        x = b.clamp(x, x_cut, f"clamped q̇/v_s[{i}]", "")
-        y = b.square(x, f"(q̇/v_s)²[{i}]", "")
+    def _expneg(self, i, y, plan):
+        """EXPNEG(y) ≈ e^{−y}, y in [0, Y] (the compiler's docstring): the degree-D polynomial of
+        e^{−y/2^S}, S squarings; the result's error is against e^{−y} of the unclamped y."""
+        b = self.b
         coefficients = plan["coefficients"]
         degree, squarings = plan["degree"], plan["squarings"]
         h = b.const(coefficients[degree], f"EXPNEG c{degree}", "")
@@ -381,6 +420,64 @@ class ObserverEmitter:
             h = b.square(h, f"e^(−y/2^{squarings - 1 - j})[{i}]", "")
         # ... and e^{−y} of the unclamped y: the cut-off error
         b.tighten(h, 0.0, 1.0, h.error + plan["cutoff_error"])
+        return h
+
+    def _sigmoid_curve(self, i, fr, qd):
+        """A·(σ(α(q̇ + φ)) − σ(αφ)) (Gaz et al.; the compiler's docstring: the logistic), with A,
+        α, φ of ``fr`` (compile-time constants)."""
+        b, plan = self.b, self.sigmoid_plan
+        lsb = lambda v: math.ldexp(1.0, -v.fmt.frac_bits)      # noqa: E731 - one full LSB per rounding
+        amplitude, alpha, offset = fr.sigmoid_amplitude_nm, fr.sigmoid_steepness_s_rad, fr.sigmoid_offset_rad_s
+        x = b.mul(qd, b.const(alpha, f"sigmoid α[{i}]", "s/rad"), f"α·q̇[{i}]", "")
+        if offset != 0.0:
+            x = b.add(x, b.const(alpha * offset, f"sigmoid α·φ[{i}]", ""), f"α(q̇ + φ)[{i}]", "")
+        x = b.clamp(x, b.const(plan["cutoff"], "sigmoid cut-off Y", ""), f"clamped α(q̇ + φ)[{i}]", "")
+        e = self._expneg(i, b.absolute(x, f"|α(q̇ + φ)|[{i}]", ""), plan)
+        one = b.const(1.0, "one", "")
+        d = b.add(one, e, f"1 + e^(−|x|)[{i}]", "")
+        c0, c1 = (b.const(c, f"reciprocal seed {c:.6f}", "") for c in plan["seed"])
+        seed_product = b.mul(e, c1, f"seed slope·e[{i}]", "")
+        r = b.add(c0, seed_product, f"1/d seed[{i}]", "")
+        # ε = 1 − d·r at the seed: the quadratic g(e) = 1 − (1 + e)(c0 + c1·e) over the fixed e's
+        # range (ends and vertex), plus the roundings of the seed and of d
+        e_lo, e_hi = e.low - e.error, e.high + e.error
+        g = lambda t: 1.0 - (1.0 + t) * (c0.code * c0.fmt.lsb + c1.code * c1.fmt.lsb * t)   # noqa: E731
+        vertex = -(c0.code * c0.fmt.lsb + c1.code * c1.fmt.lsb) / (2 * c1.code * c1.fmt.lsb)
+        ends = [e_lo, e_hi] + ([vertex] if e_lo < vertex < e_hi else [])
+        d_max = d.mag
+        eps = max(abs(g(t)) for t in ends) + lsb(d) + d_max * (lsb(r) + lsb(seed_product))
+        for k in range(plan["newton_iterations"]):
+            t = b.mul(d, r, f"d·r{k}[{i}]", "")
+            u = b.sub(one, t, f"1 − d·r{k}[{i}]", "")
+            v = b.mul(r, u, f"r{k}·(1 − d·r{k})[{i}]", "")
+            r = b.add(r, v, f"1/d step {k + 1}[{i}]", "")
+            # ε' = ε² + (1 − ε)(ρ_t − ρ_u) − d(ρ_v + ρ_r): Newton's squaring and this step's roundings
+            eps = eps * eps + (1 + eps) * (lsb(t) + lsb(u)) + d_max * (lsb(v) + lsb(r))
+            # r stands for σ(|x|) = 1/(1 + e^{−|x|}) in [1/2, 1]: |r − 1/d| <= |ε|/d <= |ε|, and
+            # 1/d is 1-Lipschitz in d >= 1 (d = rnd(1 + e) >= 1: e is a square, 1 is exact)
+            b.tighten(r, 0.5, 1.0, eps + d.error)
+        self.logistic_errors.append(r.error)
+        half = b.const(0.5, "one half", "")
+        excess = b.sub(r, half, f"σ(|x|) − 1/2 [{i}]", "")
+        scaled = b.mul(b.const(amplitude, f"sigmoid A[{i}]", "N·m"), excess, f"A·(σ(|x|) − 1/2)[{i}]", "N·m")
+        # the sign of an inexact x: where it can differ from the exact one, |x_exact| <= x.error and
+        # both values are within A·x.error/4 of 0 (σ' <= 1/4)
+        curve = b.sgnsel(x, scaled, f"sigmoid curve[{i}]", "N·m",
+                         error=scaled.error + 0.5 * abs(amplitude) * x.error)
+        if offset != 0.0:
+            shift = amplitude * (0.5 - 1.0 / (1.0 + math.exp(-alpha * offset)))
+            curve = b.add(curve, b.const(shift, f"A·(1/2 − σ(αφ))[{i}]", "N·m"), f"sigmoid friction[{i}]",
+                          "N·m")
+        return curve
+
+    def _stribeck_level(self, i, coulomb, static, inverse_vs, qd):
+        """L = τ_c + (τ_s − τ_c)·e^{−(q̇/v_s)²} (the compiler's docstring: EXPNEG)."""
+        b, plan = self.b, self.stribeck_plan
+        x = b.mul(qd, inverse_vs, f"q̇/v_s[{i}]", "")
+        x_cut = b.const(plan["x_cut"], "Stribeck cut-off x_cut", "")
+        x = b.clamp(x, x_cut, f"clamped q̇/v_s[{i}]", "")
+        y = b.square(x, f"(q̇/v_s)²[{i}]", "")
+        h = self._expneg(i, y, plan)
         self.decay_errors.append(h.error)
         amplitude = b.sub(static, coulomb, f"τ_s − τ_c [{i}]", "N·m")
         excess = b.mul(amplitude, h, f"Stribeck excess[{i}]", "N·m")
@@ -506,7 +603,14 @@ class ObserverEmitter:
         applied = b.add(tau_m, beta_val, f"τ_m + β [{i}]", "N·m")
         tau_f = None
         u = applied
-        if use_friction:
+        if use_friction and friction_kind == "sigmoid":
+            # continuous, 0 at v = 0 by construction: no band and no stick branch (sim.friction)
+            curve = self._sigmoid_curve(i, fr, velocity[i])
+            t_v = b.mul(viscous, velocity[i], f"viscous friction[{i}]", "N·m")
+            tau_f = b.add(curve, t_v, f"friction τ_f{i}", "N·m")
+            if friction_compensation == "integrand":
+                u = b.sub(applied, tau_f, f"known torque u{i}", "N·m")
+        elif use_friction:
             if friction_kind == "stribeck":
                 level = self._stribeck_level(i, coulomb, static, inverse_vs, velocity[i])
             else:
@@ -529,6 +633,7 @@ class ObserverEmitter:
                 # u − u_exact: at rest a − clip(a, ±b) is 1-Lipschitz in a and in b, so the error
                 # of a enters once (the generic rule counts it in a and in τ_f)
                 u.error = min(u.error, applied.error + max(moving.error, rest_error) + rho(tau_f) + rho(u))
+        thresholds, threshold_error = self._motion_thresholds(i, tau_m)
         p_prev = b.leaf("state", p_val.fmt, p_val.low, p_val.high, p_val.error, f"p_prev{i}", "N·m·s")
         r_state = b.leaf("state", residual_fmt, -tau_clamp[i], tau_clamp[i], 0.0, f"residual r{i}", "N·m",
                          mag=tau_clamp[i])
@@ -562,11 +667,45 @@ class ObserverEmitter:
             detect = b.add(r_state, tau_f, f"r + τ_f [{i}]", "N·m", error=e_r + tau_f.error,
                            fmt=detection_fmt)
             e_x = e_r + tau_f.error + rho(detect)
-        th_hi = tau_clamp[i]
-        for kind, init in (("collision_threshold_nm", limits.collision_threshold_nm[i]),
-                           ("contact_threshold_nm", limits.contact_threshold_nm[i])):
-            self._param(kind, i, detection_fmt, th_hi, min(init, th_hi))
-        b.cmp(detect, self.params[("collision_threshold_nm", i)], 2 * i + 1, f"collision test joint {i}")
-        b.cmp(detect, self.params[("contact_threshold_nm", i)], 2 * i, f"contact test joint {i}")
+        if thresholds is None:          # fixed levels: the registers themselves
+            for level in ("collision", "contact"):
+                self._threshold_param(level, i)
+            thresholds = {level: self.params[(f"{level}_threshold_nm", i)] for level in ("collision", "contact")}
+        b.cmp(detect, thresholds["collision"], 2 * i + 1, f"collision test joint {i}")
+        b.cmp(detect, thresholds["contact"], 2 * i, f"contact test joint {i}")
         self.tails[i] = dict(residual_error=e_r, error=e_x, momentum_error=e_p, bias_error=beta_val.error,
-                             jname=jname)
+                             threshold_error=threshold_error, jname=jname)
+
+    def _threshold_param(self, level, i):
+        """The run-time register of ``level``'s threshold (c0) of joint ``i``: writable [0, τ_clamp]."""
+        th_hi = self.limits.torque_clamp_nm[i]
+        init = getattr(self.limits, f"{level}_threshold_nm")[i]
+        return self._param(f"{level}_threshold_nm", i, self.detection_fmt, th_hi, min(init, th_hi))
+
+    def _motion_thresholds(self, i, tau_m):
+        """The thresholds of joint ``i`` that follow the motion, ``c0 + c1·|q̇| + c2·|τ_m|`` (c0 the
+        register, c1 and c2 constants of the configuration), computed before the residual so that
+        the tests still follow it at once; ``(None, 0.0)`` where both levels are fixed (c1 = c2 =
+        0: the program of fixed thresholds, instruction for instruction).  Returns ({level:
+        value}, the bound on |threshold − exact threshold| (N·m), largest of the two levels)."""
+        b, config = self.b, self.config
+        slopes = {level: config.threshold_slopes(level, i) for level in ("collision", "contact")}
+        if not any(any(pair) for pair in slopes.values()):
+            return None, 0.0
+        magnitudes = {}
+        out, error = {}, 0.0
+        for level in ("collision", "contact"):
+            threshold = self._threshold_param(level, i)
+            error = max(error, threshold.error)
+            for coefficient, source, what, unit in ((slopes[level][0], self.velocity[i], "|q̇|", "N·m·s/rad"),
+                                                    (slopes[level][1], tau_m, "|τ_m|", "")):
+                if coefficient == 0.0:
+                    continue
+                if what not in magnitudes:
+                    magnitudes[what] = b.absolute(source, f"{what}{i}", source.unit)
+                term = b.mul(b.const(coefficient, f"{level} threshold slope on {what} [{i}]", unit), magnitudes[what],
+                             f"{level} threshold slope·{what} [{i}]", "N·m")
+                threshold = b.add(threshold, term, f"{level} threshold [{i}]", "N·m")
+            out[level] = threshold
+            error = max(error, threshold.error)
+        return out, error

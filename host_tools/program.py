@@ -21,15 +21,14 @@ import numpy as np
 from jointguard.hdl.isa import Opcode, Space
 from jointguard.hdl.qformat import CURRENT_A, POSITION_COUNTS, VELOCITY_CPS, FixedPointRangeError, QFormat
 from jointguard.hdl.sincos import CordicParameters
-from jointguard.sim.observer_config import ObserverConfig
+from jointguard.sim.observer_config import FRICTION_KINDS, ObserverConfig
 
 __all__ = [
     "ObserverCompileError", "Instruction", "ParamSpec", "InputSpec", "ValueInfo", "ObserverProgram",
     "PARAM_KINDS", "PARAM_UNITS", "REGISTER_CODE_MAX", "FRICTION_KINDS",
 ]
 
-#: The friction models the engine runs (of ``sim.observer_config.FRICTION_KINDS``).
-FRICTION_KINDS = ("paper", "stribeck")
+# FRICTION_KINDS (re-exported): the engine runs every friction model of sim.observer_config.
 #: Run-time registers per joint, in address order (address = joint · len + index).
 PARAM_KINDS = ("gain_per_s", "contact_threshold_nm", "collision_threshold_nm", "coulomb_nm",
                "viscous_nm_s_rad", "zero_velocity_band_cps", "static_nm", "inverse_stribeck_velocity_s_rad")
@@ -131,7 +130,8 @@ class ObserverProgram:
     Attributes
     ----------
     robot_name, n_dof, sample_period_s, integration, friction_compensation
-    friction_kind : "paper" or "stribeck"; rest_friction : "model" or "stiction".
+    friction_kind : "paper", "stribeck" or "sigmoid"; rest_friction : "model" or "stiction"
+        (the sigmoid has no rest branch: it is continuous and 0 at rest).
     word_width : W, bits of every register and operand.
     alu_width : bits of the ALU's intermediate (shifted operands, products).
     instructions : the straight-line program, executed in order each update.
@@ -153,6 +153,13 @@ class ObserverProgram:
         ``error_estimate``) and, per joint, ``decay_error_bound``: the range analysis's bound on
         |EXPNEG − e^{−(q̇/v_s)²}| with the input errors; empty for "paper".
     stribeck_velocity_min_rad_s : per joint, the smallest writable Stribeck velocity.
+    sigmoid : the logistic plan (:func:`~jointguard.host_tools.compiler.sigmoid_plan`: the
+        EXPNEG entries, ``seed``, ``seed_error``, ``newton_iterations``, ``newton_error``) and, per
+        joint, ``logistic_error_bound``: the range analysis's bound on |σ̃ − σ| for |x| with the
+        input errors; empty unless "sigmoid".
+    threshold_error_bound_nm : per joint, bound on |threshold_fixed − threshold_exact| (N·m) of
+        the motion-dependent thresholds (the larger of the two levels; the register's rounding
+        of the configured c0 for fixed levels, 0 if it is exact).
     """
 
     robot_name: str
@@ -189,6 +196,8 @@ class ObserverProgram:
     gravity_format: QFormat | None = None
     gravity_error_bound_nm: tuple = ()
     config: ObserverConfig | None = None
+    sigmoid: dict = field(default_factory=dict)
+    threshold_error_bound_nm: tuple = ()
 
     @property
     def sha256(self) -> str:
@@ -289,7 +298,8 @@ class ObserverProgram:
             "robot": self.robot_name, "n_dof": self.n_dof, "sample_period_s": self.sample_period_s,
             "integration": self.integration, "friction_compensation": self.friction_compensation,
             "friction_kind": self.friction_kind, "rest_friction": self.rest_friction,
-            "stribeck": dict(self.stribeck),
+            "stribeck": dict(self.stribeck), "sigmoid": dict(self.sigmoid),
+            "motion_thresholds": self.config.motion_thresholds is not None if self.config is not None else False,
             "word_width": self.word_width, "alu_width": self.alu_width,
             "instructions": len(self.instructions), "registers": self.register_count,
             "op_counts": dict(self.op_counts), "cycles_per_update": self.cycles_per_update(),
@@ -302,6 +312,7 @@ class ObserverProgram:
             "error_bound_nm": list(self.error_bound_nm),
             "momentum_error_bound_nms": list(self.momentum_error_bound_nms),
             "bias_error_bound_nm": list(self.bias_error_bound_nm),
+            "threshold_error_bound_nm": list(self.threshold_error_bound_nm),
             "torque_clamp_nm": list(self.torque_clamp_nm),
             "sincos_error_bound": self.cordic.error_bound(),
             "gravity_format": str(self.gravity_format) if self.gravity_format is not None else None,

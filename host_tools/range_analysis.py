@@ -5,8 +5,9 @@ state) and appends one instruction per operation, in program order, choosing eac
 format from the interval of its exact value (:meth:`ProgramBuilder.fit`) and propagating the
 bound on |fixed − exact| (``host_tools.compiler``'s module docstring: "Formats and bounds"), and
 :class:`RangedValue`, one such value.  The interval helpers (:func:`product_interval`,
-:func:`square_interval`) are here too.  It knows nothing of robots or of the observer's
-equations (``host_tools.emit_observer``) and allocates no registers (``host_tools.assembly``).
+:func:`square_interval`, :func:`abs_interval`) are here too.  It knows nothing of robots or of
+the observer's equations (``host_tools.emit_observer``) and allocates no registers
+(``host_tools.assembly``).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from jointguard.hdl.qformat import QFormat
 
 from .program import ObserverCompileError
 
-__all__ = ["ProgramBuilder", "RangedValue", "product_interval", "square_interval"]
+__all__ = ["ProgramBuilder", "RangedValue", "product_interval", "square_interval", "abs_interval"]
 
 
 class RangedValue:
@@ -62,6 +63,15 @@ def square_interval(low, high):
     if high <= 0:
         return high * high, low * low
     return 0.0, max(low * low, high * high)
+
+
+def abs_interval(low, high):
+    """Interval of |x| for x in [low, high]."""
+    if low >= 0:
+        return low, high
+    if high <= 0:
+        return -high, -low
+    return 0.0, max(-low, high)
 
 
 class ProgramBuilder:
@@ -281,13 +291,23 @@ class ProgramBuilder:
                    top - fmt.frac_bits, export=export, note=name)
         return d
 
-    def sgnsel(self, a, b, name, unit):
-        """sgn(a)·b in b's format (a exact)."""
-        if a.error != 0.0:
+    def sgnsel(self, a, b, name, unit, error=None):
+        """sgn(a)·b in b's format: a exact, or ``error`` the caller's bound on the result (an odd
+        function of an inexact a whose value vanishes where the sign can be wrong)."""
+        if a.error != 0.0 and error is None:
             raise ObserverCompileError(f"internal: sign of an inexact value in '{name}'")
         bmax = max(abs(b.low), abs(b.high))
-        d = self._new("temp", b.fmt, -bmax, bmax, b.error, b.mag, name, unit, -b.emax, b.emax)
+        d = self._new("temp", b.fmt, -bmax, bmax, b.error if error is None else error, b.mag, name, unit,
+                      -b.emax, b.emax)
         self._emit(Opcode.SGNSEL, d, a, b, 0, 0, 0, note=name)
+        return d
+
+    def absolute(self, a, name, unit):
+        """|a| = sgn(a)·a (one SGNSEL) in a's format; its error is a's (|·| is 1-Lipschitz)."""
+        low, high = abs_interval(a.low, a.high)
+        elow, ehigh = abs_interval(a.elow, a.ehigh)
+        d = self._new("temp", a.fmt, low, high, a.error, a.mag, name, unit, elow, ehigh)
+        self._emit(Opcode.SGNSEL, d, a, a, 0, 0, 0, note=name)
         return d
 
     def cmp(self, a, threshold, flag, name):

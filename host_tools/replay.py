@@ -162,10 +162,8 @@ def _log_inputs(robot, log: JointLog):
     return t, tau, velocity, sampling, source
 
 
-def _float_replay(robot, dynamics, config, t, tau, q, velocity, sampling, motion_thresholds=None):
-    observer = MomentumObserver.from_config(robot, dynamics, config)
-    if motion_thresholds is not None:
-        observer.set_motion_thresholds(*motion_thresholds)
+def _float_replay(robot, dynamics, config, t, tau, q, velocity, sampling):
+    observer = MomentumObserver.from_config(robot, dynamics, config)      # motion thresholds included
     observer.reset_physical(q[0], velocity[0])
     m, n = q.shape
     residual = np.zeros((m, n))
@@ -222,6 +220,7 @@ def _fixed_replay(robot, dynamics, config, t, tau, q, velocity, has_velocity, in
              "max_abs_error_vs_float_nm": error.round(9).tolist(),
              "error_bound_nm": [round(b, 9) for b in program.error_bound_nm],
              "within_bound": bool(np.all(error <= np.array(program.error_bound_nm))),
+             "threshold_error_bound_nm": [round(b, 9) for b in program.threshold_error_bound_nm],
              "program_sha256": program.sha256}
     return grid, q_grid, robot.to_rad(cps), torque, injected, residual, contact, collision, extra
 
@@ -233,14 +232,15 @@ def replay(robot, log: JointLog, config, *, observer: str = "float", injection: 
 
     ``onset_s``: a known contact onset (s after the log's start) for the detection statistics,
     instead of the injection's start.  ``motion_thresholds``: ``(contact, collision)``
-    coefficient arrays (n, 3) of ``sim.observer.motion_threshold_nm`` instead of the fixed
-    levels (float observer only).  Raises ValueError for a log whose joint count is not the
-    robot's."""
+    coefficient arrays (n, 3) of ``sim.observer.motion_threshold_nm`` instead of the
+    configuration's thresholds (``ObserverConfig.with_motion_thresholds``: both observers; the
+    engine computes them in its program).  Raises ValueError for a log whose joint count is not
+    the robot's."""
     if observer not in ("float", "fixed"):
         raise ValueError(f"observer {observer!r}; expected float or fixed")
-    if motion_thresholds is not None and observer != "float":
-        raise ValueError("motion-dependent thresholds run in the float observer only; the fixed-point engine "
-                         "compares with fixed levels (use --observer float)")
+    if motion_thresholds is not None:
+        config = config.with_motion_thresholds(*motion_thresholds)
+    motion_thresholds = config.motion_thresholds
     if log.n_dof != robot.n_dof:
         raise ValueError(f"{log.path}: {log.n_dof} joints in the log; the robot '{robot.name}' has {robot.n_dof}")
     if injection is not None and not injection.at_s < log.time_s[-1] - log.time_s[0]:
@@ -253,8 +253,7 @@ def replay(robot, log: JointLog, config, *, observer: str = "float", injection: 
     if observer == "float":
         injected = _injected(injection, t, robot.n_dof)
         tau = tau - injected
-        residual, friction, contact, collision = _float_replay(robot, dynamics, config, t, tau, q, velocity, sampling,
-                                                               motion_thresholds)
+        residual, friction, contact, collision = _float_replay(robot, dynamics, config, t, tau, q, velocity, sampling)
         times, positions, velocities, torques = t, q, velocity, tau
     else:
         times, positions, velocities, torques, injected, residual, contact, collision, extra = _fixed_replay(

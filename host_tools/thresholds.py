@@ -101,13 +101,21 @@ def write_motion_thresholds(path, calibration: dict) -> Path:
         [motion_thresholds]        # r_th = c0 + c1·|q̇| + c2·|τ_m| per joint: [c0 N·m, c1 N·m·s/rad, c2]
         contact = [[...], ...]
         collision = [[...], ...]
+
+    preceded by the same thresholds in the robot file's ``[observer]`` form, as comments to
+    paste (``sim.observer_config``: the levels c0 and the slopes ``[c1, c2]``), so that every
+    command (simulate, verify, the engine's program) uses them.
     """
     def rows(coeffs) -> str:
         return "[" + ", ".join("[" + ", ".join(repr(float(x)) for x in c) + "]" for c in coeffs) + "]"
 
+    observer = "".join(f"#   {level}_threshold_nm = {[float(c[0]) for c in calibration[f'motion_{level}']]}\n"
+                       f"#   {level}_threshold_motion = {rows([c[1:] for c in calibration[f'motion_{level}']])}\n"
+                       for level in ("contact", "collision"))
     text = ("# jointguard calibrate --log --motion: r_th,i = c0 + c1*|qd_i| + c2*|tau_m,i| per joint,\n"
             f"# [c0 N m, c1 N m s/rad, c2]; gain {calibration['gain_per_s']} 1/s, friction "
             f"{calibration['friction_kind']}, from {', '.join(calibration['logs'])}\n"
+            "# in a robot file's [observer] table (every command, the engine included):\n" + observer +
             "[motion_thresholds]\n"
             f"contact = {rows(calibration['motion_contact'])}\n"
             f"collision = {rows(calibration['motion_collision'])}\n")

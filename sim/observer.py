@@ -297,11 +297,14 @@ class MomentumObserver:
         compiled program is built from.  ``kw``: the other constructor arguments."""
         friction = (None if config.friction_compensation == "none"
                     else FrictionModel.from_params(config.friction, config.friction_kind))
-        return cls(robot, dynamics, config.sample_period_s, np.array(config.gain_per_s),
-                   np.array(config.contact_threshold_nm), np.array(config.collision_threshold_nm),
-                   discretization=config.integration, friction=friction,
-                   friction_compensation="integrand" if friction is None else config.friction_compensation,
-                   rest_friction=config.rest_friction, **kw)
+        observer = cls(robot, dynamics, config.sample_period_s, np.array(config.gain_per_s),
+                       np.array(config.contact_threshold_nm), np.array(config.collision_threshold_nm),
+                       discretization=config.integration, friction=friction,
+                       friction_compensation="integrand" if friction is None else config.friction_compensation,
+                       rest_friction=config.rest_friction, **kw)
+        if config.motion_thresholds is not None:
+            observer.set_motion_thresholds(*config.motion_thresholds)
+        return observer
 
     # ----------------------------------------------------------------- configuration
     def set_gain(self, gain_per_s) -> None:
@@ -332,7 +335,8 @@ class MomentumObserver:
         """Thresholds that follow the motion (:func:`motion_threshold_nm`), replacing the fixed
         levels in the comparison: per joint ``(c0, c1, c2)``, arrays (n, 3), all >= 0, c0 > 0,
         contact <= collision coefficient by coefficient.  :meth:`set_thresholds` returns to
-        fixed levels.  The fixed-point engine does not implement them (float observer only)."""
+        fixed levels.  The compiled engine computes the same thresholds (``ObserverConfig``'s
+        ``*_threshold_motion`` slopes, ``host_tools.compiler``)."""
         contact = np.array(contact_coefficients, dtype=float)
         collision = np.array(collision_coefficients, dtype=float)
         for what, c in (("contact", contact), ("collision", collision)):

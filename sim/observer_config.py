@@ -14,6 +14,14 @@ else :data:`DEFAULTS`.  Thresholds: ``threshold_nm`` (one collision level for al
 contact level half of it), else explicit per-joint levels, else the robot file's calibrated
 levels (``jointguard calibrate``), else ``collision_per_coulomb`` × each joint's Coulomb
 friction (at least 0.1 N·m), the contact level ``contact_fraction`` of it.
+
+Motion-dependent thresholds ``r_th,i = c0,i + c1,i·|q̇_i| + c2,i·|τ_m,i|`` (``sim.observer``'s
+``motion_threshold_nm``): c0 is the level above; ``contact_threshold_motion`` and
+``collision_threshold_motion`` give ``(c1 N·m·s/rad, c2)`` per joint — the explicit
+``motion_thresholds`` override (``(contact, collision)`` arrays (n, 3) of ``jointguard calibrate
+--log --motion``, which also set c0), else the robot file's ``[observer]`` keys of the same names,
+else none (fixed levels: c1 = c2 = 0, stored as empty tuples, so a configuration with zero
+slopes equals one without).
 """
 
 from __future__ import annotations
@@ -89,6 +97,9 @@ class ObserverConfig:
     friction_compensation : one of :data:`FRICTION_COMPENSATIONS`.
     update_hz : observer (and FPGA control) update rate (Hz); the sample period is 1/update_hz.
     word_width : the engine's register width W (bits), 32..48.
+    contact_threshold_motion, collision_threshold_motion : per joint ``(c1, c2)`` of the
+        motion-dependent thresholds (c1 N·m·s/rad, c2 N·m per N·m of motor torque, >= 0,
+        contact <= collision), or ``()``: fixed levels (module docstring).
     """
 
     gain_per_s: tuple
@@ -101,6 +112,8 @@ class ObserverConfig:
     friction_compensation: str = DEFAULTS["friction_compensation"]
     update_hz: float = DEFAULTS["update_hz"]
     word_width: int = DEFAULTS["word_width"]
+    contact_threshold_motion: tuple = ()
+    collision_threshold_motion: tuple = ()
 
     def __post_init__(self):
         n = len(self.gain_per_s)
@@ -124,6 +137,20 @@ class ObserverConfig:
             raise ValueError(f"update_hz = {self.update_hz!r}; expected a rate > 0 Hz")
         if not (isinstance(self.word_width, int) and 32 <= self.word_width <= 48):
             raise ValueError(f"word_width = {self.word_width!r}; expected 32..48 bits")
+        slopes = {}
+        for what in ("contact_threshold_motion", "collision_threshold_motion"):
+            slopes[what] = _motion_slopes(getattr(self, what), n, what)
+        if any(slopes.values()):
+            contact_slopes, collision_slopes = (slopes[w] or ((0.0, 0.0),) * n for w in slopes)
+            bad = [i for i in range(n) if any(a > b for a, b in zip(contact_slopes[i], collision_slopes[i]))]
+            if bad:
+                raise ValueError(f"motion-threshold slopes out of order on joint(s) {bad}: contact "
+                                 f"{list(contact_slopes)} > collision {list(collision_slopes)}; expected contact "
+                                 "<= collision")
+        else:
+            slopes = dict.fromkeys(slopes, ())      # all zero: the fixed levels
+        for what, value in slopes.items():
+            object.__setattr__(self, what, value)
 
     # ----------------------------------------------------------------- construction
     @classmethod
@@ -131,9 +158,13 @@ class ObserverConfig:
                   contact_threshold_nm=None, collision_threshold_nm=None, friction_kind: str | None = None,
                   rest_friction: str | None = None, integration: str | None = None,
                   friction_compensation: str | None = None, update_hz: float | None = None,
-                  word_width: int | None = None, friction=None) -> "ObserverConfig":
+                  word_width: int | None = None, friction=None, motion_thresholds=None) -> "ObserverConfig":
         """The configuration of ``robot`` (``sim.robot.Robot``) with the given overrides (None:
         the robot file's ``[observer]`` value, else :data:`DEFAULTS`; module docstring).
+
+        ``motion_thresholds``: ``(contact, collision)`` coefficient arrays (n, 3), [c0 N·m, c1
+        N·m·s/rad, c2] per joint (``jointguard calibrate --log --motion``): c0 replaces the
+        thresholds, (c1, c2) the motion slopes.
 
         Raises ValueError naming the value and the allowed range (a gain or threshold <= 0,
         an unknown choice, thresholds out of order)."""
@@ -169,16 +200,37 @@ class ObserverConfig:
             contact = tuple(DEFAULTS["contact_fraction"] * c for c in collision)
         if friction is None:
             friction = tuple(j.friction for j in robot.joints)
-        return cls(
+        config = cls(
             gain_per_s=gains, contact_threshold_nm=tuple(contact), collision_threshold_nm=tuple(collision),
             friction_kind=pick("friction_kind", friction_kind), friction=tuple(friction),
             rest_friction=pick("rest_friction", rest_friction), integration=pick("integration", integration),
             friction_compensation=pick("friction_compensation", friction_compensation),
-            update_hz=float(pick("update_hz", update_hz)), word_width=int(pick("word_width", word_width)))
+            update_hz=float(pick("update_hz", update_hz)), word_width=int(pick("word_width", word_width)),
+            contact_threshold_motion=tuple(stored.get("contact_threshold_motion") or ()),
+            collision_threshold_motion=tuple(stored.get("collision_threshold_motion") or ()))
+        if motion_thresholds is not None:
+            config = config.with_motion_thresholds(*motion_thresholds)
+        return config
 
     def with_options(self, **changes) -> "ObserverConfig":
         """A copy with some fields replaced (validated again)."""
         return replace(self, **changes)
+
+    def with_motion_thresholds(self, contact, collision) -> "ObserverConfig":
+        """A copy whose thresholds follow the motion: ``contact``, ``collision`` (n, 3) arrays of
+        [c0 N·m, c1 N·m·s/rad, c2] per joint (c0 > 0; c1, c2 >= 0; contact <= collision)."""
+        n = self.n_dof
+        arrays = []
+        for what, value in (("contact", contact), ("collision", collision)):
+            arr = np.asarray(value, dtype=float)
+            if arr.shape != (n, 3) or not np.all(np.isfinite(arr)) or np.any(arr < 0) or np.any(arr[:, 0] <= 0):
+                raise ValueError(f"{what} motion-threshold coefficients {np.asarray(value).tolist()}; expected "
+                                 f"({n}, 3) finite values (c0 > 0 N·m, c1 >= 0 N·m·s/rad, c2 >= 0)")
+            arrays.append(arr)
+        return replace(self, contact_threshold_nm=tuple(float(x) for x in arrays[0][:, 0]),
+                       collision_threshold_nm=tuple(float(x) for x in arrays[1][:, 0]),
+                       contact_threshold_motion=tuple((float(a), float(b)) for a, b in arrays[0][:, 1:]),
+                       collision_threshold_motion=tuple((float(a), float(b)) for a, b in arrays[1][:, 1:]))
 
     # ----------------------------------------------------------------- derived
     @property
@@ -189,6 +241,22 @@ class ObserverConfig:
     def sample_period_s(self) -> float:
         return 1.0 / self.update_hz
 
+    @property
+    def motion_thresholds(self):
+        """``(contact, collision)`` coefficient arrays (n, 3) [c0, c1, c2] per joint, or None
+        for fixed levels (``sim.observer.motion_threshold_nm``'s form)."""
+        if not (self.contact_threshold_motion or self.collision_threshold_motion):
+            return None
+        zeros = ((0.0, 0.0),) * self.n_dof
+        return tuple(np.column_stack([np.array(levels, dtype=float), np.array(slopes or zeros, dtype=float)])
+                     for levels, slopes in ((self.contact_threshold_nm, self.contact_threshold_motion),
+                                            (self.collision_threshold_nm, self.collision_threshold_motion)))
+
+    def threshold_slopes(self, level: str, joint: int) -> tuple[float, float]:
+        """``(c1, c2)`` of ``level`` ("contact" or "collision") on ``joint``; (0, 0) for fixed levels."""
+        slopes = getattr(self, f"{level}_threshold_motion")
+        return tuple(slopes[joint]) if slopes else (0.0, 0.0)
+
     def describe(self) -> dict:
         """JSON-friendly form (what the run files and the design file record)."""
         out = asdict(self)
@@ -196,6 +264,19 @@ class ObserverConfig:
         for key in ("gain_per_s", "contact_threshold_nm", "collision_threshold_nm"):
             out[key] = list(out[key])
         return out
+
+
+def _motion_slopes(value, n: int, what: str) -> tuple:
+    """``value`` as n ``(c1, c2)`` pairs of finite values >= 0, or ``()`` if empty or all zero."""
+    if value is None or len(value) == 0:
+        return ()
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (n, 2) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise ValueError(f"{what} = {np.asarray(value).tolist()}; expected {n} pairs [c1 N·m·s/rad, c2] of finite "
+                         "values >= 0 (one per joint)")
+    if not np.any(arr):
+        return ()
+    return tuple((float(a), float(b)) for a, b in arr)
 
 
 def robot_observer_table(robot) -> dict:

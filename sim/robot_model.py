@@ -38,7 +38,7 @@ __all__ = [
 #: The optional observer settings a robot can store (TOML ``[observer]``) besides the gain and
 #: the two thresholds; their meaning, choices and defaults are ``sim.observer_config``'s.
 OBSERVER_OPTION_KEYS = ("friction_kind", "rest_friction", "integration", "friction_compensation",
-                        "update_hz", "word_width")
+                        "update_hz", "word_width", "contact_threshold_motion", "collision_threshold_motion")
 
 
 class RobotDescriptionError(ValueError):
@@ -56,7 +56,9 @@ def checked_observer_options(options: dict, where: str) -> dict:
     """``options`` (keys of :data:`OBSERVER_OPTION_KEYS`) checked, with ``update_hz`` as float.
 
     The four choices must be one of ``sim.observer_config``'s lists, ``update_hz`` a rate > 0 Hz
-    and ``word_width`` an integer 32..48 (bits).  Raises :class:`RobotDescriptionError`
+    and ``word_width`` an integer 32..48 (bits); ``contact_threshold_motion`` and
+    ``collision_threshold_motion`` one ``[c1, c2]`` pair of numbers >= 0 per joint (the slopes of
+    the motion-dependent thresholds).  Raises :class:`RobotDescriptionError`
     "``where`` key = value; expected ...".
     """
     if not options:
@@ -82,6 +84,17 @@ def checked_observer_options(options: dict, where: str) -> dict:
             if isinstance(value, bool) or not isinstance(value, int) or not 32 <= value <= 48:
                 raise RobotDescriptionError(f"{where} word_width = {value!r}; expected an integer 32..48 (bits)")
             out[key] = value
+        elif key in ("contact_threshold_motion", "collision_threshold_motion"):
+            # the motion-dependent thresholds' slopes: one [c1 N·m·s/rad, c2] per joint (the
+            # joint count is checked by ObserverConfig)
+            pairs = value if isinstance(value, (list, tuple)) else None
+            if pairs is None or not all(
+                    isinstance(p, (list, tuple)) and len(p) == 2
+                    and all(not isinstance(c, bool) and isinstance(c, (int, float)) and math.isfinite(c) and c >= 0
+                            for c in p) for p in pairs):
+                raise RobotDescriptionError(f"{where} {key} = {value!r}; expected one [c1, c2] pair of numbers >= 0 "
+                                            "per joint (c1 N·m·s/rad, c2 N·m per N·m of motor torque)")
+            out[key] = tuple((float(p[0]), float(p[1])) for p in pairs)
         else:
             raise RobotDescriptionError(
                 f"{where} {key!r} is not an observer option; expected one of {', '.join(OBSERVER_OPTION_KEYS)}")

@@ -117,8 +117,10 @@ def robot_from_toml(path: str | Path) -> Robot:
     ``collision_threshold_nm`` (N·m per joint, both or neither), ``calibration`` (accepted, not
     read), and any of :data:`~jointguard.sim.robot.OBSERVER_OPTION_KEYS`:
     ``friction_kind``, ``rest_friction``, ``integration``, ``friction_compensation`` (one of
-    ``sim.observer_config``'s choice lists), ``update_hz`` (> 0 Hz) and ``word_width`` (an
-    integer 32..48, bits); ``Robot.observer_options`` holds these last six.
+    ``sim.observer_config``'s choice lists), ``update_hz`` (> 0 Hz), ``word_width`` (an
+    integer 32..48, bits) and ``contact_threshold_motion``/``collision_threshold_motion`` (per
+    joint ``[c1 N·m·s/rad, c2]``: r_th = threshold + c1·|q̇| + c2·|τ_m|);
+    ``Robot.observer_options`` holds these last eight.
     """
     path = Path(path)
     try:

@@ -31,7 +31,7 @@ def setup(request):
 
 
 VARIANTS = [("exact", "paper", "model"), ("euler", "paper", "model"), ("exact", "stribeck", "stiction"),
-            ("euler", "stribeck", "model")]
+            ("exact", "sigmoid", "model"), ("euler", "stribeck", "model")]
 
 
 @pytest.mark.parametrize("integration,kind,rest", VARIANTS)
@@ -55,7 +55,7 @@ def test_generated_code_equals_interpreter(setup, integration, kind, rest):
     assert [fast.registers[a] for a in state] == [checked.registers[a] for a in state]
 
 
-@pytest.mark.parametrize("integration,kind,rest", VARIANTS[:3])
+@pytest.mark.parametrize("integration,kind,rest", VARIANTS[:4])
 def test_fixed_vs_float(setup, integration, kind, rest):
     """Against the same equations on the same codes (the arithmetic alone; tests/
     test_fixed_vs_float.py compares with sim.observer itself)."""
@@ -118,3 +118,31 @@ def test_register_writes_are_checked(setup):
     model.set_param("stribeck_velocity_rad_s", 0, 0.1)
     spec = program.param("inverse_stribeck_velocity_s_rad", 0)
     assert model.params[spec.address] == spec.fmt.to_int(10.0)
+
+
+def test_motion_thresholds_flags(setup):
+    """Thresholds that follow the motion (c0 + c1·|q̇| + c2·|τ_m|, computed in the program): the
+    fixed model's flags equal the float equations' wherever the detected torque is further from
+    the threshold than the two bounds; the slopes make the level move with the motion; and an
+    external torque trips both."""
+    robot, dyn = setup
+    base = config_for(robot, PERIOD, friction_kind="sigmoid", contact_threshold_nm=1.0, collision_threshold_nm=2.0)
+    n = robot.n_dof
+    config = base.with_motion_thresholds(np.column_stack([[1.0] * n, [1.0] * n, [0.02] * n]),
+                                         np.column_stack([[2.0] * n, [2.0] * n, [0.04] * n]))
+    program = compile_observer(robot, config, dynamics=dyn)
+    fixed, ref = BitExactObserver(program), ProgramFloatObserver(program, dyn)
+    margin = np.array(program.error_bound_nm) + np.array(program.threshold_error_bound_nm)
+    levels, raised = [], np.zeros(n, dtype=bool)
+    for codes in physical_stream(robot, dyn, 600, seed=3, external_nm=4.0):
+        out = fixed.update(*codes)
+        expected = ref.update(*codes)
+        levels.append(expected["collision_threshold_nm"])
+        for flags, level in ((out.contact_now, "contact"), (out.collision_now, "collision")):
+            threshold = expected[f"{level}_threshold_nm"]
+            clear = np.abs(np.abs(expected["detection_nm"]) - threshold) > margin
+            assert np.all((np.array(flags) == (np.abs(expected["detection_nm"]) > threshold))[clear]), level
+        raised |= np.array(out.collision_now)
+    levels = np.array(levels)
+    assert np.all(levels.max(axis=0) - levels.min(axis=0) > 0.1)          # the level moved
+    assert raised.any() and not fixed.update(*codes).torque_enable

@@ -1,7 +1,7 @@
 """Tests of host_tools/compiler.py: soundness of the range analysis (no overflow at random and
 corner states, with the registers as compiled and at the ends of their writable ranges), the
-error bounds against float evaluation of the DAG and of sim.friction, the Stribeck decay, and
-clear refusals."""
+error bounds against float evaluation of the DAG and of sim.friction, the Stribeck decay, the
+sigmoid's logistic, the motion-dependent thresholds, and clear refusals."""
 
 import math
 from dataclasses import replace
@@ -13,7 +13,7 @@ import pytest
 from jointguard.hdl.qformat import CURRENT_A, VELOCITY_CPS, FixedPointRangeError
 from jointguard.host_tools.bitexact import BitExactObserver
 from jointguard.host_tools.compiler import (PARAM_KINDS, ObserverCompileError, Opcode, compile_observer,
-                                            stribeck_decay_plan)
+                                            sigmoid_plan, stribeck_decay_plan)
 from jointguard.sim.dynamics import Dynamics
 from jointguard.sim.friction import FrictionModel
 from jointguard.sim.robot import load_robot
@@ -21,7 +21,7 @@ from configs import config_for
 
 PERIOD = 1e-3
 VARIANTS = [("paper-2r", "paper", "model"), ("paper-2r", "stribeck", "stiction"), ("ur5", "paper", "model"),
-            ("ur5", "stribeck", "stiction")]
+            ("ur5", "stribeck", "stiction"), ("paper-2r", "sigmoid", "model"), ("ur5", "sigmoid", "stiction")]
 
 
 @pytest.fixture(scope="module", params=VARIANTS, ids=["-".join(v) for v in VARIANTS])
@@ -208,7 +208,7 @@ def test_friction_term_matches_sim_friction(compiled):
             got = values[where[i]] * info.fmt.lsb
             assert abs(got - expected[i]) <= info.error, (i, speed[i], got, expected[i], info.error)
     assert seen["rest"] and seen["stribeck"]
-    if program.rest_friction == "stiction":
+    if program.rest_friction == "stiction" and program.friction_kind != "sigmoid":    # the sigmoid never sticks
         assert seen["stuck"] and seen["slipping"]
 
 
@@ -231,8 +231,6 @@ def test_stribeck_decay_plan_bound():
 
 def test_friction_options_checked():
     robot = load_robot("paper-2r")
-    with pytest.raises(ObserverCompileError, match="friction kind 'sigmoid': the engine runs paper, stribeck"):
-        compile_observer(robot, config_for(robot, PERIOD, friction_kind="sigmoid"))
     with pytest.raises(ValueError, match="rest friction 'zero'; expected one of model, stiction"):
         config_for(robot, PERIOD, rest_friction="zero")
     with pytest.raises(ObserverCompileError, match="stribeck_velocity_min_rad_s of joint 'joint1' = 0.1 rad/s"):
@@ -298,3 +296,140 @@ def test_gravity_within_error_bound(compiled):
         assert np.all(error <= bound), (error, bound)
         worst = max(worst, float((error / bound).max()))
     assert worst > 0.0
+
+
+# ------------------------------------------------------------------ sigmoid friction (issue 15)
+
+def _logistic_trace(program, velocity_codes):
+    """The fixed σ(|x|) (the last Newton step) and the friction τ_f of joint 0, per velocity code."""
+    n = program.n_dof
+    last_step = max(k for k, ins in enumerate(program.instructions) if ins.note.startswith("1/d step")
+                    and ins.note.endswith("[0]"))
+    friction = next(k for k, ins in enumerate(program.instructions) if ins.note == "friction τ_f0")
+    model = BitExactObserver(program)
+    sigma, tau_f = [], []
+    for code in velocity_codes:
+        trace = []
+        model.update_checked([0] * n, [0] * n, [int(code)] + [0] * (n - 1), trace=trace)
+        values = dict(trace)
+        sigma.append(values[last_step] * program.values[last_step].fmt.lsb)
+        tau_f.append(values[friction] * program.values[friction].fmt.lsb)
+    return np.array(sigma), np.array(tau_f), program.values[last_step], program.values[friction]
+
+
+def test_sigmoid_plan_bound():
+    """The plan's Newton count: the seed's 1/17 squared N times (with its rounding allowance) is
+    at most a quarter of 2^−(W−10), and one step fewer is not."""
+    for word in (32, 36, 48):
+        plan = sigmoid_plan(word)
+        target = math.ldexp(1.0, -(word - 10)) / 4
+        assert plan["newton_error"] <= target
+        assert (1 / 17) ** (2 ** (plan["newton_iterations"] - 1)) > target
+        # the seed itself: |1 − (1 + e)(c0 + c1·e)| <= 1/17 on [0, 1], reached at e = 0, 1/2, 1
+        e = np.linspace(0.0, 1.0, 10001)
+        seed_error = np.abs(1 - (1 + e) * (plan["seed"][0] + plan["seed"][1] * e))
+        assert seed_error.max() == pytest.approx(1 / 17, rel=1e-9)
+
+
+def test_sigmoid_logistic_within_its_bound():
+    """The fixed logistic σ(|α·q̇|) and τ_f against the exact ones over a dense sweep of velocity
+    codes through the curve (|α·q̇| from 0 to beyond the cut-off Y): within the compiler's
+    bounds, and the approximation alone (exact at the code's own velocity) far below them."""
+    robot = load_robot("paper-2r")
+    program = compile_observer(robot, config_for(robot, PERIOD, friction_kind="sigmoid"))
+    fr = robot.joints[0].friction
+    cpr = robot.joints[0].counts_per_joint_rev
+    alpha = fr.sigmoid_steepness_s_rad
+    x_max = 1.2 * program.sigmoid["cutoff"]
+    codes = np.unique(np.round(np.concatenate([np.linspace(-x_max, x_max, 500), np.geomspace(1e-6, 1, 100)])
+                               / alpha * cpr / (2 * math.pi) / VELOCITY_CPS.lsb))
+    qd = codes * VELOCITY_CPS.lsb * 2 * math.pi / cpr
+    sigma, tau_f, sigma_info, friction_info = _logistic_trace(program, codes)
+    exact_sigma = 1 / (1 + np.exp(-np.abs(alpha * qd)))
+    model = FrictionModel.from_robot(robot, "sigmoid")
+    exact_tau = model.torque(np.column_stack([qd, np.zeros_like(qd)]))[:, 0]
+    sigma_error, tau_error = np.abs(sigma - exact_sigma).max(), np.abs(tau_f - exact_tau).max()
+    print(f"sigmoid: max |σ̃ − σ| = {sigma_error:.3g} (bound {sigma_info.error:.3g}, program {program.sigmoid['logistic_error_bound'][0]:.3g}); "
+          f"max |τ̃_f − τ_f| = {tau_error:.3g} N·m (bound {friction_info.error:.3g})")
+    assert sigma_error <= sigma_info.error and sigma_error <= program.sigmoid["logistic_error_bound"][0]
+    assert tau_error <= friction_info.error
+    # at the codes' own velocities the inputs are exact: what is left is the approximation
+    assert sigma_error <= 1e-7 and friction_info.error <= 1e-4
+    assert np.all(np.diff(tau_f[np.argsort(qd)]) >= -1e-9)            # monotonic, as the curve
+
+
+def test_sigmoid_offset_and_registers():
+    """A non-zero offset φ shifts the curve (A·(σ(α(q̇ + φ)) − σ(αφ)): still 0 at rest), and the
+    register map is the same as for the other kinds."""
+    robot = load_robot("paper-2r")
+    friction = tuple(replace(j.friction, sigmoid_offset_rad_s=0.02) for j in robot.joints)
+    program = compile_observer(robot, config_for(robot, PERIOD, friction_kind="sigmoid", friction=friction))
+    assert [p.name for p in program.params] == [p.name for p in compile_observer(robot, config_for(robot, PERIOD)).params]
+    cpr = robot.joints[0].counts_per_joint_rev
+    qd = np.array([0.0, -0.03, -0.02, -0.005, 0.01, 0.2])
+    codes = np.round(qd * cpr / (2 * math.pi) / VELOCITY_CPS.lsb)
+    _, tau_f, _, info = _logistic_trace(program, codes)
+    model = FrictionModel.from_params(friction, "sigmoid")
+    exact = model.torque(np.column_stack([codes * VELOCITY_CPS.lsb * 2 * math.pi / cpr, np.zeros(len(qd))]))[:, 0]
+    assert np.all(np.abs(tau_f - exact) <= info.error)
+    assert abs(tau_f[0]) <= info.error
+
+
+# ------------------------------------------------------------------ motion-dependent thresholds (issue 15)
+
+def _motion_config(robot, slopes=(0.5, 0.05)):
+    config = config_for(robot, PERIOD, friction_kind="stribeck", rest_friction="stiction")
+    n = robot.n_dof
+    c1, c2 = slopes
+    return config.with_motion_thresholds(
+        np.column_stack([config.contact_threshold_nm, [c1] * n, [c2] * n]),
+        np.column_stack([config.collision_threshold_nm, [2 * c1] * n, [2 * c2] * n]))
+
+
+def test_zero_slopes_are_the_fixed_program():
+    """c1 = c2 = 0 is the fixed-threshold program, instruction for instruction (same hash)."""
+    robot = load_robot("paper-2r")
+    fixed = config_for(robot, PERIOD)
+    zero = fixed.with_motion_thresholds(
+        np.column_stack([fixed.contact_threshold_nm, np.zeros((2, 2))]),
+        np.column_stack([fixed.collision_threshold_nm, np.zeros((2, 2))]))
+    assert zero == fixed and zero.motion_thresholds is None
+    assert compile_observer(robot, zero).sha256 == compile_observer(robot, fixed).sha256
+    moving = compile_observer(robot, _motion_config(robot))
+    assert moving.sha256 != compile_observer(robot, fixed).sha256
+    assert len(moving.params) == len(PARAM_KINDS) * robot.n_dof
+
+
+@pytest.mark.parametrize("name", ["paper-2r", "ur5"])
+def test_motion_thresholds_within_their_bound(name):
+    """The program's thresholds c0 + c1·|q̇| + c2·|τ_m| against sim.observer.motion_threshold_nm at
+    the physical inputs, within threshold_error_bound_nm, at random states (inputs beyond the
+    clamps included); and the test instructions follow the residual at once."""
+    from jointguard.sim.observer import motion_threshold_nm
+    robot = load_robot(name)
+    config = _motion_config(robot)
+    program = compile_observer(robot, config)
+    n = robot.n_dof
+    where = {(level, i): max(k for k, ins in enumerate(program.instructions) if ins.note == f"{level} threshold [{i}]")
+             for level in ("contact", "collision") for i in range(n)}
+    for i in range(n):
+        residual = next(k for k, ins in enumerate(program.instructions) if ins.note == f"residual r{i}")
+        assert [program.instructions[residual + d].op for d in (1, 2)] == [Opcode.CMP, Opcode.CMP]
+    cpr = np.array([j.counts_per_joint_rev for j in robot.joints])
+    kt = robot.torque_per_amp()
+    model = BitExactObserver(program)
+    rng = np.random.default_rng(4)
+    worst = 0.0
+    for cur, counts, vel in _states(robot, program, rng, 60, []):
+        trace = []
+        model.update_checked(cur, counts, vel, trace=trace)
+        values = dict(trace)
+        current = np.clip(np.array(cur) * CURRENT_A.lsb, -np.array(program.current_range_a), program.current_range_a)
+        qd = np.clip(np.array(vel) * VELOCITY_CPS.lsb * 2 * math.pi / cpr, -np.array(program.velocity_range_rad_s),
+                     program.velocity_range_rad_s)
+        for k, level in enumerate(("contact", "collision")):
+            exact = motion_threshold_nm(config.motion_thresholds[k], qd, kt * current)
+            for i in range(n):
+                got = values[where[(level, i)]] * program.values[where[(level, i)]].fmt.lsb
+                worst = max(worst, abs(got - exact[i]) / program.threshold_error_bound_nm[i])
+    assert worst <= 1.0

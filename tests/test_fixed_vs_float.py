@@ -104,15 +104,22 @@ def dwell_and_reverse_stream(robot, dyn, duration_s, seed, *, substeps=10):
     return stream
 
 
-def run_both(robot, dyn, stream, integration="exact"):
+def run_both(robot, dyn, stream, integration="exact", friction_kind="stribeck", motion_slopes=None):
     """Residuals of MomentumObserver and of the compiled program on one stream, the program, and
-    per-sample flags of both."""
+    per-sample flags of both.  ``motion_slopes``: (c1, c2) of motion-dependent thresholds (the
+    collision level's twice the contact level's), in both observers."""
     gain = robot.observer_gain_per_s
     contact, collision = robot.contact_threshold_nm, robot.collision_threshold_nm
-    program = compile_observer(robot, config_for(robot, PERIOD, gain_per_s=gain, contact_threshold_nm=contact, collision_threshold_nm=collision, integration=integration, friction_kind="stribeck", rest_friction="stiction"), dynamics=dyn)
-    reference = MomentumObserver(robot, dyn, PERIOD, gain, contact, collision, discretization=integration,
-                                 friction=FrictionModel.from_robot(robot, "stribeck"), rest_friction="stiction",
-                                 friction_compensation="integrand")
+    config = config_for(robot, PERIOD, gain_per_s=gain, contact_threshold_nm=contact, collision_threshold_nm=collision,
+                        integration=integration, friction_kind=friction_kind, rest_friction="stiction")
+    if motion_slopes is not None:
+        n = robot.n_dof
+        config = config.with_motion_thresholds(
+            np.column_stack([contact, [motion_slopes[0]] * n, [motion_slopes[1]] * n]),
+            np.column_stack([collision, [2 * motion_slopes[0]] * n, [2 * motion_slopes[1]] * n]))
+    program = compile_observer(robot, config, dynamics=dyn)
+    reference = MomentumObserver.from_config(robot, dyn, config)
+    assert reference.friction.kind == friction_kind and reference.rest_friction == "stiction"
     fixed = BitExactObserver(program)
     decoder = CurrentDecoder.from_robot(robot)
     counts_per_rad = np.array([j.counts_per_joint_rev for j in robot.joints]) / (2 * math.pi)
@@ -129,7 +136,7 @@ def run_both(robot, dyn, stream, integration="exact"):
     return np.array(r_float), np.array(r_fixed), np.array(v_all), flags, program
 
 
-def check(robot, r_float, r_fixed, velocity, flags, program):
+def check(robot, r_float, r_fixed, velocity, flags, program, thresholds=None):
     worst = np.abs(r_fixed - r_float).max(axis=0)
     bound = np.array(program.error_bound_nm)
     print(f"{robot.name}: max |r_fixed − r_float| = {np.array2string(worst, precision=6)} N·m, "
@@ -146,13 +153,16 @@ def check(robot, r_float, r_fixed, velocity, flags, program):
     assert np.all((np.abs(velocity) <= band).mean(axis=0) > 0.05)
     assert np.all(((np.abs(velocity) > band) & (np.abs(velocity) < 3 * v_s)).sum(axis=0) >= 10)
     # the flags agree wherever the float residual is further than the bound from a threshold
-    for level, (float_flag, fixed_flag), threshold in (
-            ("contact", (0, 2), robot.contact_threshold_nm), ("collision", (1, 3), robot.collision_threshold_nm)):
+    # (motion-dependent thresholds: per sample, and the threshold's own bound added)
+    if thresholds is None:
+        thresholds = {"contact": robot.contact_threshold_nm, "collision": robot.collision_threshold_nm}
+    bound = bound + np.array(program.threshold_error_bound_nm)
+    for level, (float_flag, fixed_flag) in (("contact", (0, 2)), ("collision", (1, 3))):
         float_flags = np.array([f[float_flag] for f in flags])
         fixed_flags = np.array([f[fixed_flag] for f in flags])
         assert float_flags.any(), f"no {level} in the stream"
         differ = float_flags != fixed_flags
-        margin = np.abs(np.abs(r_float) - np.array(threshold))
+        margin = np.abs(np.abs(r_float) - np.array(thresholds[level]))
         assert np.all(margin[differ] <= np.broadcast_to(bound, margin.shape)[differ]), level
 
 
@@ -180,3 +190,29 @@ def test_euler_discretization():
     dyn = Dynamics(robot)
     stream = dwell_and_reverse_stream(robot, dyn, 1.5, seed=8)
     check(robot, *run_both(robot, dyn, stream, integration="euler"))
+
+
+def test_sigmoid_friction(arm):
+    """The sigmoid friction model (Gaz et al.) in both observers: the compiled logistic (EXPNEG +
+    Newton reciprocal) against sim.friction's, on the dwell-and-reverse stream."""
+    robot, dyn = arm
+    stream = dwell_and_reverse_stream(robot, dyn, 1.5 if robot.name == "paper-2r" else 1.0, seed=9)
+    check(robot, *run_both(robot, dyn, stream, friction_kind="sigmoid"))
+
+
+def test_motion_thresholds():
+    """Thresholds that follow the motion in both observers (sim.observer.motion_threshold_nm and
+    the program's c0 + c1·|q̇| + c2·|τ_m|): the flags agree away from the threshold, which moves."""
+    from jointguard.sim.observer import motion_threshold_nm
+    robot = load_robot("paper-2r")
+    dyn = Dynamics(robot)
+    stream = dwell_and_reverse_stream(robot, dyn, 1.5, seed=10)
+    r_float, r_fixed, velocity, flags, program = run_both(robot, dyn, stream, motion_slopes=(0.3, 0.02))
+    kt = robot.torque_per_amp()
+    decoder = CurrentDecoder.from_robot(robot)
+    tau_m = np.array([kt * decoder.current(codes) for codes, _, _ in stream])
+    contact, collision = program.config.motion_thresholds
+    levels = {"contact": motion_threshold_nm(contact, velocity, tau_m),
+              "collision": motion_threshold_nm(collision, velocity, tau_m)}
+    assert np.ptp(levels["collision"], axis=0).min() > 0.1
+    check(robot, r_float, r_fixed, velocity, flags, program, thresholds=levels)

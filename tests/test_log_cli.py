@@ -72,5 +72,12 @@ def test_calibrate_from_logs_with_motion_thresholds(tmp_path, capsys):
     assert code == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["false_alarms"] == 0 and len(summary["motion_thresholds"]["collision"]) == 6
+    # the engine computes the same thresholds (issue 15): the fixed-point replay takes them too
+    code = main(["replay", *UR10_ARGS, "--log", str(UR10 / "no_torque.csv"), "--gain", "10", "--observer", "fixed",
+                 "--motion-thresholds", str(motion), "--json"])
+    assert code == 0
+    fixed = json.loads(capsys.readouterr().out)
+    assert fixed["within_bound"] and fixed["motion_thresholds"] == summary["motion_thresholds"]
+    assert len(fixed["threshold_error_bound_nm"]) == 6
     assert main(["calibrate", "--robot", "paper-2r", "--motion", str(motion)]) == 2
     assert "--motion needs --log" in capsys.readouterr().err

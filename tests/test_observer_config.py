@@ -107,3 +107,73 @@ def test_the_gain_changes_the_program(tmp_path, capsys, monkeypatch):
 def test_ur5_verify_builds_the_same_program(tmp_path, capsys, monkeypatch):
     got = _hashes("ur5", ["--gain", "25"], tmp_path, capsys, monkeypatch, with_verify=True)
     assert len(set(got.values())) == 1, got
+
+
+# ------------------------------------------------------------------ motion-dependent thresholds (issue 15)
+
+#: The defaults' programs before the motion-dependent thresholds and the sigmoid were added to
+#: the compiler: fixed thresholds must keep them bit for bit (change only on purpose).
+DEFAULT_PROGRAM_SHA256 = {
+    "paper-2r": "bb0c950a31a60477fca52f81361d8fb92bc12e581b6d7586d242e57e5792bfc6",
+}
+
+
+def test_fixed_thresholds_keep_the_default_program():
+    from jointguard.host_tools.compiler import compile_observer
+    robot = load_robot("paper-2r")
+    config = ObserverConfig.for_robot(robot)
+    assert config.motion_thresholds is None and config.contact_threshold_motion == ()
+    assert compile_observer(robot, config).sha256 == DEFAULT_PROGRAM_SHA256["paper-2r"]
+    zero = ObserverConfig.for_robot(robot, motion_thresholds=(
+        [[c, 0.0, 0.0] for c in config.contact_threshold_nm], [[c, 0.0, 0.0] for c in config.collision_threshold_nm]))
+    assert zero == config
+
+
+def _robot_file(tmp_path, lines: str):
+    from importlib import resources
+    text = (resources.files("jointguard.sim.robots") / "paper-2r.toml").read_text()
+    path = tmp_path / "arm.toml"
+    path.write_text(text.replace("gain_per_s = 60.0\n", "gain_per_s = 60.0\n" + lines, 1))
+    return path
+
+
+def test_motion_slopes_from_the_robot_file_and_the_override(tmp_path):
+    path = _robot_file(tmp_path, "contact_threshold_motion = [[0.1, 0.01], [0.2, 0]]\n"
+                                 "collision_threshold_motion = [[0.2, 0.02], [0.4, 0.01]]\n")
+    robot = load_robot(path)
+    config = ObserverConfig.for_robot(robot)
+    contact, collision = config.motion_thresholds
+    assert contact.tolist() == [[0.416, 0.1, 0.01], [0.245, 0.2, 0.0]]
+    assert collision.tolist() == [[0.512, 0.2, 0.02], [0.301, 0.4, 0.01]]
+    assert config.threshold_slopes("collision", 1) == (0.4, 0.01)
+    # the explicit override (calibrate --log --motion's coefficients) wins, c0 included
+    tuned = ObserverConfig.for_robot(robot, motion_thresholds=([[1, 0, 0.5], [1, 0, 0]], [[2, 0, 1], [2, 0, 0]]))
+    assert tuned.collision_threshold_nm == (2.0, 2.0) and tuned.collision_threshold_motion == ((0.0, 1.0), (0.0, 0.0))
+    # the float observer built from the configuration compares with the same levels
+    from jointguard.sim.dynamics import Dynamics
+    from jointguard.sim.observer import MomentumObserver
+    observer = MomentumObserver.from_config(robot, Dynamics(robot), config)
+    assert observer.motion_thresholds[1].tolist() == collision.tolist()
+
+
+@pytest.mark.parametrize("lines, message", [
+    ("contact_threshold_motion = [[0.1, -1], [0, 0]]\n", r"contact_threshold_motion = \[\[0.1, -1\], \[0, 0\]\]; expected "
+                                                         "one \\[c1, c2\\] pair of numbers >= 0 per joint"),
+    ("collision_threshold_motion = [0.1, 0.2]\n", "collision_threshold_motion = \\[0.1, 0.2\\]; expected one"),
+])
+def test_bad_motion_slopes_in_the_robot_file(tmp_path, lines, message):
+    from jointguard.sim.robot import RobotDescriptionError
+    with pytest.raises(RobotDescriptionError, match=message):
+        load_robot(_robot_file(tmp_path, lines))
+
+
+def test_bad_motion_slopes_are_refused_by_name():
+    robot = load_robot("paper-2r")
+    config = ObserverConfig.for_robot(robot)
+    with pytest.raises(ValueError, match=r"contact_threshold_motion = \[\[0.1, 0.0\]\]; expected 2 pairs"):
+        config.with_options(contact_threshold_motion=((0.1, 0.0),))
+    with pytest.raises(ValueError, match="motion-threshold slopes out of order on joint"):
+        config.with_options(contact_threshold_motion=((0.2, 0.0), (0.0, 0.0)),
+                            collision_threshold_motion=((0.1, 0.0), (0.0, 0.0)))
+    with pytest.raises(ValueError, match=r"collision motion-threshold coefficients .*; expected \(2, 3\)"):
+        config.with_motion_thresholds([[1, 0, 0], [1, 0, 0]], [[0, 0, 0], [1, 0, 0]])

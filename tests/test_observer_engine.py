@@ -70,12 +70,29 @@ def compare(program, steps):
 
 @pytest.mark.parametrize("integration,kind,rest,count", [("exact", "paper", "model", 100),
                                                        ("euler", "stribeck", "stiction", 100),
-                                                       ("exact", "stribeck", "stiction", 50)])
+                                                       ("exact", "stribeck", "stiction", 50),
+                                                       ("exact", "sigmoid", "model", 60)])
 def test_paper_2r_matches_bit_exact(integration, kind, rest, count):
     program = compile_observer(load_robot("paper-2r"), config_for(load_robot("paper-2r"), PERIOD, integration=integration, friction_kind=kind, rest_friction=rest, contact_threshold_nm=5.0, collision_threshold_nm=40.0))
     mismatches, info = compare(program, random_steps(program, count, seed=1))
     assert mismatches == 0
     assert info["cycles"][0] <= 2500           # >= 20 kHz at 50 MHz
+
+
+def test_motion_thresholds_match_bit_exact():
+    """Thresholds that follow the motion (c0 + c1·|q̇| + c2·|τ_m| computed by the program) with the
+    sigmoid friction: the engine equals the bit-exact model, and the slopes change the flags."""
+    robot = load_robot("paper-2r")
+    base = config_for(robot, PERIOD, friction_kind="sigmoid", contact_threshold_nm=0.3, collision_threshold_nm=0.6)
+    config = base.with_motion_thresholds([[0.3, 1.0, 0.03], [0.3, 1.0, 0.03]], [[0.6, 2.0, 0.06], [0.6, 2.0, 0.06]])
+    program = compile_observer(robot, config)
+    steps = random_steps(program, 60, seed=5)
+    mismatches, info = compare(program, steps)
+    assert mismatches == 0
+    moving = [out.collision for out, _, _ in model_outputs(program, steps)]
+    fixed = [out.collision for out, _, _ in model_outputs(compile_observer(robot, base), steps)]
+    assert moving != fixed
+    print(f"paper-2r sigmoid + motion thresholds: {info['cycles'][0]} cycles per update")
 
 
 def test_ur5_matches_bit_exact():
@@ -110,7 +127,7 @@ def test_register_write_refused_and_state_unchanged():
                                                       step.velocity_codes).residual_codes
 
 
-@pytest.mark.parametrize("kind,rest", [("paper", "model"), ("stribeck", "stiction")])
+@pytest.mark.parametrize("kind,rest", [("paper", "model"), ("stribeck", "stiction"), ("sigmoid", "model")])
 def test_stop_two_cycles_after_the_crossing(kind, rest):
     """torque_enable falls 2 cycles (40 ns at 50 MHz) after the residual that crosses the collision
     threshold is written, with no CPU in the path (the requirement is 100 cycles, 2 µs)."""

@@ -137,6 +137,16 @@ def test_injection_shapes_and_parsing():
             parse_injection(bad, 6)
 
 
+def test_fixed_replay_runs_the_sigmoid_model(robot, simulated):
+    """--friction sigmoid in the engine: the bit-exact replay against the float observer with the
+    same model, within the compiler's bound."""
+    path, _, _ = simulated
+    result = replay(robot, read_log(path, robot), ObserverConfig.for_robot(robot, friction_kind="sigmoid"),
+                    observer="fixed")
+    assert result.summary["within_bound"] and result.summary["friction_kind"] == "sigmoid"
+    assert 0 < max(result.summary["max_abs_error_vs_float_nm"]) <= max(result.summary["error_bound_nm"])
+
+
 def test_injection_after_the_log_is_refused(tmp_path, robot):
     path, _ = _resting_log(tmp_path, robot, np.full(10, 0.001), np.array([0.1, 0.2]))
     with pytest.raises(ValueError, match="the log lasts"):
@@ -156,8 +166,20 @@ def test_motion_dependent_thresholds(tmp_path, robot, simulated):
     flags = np.abs(result.series["residual_nm"]) > level
     flags[0] = False
     np.testing.assert_array_equal(result.series["collision_flag"], flags)
-    with pytest.raises(ValueError, match="float observer only"):
-        replay(robot, log, config, observer="fixed", motion_thresholds=(0.5 * collision, collision))
+    # the engine computes the same thresholds in its program: its flags are the float comparison's
+    # of its own residual wherever that is clear of the level by the threshold's bound
+    fixed = replay(robot, log, config, observer="fixed", motion_thresholds=(0.5 * collision, collision))
+    assert fixed.summary["within_bound"] and fixed.summary["motion_thresholds"]["collision"] == collision.tolist()
+    level = fixed.series["collision_threshold_nm"]
+    expected = collision[:, 0] + collision[:, 1] * np.abs(fixed.series["qd_est_rad_s"]) \
+        + collision[:, 2] * np.abs(fixed.series["tau_m_nm"])
+    np.testing.assert_allclose(level, expected)
+    residual = np.abs(fixed.series["residual_nm"])
+    margin = np.array(fixed.summary["threshold_error_bound_nm"]) + 1e-9      # the summary's rounding
+    clear = np.abs(residual - level) > margin
+    assert clear.mean() > 0.99 and fixed.series["collision_flag"].any()
+    np.testing.assert_array_equal(fixed.series["collision_flag"][clear], (residual > level)[clear])
+    assert fixed.summary["program_sha256"] != replay(robot, log, config, observer="fixed").summary["program_sha256"]
 
 
 def test_estimated_velocity_is_the_step_mean():

@@ -74,6 +74,12 @@ def test_motion_thresholds_envelope_every_sample_and_sit_below_the_fixed_level(u
     contact, again = read_motion_thresholds(path, 6)
     np.testing.assert_allclose(again, collision)
     np.testing.assert_allclose(contact, result["motion_contact"])
+    # the commented [observer] form, pasted into a robot file, is the same configuration
+    import tomllib
+    pasted = tomllib.loads("\n".join(line[4:] for line in path.read_text().splitlines() if line.startswith("#   ")))
+    assert config.with_options(**{key: tuple(tuple(v) if isinstance(v, list) else v for v in value)
+                                  for key, value in pasted.items()}) \
+        == config.with_motion_thresholds(contact, again)
 
 
 def test_motion_threshold_file_errors(tmp_path):
