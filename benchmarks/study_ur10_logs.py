@@ -2,7 +2,8 @@
 
 Prints the two README tables of "Real logs": (1) max and RMS |r| per joint on the held-back 30 %
 of no_torque.csv and ur-static.csv with the URDF's nominal model (no friction) and with the
-friction identified on the other 70 % (``jointguard identify``), with and without the armature;
+friction identified on the other 70 % (``jointguard identify``), with and without the armature
+(and a payload);
 (2) ``host_tools.log_study.detection_study``: false alarms and detection delays of ± test-torque
 steps on the held-back parts for nominal / identified friction with fixed / motion-dependent
 thresholds calibrated on the fit parts.  Run: ``python benchmarks/study_ur10_logs.py [gain]``
@@ -36,14 +37,17 @@ def main(gain: float = 10.0) -> None:
     plain = identify(robot, logs, config, friction_kind="paper")
     armature = identify(robot, logs, config, friction_kind="paper", armature=True)
     stribeck = identify(robot, logs, config, friction_kind="stribeck")
+    payload = identify(robot, logs, config, friction_kind="paper", armature=True, payload=True)
     rows = [("URDF nominal, no friction", plain.validation["nominal"]),
             ("identified paper friction", plain.validation["identified"]),
             ("identified Stribeck friction", stribeck.validation["identified"]),
-            ("identified paper friction + armature", armature.validation["identified"])]
+            ("identified paper friction + armature", armature.validation["identified"]),
+            ("identified paper friction + armature + payload", payload.validation["identified"])]
     for name, stats in rows:
         print(f"| {name} | " + " | ".join(f"{m:.2f} / {r:.2f}" for m, r in zip(stats["max_nm"], stats["rms_nm"]))
               + " |")
     print("identified armature n²·J (kg·m²):", [round(float(a), 3) for a in armature.armature_kgm2])
+    print(f"identified payload (point mass at the last link's origin): {payload.payload_kg:.3f} kg")
     print(f"\nsteps of ± {STEPS_NM} N·m every 1 s on the held-back parts, 0.5 s to detect")
     print("| set-up | false alarms | median delay j1…j6 (ms) | missed j1…j6 (of 28) |")
     print("|---|---|---|---|")

@@ -1,7 +1,7 @@
 """Friction identification from collision-free logs (``jointguard identify``).
 
 Owns the least-squares fit of per-joint friction parameters (and optionally the reflected rotor
-inertia, "armature") from recorded trajectories, its cross-validation on a held-back part of the
+inertia, "armature", and a payload's mass) from recorded trajectories, its cross-validation on a held-back part of the
 logs, and writing the identified robot file.  It holds no observer arithmetic (it runs
 ``sim.observer`` through ``host_tools.replay``) and no friction formula (``sim.friction``
 evaluates the basis functions).
@@ -33,6 +33,15 @@ fit repeated (a small active-set loop).  Per kind:
   logs, it doubled the held-back RMS residual).
 * ``sigmoid``: θ = (A, b) for each steepness α of a grid, φ = 0; the best fit wins.
 
+Payload (``payload=True``): a point mass m >= 0 at a given point of the last link (its frame;
+``sim.robot_frames.with_payload``).  p and Cᵀq̇ − g are linear in m, and so is the frictionless
+observer's residual over the same log: ``r(m) = r(0) + m·(r(1 kg) − r(0)) ≈ −L_λ[τ_f]`` with
+the true mass, so ``r(1 kg) − r(0)`` (two replays) is one more column, common to all joints: the shapes
+are chosen per joint with a per-joint mass column, then all joints' coefficients and the one
+mass are fitted together (the same non-negative least squares).  The payload's own inertia
+about its centre is neglected (a point mass); its centre is an input, not fitted (with the
+mass it would make the problem nonlinear).
+
 Samples where the joint was at rest (|q̇| inside the zero band) within the last 3/λ are left
 out of the sliding fit: at rest the friction is the unknown holding torque, which no velocity
 function describes.
@@ -55,6 +64,7 @@ import numpy as np
 from jointguard.sim.dynamics import Dynamics
 from jointguard.sim.friction import FRICTION_KINDS, FrictionModel
 from jointguard.sim.observer import lag_weights
+from jointguard.sim.robot_frames import with_payload
 from jointguard.sim.robot_model import FrictionParams
 
 from .logs import JointLog
@@ -87,6 +97,8 @@ class IdentificationResult:
     fit_samples, validation_samples : rows used per joint for the sliding fit / held back.
     validation : {"nominal": {...}, "identified": {...}}: per model, max and RMS |r| (N·m) per
         joint on the held-back rows, and the same on the fit rows ("fit_max_nm", "fit_rms_nm").
+    payload_kg : the identified payload mass (kg), or None (not fitted); payload_com_m : its
+        point (m, the last link's frame).
     """
 
     robot: object
@@ -97,11 +109,15 @@ class IdentificationResult:
     fit_samples: list
     validation_samples: int
     validation: dict
+    payload_kg: float | None = None
+    payload_com_m: tuple = (0.0, 0.0, 0.0)
 
     def summary(self) -> dict:
         return {"robot": self.robot.name, "friction_kind": self.friction_kind, "gain_per_s": self.gain_per_s,
                 "friction": [{k: round(v, 6) for k, v in vars(f).items()} for f in self.friction],
                 "armature_kgm2": None if self.armature_kgm2 is None else self.armature_kgm2.round(6).tolist(),
+                "payload_kg": None if self.payload_kg is None else round(self.payload_kg, 6),
+                "payload_com_m": list(self.payload_com_m),
                 "fit_samples_per_joint": self.fit_samples, "validation_samples": self.validation_samples,
                 "validation": self.validation}
 
@@ -170,9 +186,12 @@ class _Segment:
     sliding: np.ndarray      # (m, n) bool: no rest within the memory
     armature: np.ndarray     # (m, n) L[Δq̇/Δt]
     rest_load_nm: np.ndarray  # (n,) largest |τ_m − g| at rest (0 without rest samples)
+    payload: np.ndarray | None = None   # (m, n) r(1 kg) − r(0): the payload mass's column
 
 
-def _segment(robot, dynamics, log: JointLog, config, gain: float) -> _Segment:
+def _segment(robot, dynamics, log: JointLog, config, gain: float, unit_payload=None) -> _Segment:
+    """The fit data of one log; ``unit_payload``: (robot, dynamics) with 1 kg of payload, for the
+    payload column."""
     frictionless = config.with_options(friction_compensation="none", gain_per_s=(gain,) * robot.n_dof)
     result = replay(robot, log, frictionless, dynamics=dynamics)
     series = result.series
@@ -198,27 +217,45 @@ def _segment(robot, dynamics, log: JointLog, config, gain: float) -> _Segment:
         for k in rows:
             load = np.abs(series["tau_m_nm"][k] - dynamics.gravity(log.position_rad[k]))
             rest_load = np.where(at_rest[k], np.maximum(rest_load, load), rest_load)
-    return _Segment(-series["residual_nm"], velocity, point, old, new, sliding, armature, rest_load)
+    payload = None
+    if unit_payload is not None:
+        loaded = replay(unit_payload[0], log, frictionless, dynamics=unit_payload[1]).series["residual_nm"]
+        payload = loaded - series["residual_nm"]
+    return _Segment(-series["residual_nm"], velocity, point, old, new, sliding, armature, rest_load, payload)
+
+
+def _columns(kind: str, segments, band: np.ndarray, shape, with_armature: bool) -> list:
+    """Per segment, the lag of every basis column of every joint at once: (m, n, p), then the
+    armature and the payload columns where fitted."""
+    lagged = []
+    for seg in segments:
+        basis = np.stack([_interval_mean(phi, seg.point) for phi in _basis(kind, seg.velocity, band, shape)], -1)
+        columns = _lag(basis, seg.old[:, :, None], seg.new[:, :, None])
+        if with_armature:
+            columns = np.concatenate([columns, seg.armature[:, :, None]], axis=-1)
+        if seg.payload is not None:
+            columns = np.concatenate([columns, seg.payload[:, :, None]], axis=-1)
+        lagged.append(columns)
+    return lagged
+
+
+def _joint_rows(lagged, segments, j: int):
+    """(regressor, target) of joint ``j``'s sliding samples."""
+    a = np.vstack([cols[seg.sliding[:, j], j, :] for cols, seg in zip(lagged, segments)])
+    b = np.concatenate([seg.target[seg.sliding[:, j], j] for seg in segments])
+    return a, b
 
 
 def _fit(kind: str, segments, band: np.ndarray, with_armature: bool) -> list:
     """Per joint, the best (coefficients, shape parameter, sum of squares, samples), or None
-    with too few sliding samples."""
+    with too few sliding samples (a payload column, if any, is fitted per joint here)."""
     shapes = {"paper": (None,), "stribeck": STRIBECK_VELOCITIES_RAD_S, "sigmoid": SIGMOID_STEEPNESSES_S_RAD}[kind]
     n = band.shape[0]
     best = [None] * n
     for shape in shapes:
-        # the lag of every basis column of every joint at once: (m, n, p)
-        lagged = []
-        for seg in segments:
-            basis = np.stack([_interval_mean(phi, seg.point) for phi in _basis(kind, seg.velocity, band, shape)], -1)
-            columns = _lag(basis, seg.old[:, :, None], seg.new[:, :, None])
-            if with_armature:
-                columns = np.concatenate([columns, seg.armature[:, :, None]], axis=-1)
-            lagged.append(columns)
+        lagged = _columns(kind, segments, band, shape, with_armature)
         for j in range(n):
-            a = np.vstack([cols[seg.sliding[:, j], j, :] for cols, seg in zip(lagged, segments)])
-            b = np.concatenate([seg.target[seg.sliding[:, j], j] for seg in segments])
+            a, b = _joint_rows(lagged, segments, j)
             if a.shape[0] < a.shape[1] + 2:
                 continue
             x = nonnegative_lstsq(a, b)
@@ -226,6 +263,25 @@ def _fit(kind: str, segments, band: np.ndarray, with_armature: bool) -> list:
             if best[j] is None or ss < best[j][2]:
                 best[j] = (x, shape, ss, int(a.shape[0]))
     return best
+
+
+def _fit_payload(kind: str, segments, band: np.ndarray, with_armature: bool, fits: list) -> tuple[list, float]:
+    """All joints' coefficients and the one payload mass together, at each joint's shape of
+    ``fits``: (per joint coefficients without the mass, the mass in kg)."""
+    blocks, targets, sizes = [], [], [len(fit[0]) - 1 for fit in fits]
+    total = sum(sizes) + 1
+    start = 0
+    for j, fit in enumerate(fits):
+        a, b = _joint_rows(_columns(kind, segments, band, fit[1], with_armature), segments, j)
+        block = np.zeros((a.shape[0], total))
+        block[:, start:start + sizes[j]] = a[:, :-1]
+        block[:, -1] = a[:, -1]
+        blocks.append(block)
+        targets.append(b)
+        start += sizes[j]
+    x = nonnegative_lstsq(np.vstack(blocks), np.concatenate(targets))
+    bounds = np.cumsum([0] + sizes)
+    return [x[bounds[j]:bounds[j + 1]] for j in range(len(fits))], float(x[-1])
 
 
 def _params(kind: str, base: FrictionParams, x: np.ndarray, shape, rest_load: float) -> FrictionParams:
@@ -261,13 +317,15 @@ def split_log(log: JointLog, holdout: float = DEFAULT_HOLDOUT) -> tuple[JointLog
 
 
 def identify(robot, logs, config, *, friction_kind: str | None = None, armature: bool = False,
-             holdout: float = DEFAULT_HOLDOUT, gain_per_s: float | None = None) -> IdentificationResult:
+             holdout: float = DEFAULT_HOLDOUT, gain_per_s: float | None = None, payload: bool = False,
+             payload_com_m=(0.0, 0.0, 0.0)) -> IdentificationResult:
     """Identify per-joint friction of ``friction_kind`` (default ``config.friction_kind``) from
     collision-free ``logs`` (``JointLog``), cross-validated (module docstring).
 
     ``config`` (``ObserverConfig``) gives the observer's other settings; λ is ``gain_per_s``
     (default the config's gain of joint 1).  ``holdout``: share of each log's rows held back
-    (0 < holdout < 1)."""
+    (0 < holdout < 1).  ``payload``: also the mass of a point payload at ``payload_com_m`` (m,
+    the last link's frame) that the robot's model lacks."""
     kind = friction_kind or config.friction_kind
     if kind not in FRICTION_KINDS:
         raise ValueError(f"friction kind {kind!r}; expected one of {', '.join(FRICTION_KINDS)}")
@@ -288,17 +346,28 @@ def identify(robot, logs, config, *, friction_kind: str | None = None, armature:
         held_logs.append(held)
     dynamics = Dynamics(robot)
     band = np.array([f.zero_velocity_band_rad_s for f in config.friction])
-    segments = [_segment(robot, dynamics, log, config, gain) for log in fit_logs]
+    com = np.asarray(payload_com_m, dtype=float)
+    if com.shape != (3,) or not np.all(np.isfinite(com)):
+        raise ValueError(f"payload_com_m = {np.asarray(payload_com_m).tolist()}; expected [x, y, z] m (finite)")
+    unit_payload = None
+    if payload:
+        loaded = with_payload(robot, 1.0, com)
+        unit_payload = (loaded, Dynamics(loaded))
+    segments = [_segment(robot, dynamics, log, config, gain, unit_payload) for log in fit_logs]
     rest_load = np.max([seg.rest_load_nm for seg in segments], axis=0)
     friction, samples, arm = [], [], np.zeros(n)
     fits = _fit(kind, segments, band, armature)
     for j in range(n):
-        best = fits[j]
-        if best is None:
+        if fits[j] is None:
             raise ValueError(f"joint {j + 1}: too few moving samples in the fit part of the logs to identify "
                              f"its friction (|q̇| above the zero band {band[j]:g} rad/s for longer than "
                              f"{_REST_MEMORY_TIME_CONSTANTS:g}/λ)")
-        x, shape, _, count = best
+    mass = None
+    if payload:
+        coefficients, mass = _fit_payload(kind, segments, band, armature, fits)
+        fits = [(x, shape, ss, count) for x, (_, shape, ss, count) in zip(coefficients, fits)]
+    for j in range(n):
+        x, shape, _, count = fits[j]
         friction.append(_params(kind, config.friction[j], x, shape, float(rest_load[j])))
         samples.append(count)
         if armature:
@@ -310,6 +379,8 @@ def identify(robot, logs, config, *, friction_kind: str | None = None, armature:
             changes["rotor_inertia_kgm2"] = joint.rotor_inertia_kgm2 + arm[j] / joint.gear_ratio ** 2
         joints.append(replace(joint, **changes))
     identified = replace(robot, joints=tuple(joints))
+    if mass is not None:
+        identified = with_payload(identified, mass, com)
     nominal_config = config.with_options(gain_per_s=(gain,) * n)
     identified_config = nominal_config.with_options(friction_kind=kind, friction=tuple(friction))
     validation = {}
@@ -321,7 +392,8 @@ def identify(robot, logs, config, *, friction_kind: str | None = None, armature:
                             "fit_max_nm": fit["max_nm"], "fit_rms_nm": fit["rms_nm"]}
     validation["nominal"]["friction_kind"] = config.friction_kind
     return IdentificationResult(identified, kind, tuple(friction), arm if armature else None, gain, samples,
-                                int(sum(log.samples for log in held_logs)), validation)
+                                int(sum(log.samples for log in held_logs)), validation, mass,
+                                tuple(float(c) for c in com))
 
 
 # ----------------------------------------------------------------- robot file
@@ -360,7 +432,8 @@ def _is_table_array(value) -> bool:
 
 def write_robot_file(source_path, result: IdentificationResult, out_path, note: str = "") -> Path:
     """The robot file ``source_path`` (TOML) with each joint's ``[joint.friction]`` (and, with an
-    armature fit, ``rotor_inertia_kgm2``) replaced by the identified values and
+    armature fit, ``rotor_inertia_kgm2``; with a payload fit, ``[payload]`` mass_kg grown by the
+    identified mass) replaced by the identified values and
     ``[observer] friction_kind`` set; a relative ``[robot] file`` is rewritten to stay valid from
     ``out_path``.  Comments of the source are not kept; ``note`` heads the file."""
     source = Path(source_path)
@@ -374,6 +447,14 @@ def write_robot_file(source_path, result: IdentificationResult, out_path, note: 
         row["friction"] = {k: float(v) for k, v in vars(joint.friction).items()}
         if result.armature_kgm2 is not None:
             row["rotor_inertia_kgm2"] = float(joint.rotor_inertia_kgm2)
+    if result.payload_kg is not None:
+        # the fit adds to what the source's model had: its [payload] at the same point, if any
+        before = data.get("payload", {"mass_kg": 0.0, "com_m": list(result.payload_com_m)})
+        if not np.allclose(before.get("com_m", [0.0, 0.0, 0.0]), result.payload_com_m):
+            raise ValueError(f"robot file '{source}': [payload] com_m = {before.get('com_m')}; the payload was fitted "
+                             f"at {list(result.payload_com_m)} m (a point mass: fit it at the same point)")
+        data["payload"] = {"mass_kg": float(before["mass_kg"]) + result.payload_kg,
+                           "com_m": [float(c) for c in result.payload_com_m]}
     observer = data.setdefault("observer", {})
     observer["friction_kind"] = result.friction_kind
     lines = [f"# {line}" if line else "#" for line in note.splitlines()]

@@ -226,6 +226,9 @@ def _parser() -> argparse.ArgumentParser:
     ident.add_argument("--columns", default=None, help="column map: 'ur10-ext-observer' or a TOML file")
     _add_observer_options(ident, thresholds=False)
     ident.add_argument("--armature", action="store_true", help="also fit each joint's reflected rotor inertia")
+    ident.add_argument("--payload", action="store_true", help="also fit a point payload's mass on the last link")
+    ident.add_argument("--payload-com", default="0,0,0", metavar="X,Y,Z",
+                       help="the payload's point in the last link's frame (m; default its origin)")
     ident.add_argument("--holdout", type=float, default=0.3, help="share of each log (its end) held back")
     ident.add_argument("--out", default=None, help="write the identified robot file (TOML)")
     ident.add_argument("--json", action="store_true")

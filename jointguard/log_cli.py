@@ -67,16 +67,24 @@ def cmd_identify(args) -> int:
     """``jointguard identify``: friction from collision-free logs (``host_tools.identify``)."""
     from jointguard.cli import _load_robot
     from jointguard.host_tools.identify import identify, write_robot_file
+    try:
+        com = [float(x) for x in args.payload_com.split(",")]
+    except ValueError:
+        com = None
+    if com is None or len(com) != 3:
+        raise ValueError(f"--payload-com {args.payload_com!r}; expected X,Y,Z in m (the last link's frame)")
     robot = _load_robot(args.robot)
     logs = _read_logs(args.log, robot, args.columns)
     config = _config(args, robot)
     result = identify(robot, logs, config, friction_kind=args.friction, armature=args.armature,
-                      holdout=args.holdout)
+                      holdout=args.holdout, payload=args.payload, payload_com_m=com)
     written = None
     if args.out:
         source = _robot_file(args.robot)
         note = (f"Identified by `jointguard identify` ({result.friction_kind} friction"
-                f"{', armature' if args.armature else ''}, λ = {result.gain_per_s:g} 1/s) from "
+                f"{', armature' if args.armature else ''}"
+                f"{f', payload {result.payload_kg:.4g} kg' if result.payload_kg is not None else ''}, "
+                f"λ = {result.gain_per_s:g} 1/s) from "
                 f"{', '.join(log.path for log in logs)}, the last {args.holdout:.0%} of each held back.\n"
                 "Held-back max |r| per joint (N·m): nominal "
                 f"{result.validation['nominal']['max_nm']}, identified {result.validation['identified']['max_nm']}.\n"
@@ -91,6 +99,8 @@ def cmd_identify(args) -> int:
         values = {k: round(v, 4) for k, v in vars(friction).items()}
         arm = "" if result.armature_kgm2 is None else f" armature_kgm2={result.armature_kgm2[j]:.4f}"
         print(f"joint {j + 1}: {values}{arm}")
+    if result.payload_kg is not None:
+        print(f"payload: {result.payload_kg:.4f} kg at {list(result.payload_com_m)} m (last link's frame)")
     print("\n".join(_table(result.validation, robot.n_dof)))
     if written:
         print(f"wrote {written}")

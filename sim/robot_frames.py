@@ -3,8 +3,9 @@
 Owns the elementary rotations, URDF roll-pitch-yaw, homogeneous transforms, and the two
 operations on link inertias that the readers need when they move a body between frames:
 re-expressing an :class:`~jointguard.sim.robot.Inertial` given in a child frame in its parent
-frame, and lumping two bodies into one (parallel-axis theorem).  The DH reader
-(``sim.robot_dh``) and the URDF reader (``sim.robot_urdf``) use it.  It must not read files,
+frame, and lumping two bodies into one (parallel-axis theorem), which also puts a payload on an
+arm's last link (:func:`with_payload`).  The DH reader (``sim.robot_dh``), the URDF reader
+(``sim.robot_urdf``) and the robot files' ``[payload]`` (``sim.robot_toml``) use it.  It must not read files,
 validate descriptions (``sim.robot``) or compute dynamics (``sim.dynamics``).
 
 Angles in rad, lengths in m, masses in kg, inertias in kg·m².  A transform ``parent_from_child``
@@ -17,9 +18,11 @@ import math
 
 import numpy as np
 
-from .robot_model import Inertial
+from dataclasses import replace
 
-__all__ = ["rot_x", "rot_z", "rpy_rotation", "transform", "inertial_in_parent", "lumped_inertial"]
+from .robot_model import Inertial, RobotDescriptionError
+
+__all__ = ["rot_x", "rot_z", "rpy_rotation", "transform", "inertial_in_parent", "lumped_inertial", "with_payload"]
 
 
 def rot_x(a: float) -> np.ndarray:
@@ -72,3 +75,17 @@ def lumped_inertial(a: Inertial, b: Inertial) -> Inertial:
 
     return Inertial(mass, com, shifted(a) + shifted(b))
 
+
+def with_payload(robot, mass_kg: float, com_m):
+    """``robot`` (``sim.robot.Robot``) with a point-mass payload of ``mass_kg`` (kg, >= 0) at
+    ``com_m`` (m, in the last link's frame, the frame its inertia is given in) lumped into the
+    last link; its momentum and gravity terms are linear in ``mass_kg``."""
+    mass = float(mass_kg)
+    com = np.asarray(com_m, dtype=float)
+    if not (math.isfinite(mass) and mass >= 0) or com.shape != (3,) or not np.all(np.isfinite(com)):
+        raise RobotDescriptionError(f"payload mass {mass_kg!r} kg at {np.asarray(com_m).tolist()} m; expected a "
+                                    "finite mass >= 0 at a finite point [x, y, z]")
+    last = robot.joints[-1]
+    link = lumped_inertial(replace(last.link, com_m=np.asarray(last.link.com_m, dtype=float)),
+                           Inertial(mass, com, np.zeros((3, 3))))
+    return replace(robot, joints=robot.joints[:-1] + (replace(last, link=link),))

@@ -2,15 +2,16 @@
 
 Owns reading a TOML robot file: the ``[robot]`` head, the ``[[joint]]`` tables (DH rows or the
 drive fields of a URDF's movable joints), ``[joint.link]`` inertias, ``[joint.friction]``,
-``[joint.encoder]``, ``[joint.current_sensor]``, ``[contact_points]`` and ``[observer]``, and
-turning them into the arguments of the DH reader (``sim.robot_dh``) or the URDF reader
-(``sim.robot_urdf``).  It must not build frames itself, hold defaults of the observer
+``[joint.encoder]``, ``[joint.current_sensor]``, ``[contact_points]``, ``[payload]`` and
+``[observer]``, and turning them into the arguments of the DH reader (``sim.robot_dh``) or the
+URDF reader (``sim.robot_urdf``).  It must not build frames itself, hold defaults of the observer
 (``sim.observer_config`` owns them; the ``[observer]`` table is only checked here), or compute
 dynamics.
 """
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import replace
 from pathlib import Path
@@ -20,6 +21,7 @@ import numpy as np
 from .robot_model import (OBSERVER_OPTION_KEYS, CurrentSensor, Encoder, FrictionParams, Inertial, Robot,
                     RobotDescriptionError, checked_observer_options, example_robot_data_dir)
 from .robot_dh import robot_from_dh
+from .robot_frames import with_payload
 from .robot_urdf import robot_from_urdf
 
 __all__ = ["robot_from_toml", "INERTIA_ORDERS"]
@@ -113,6 +115,10 @@ def robot_from_toml(path: str | Path) -> Robot:
     ``ixy``...).  A 6-value tensor that is not physical (a negative principal moment, the
     triangle inequality broken) is reported with the order that was assumed.
 
+    ``[payload]`` (optional): ``mass_kg`` and ``com_m`` (the last link's frame, default its
+    origin), a point mass added to the last link (``sim.robot_frames.with_payload``;
+    ``jointguard identify --payload`` writes it).
+
     ``[observer]`` may give ``gain_per_s`` (1/s), ``contact_threshold_nm`` and
     ``collision_threshold_nm`` (N·m per joint, both or neither), ``calibration`` (accepted, not
     read), and any of :data:`~jointguard.sim.robot.OBSERVER_OPTION_KEYS`:
@@ -173,7 +179,8 @@ def robot_from_toml(path: str | Path) -> Robot:
                 dh["inertial"] = _inertial_from_table(row["link"], f"{where} link")
                 dh.update(_drive_fields(row, where))
                 dh_rows.append(dh)
-            return robot_from_dh(name, dh_rows, "standard" if kind == "dh" else "modified", **robot_kw)
+            robot = robot_from_dh(name, dh_rows, "standard" if kind == "dh" else "modified", **robot_kw)
+            return _apply_payload_table(robot, data.get("payload"), path)
         if kind == "urdf":
             file = head.get("file")
             if not file:
@@ -185,8 +192,25 @@ def robot_from_toml(path: str | Path) -> Robot:
             drives = [_drive_fields(row, f"robot file '{path}': joint {i + 1}") for i, row in enumerate(rows)]
             robot_kw.pop("source")
             robot = robot_from_urdf(urdf_path, name=name, tip_link=head.get("tip_link"), drives=drives, **robot_kw)
-            return replace(robot, source=f"{path} ({urdf_path.name})")
+            robot = replace(robot, source=f"{path} ({urdf_path.name})")
+            return _apply_payload_table(robot, data.get("payload"), path)
     except TypeError as exc:
         raise RobotDescriptionError(f"robot file '{path}': {exc}") from None
     raise RobotDescriptionError(f"robot file '{path}': kind '{kind}'; expected dh, mdh or urdf")
+
+
+def _apply_payload_table(robot, table, path):
+    """``robot`` with the ``[payload]`` table's point mass on its last link (none: unchanged)."""
+    if table is None:
+        return robot
+    expected = ("expected mass_kg (kg, >= 0) and optionally com_m ([x, y, z] m in the last link's frame, "
+                "default its origin)")
+    if not isinstance(table, dict) or "mass_kg" not in table or set(table) - {"mass_kg", "com_m"}:
+        raise RobotDescriptionError(f"robot file '{path}': [payload] = {table!r}; {expected}")
+    mass, com = table["mass_kg"], table.get("com_m", [0.0, 0.0, 0.0])
+    numbers = [mass, *com] if isinstance(com, list) and len(com) == 3 else None
+    if numbers is None or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                                  for x in numbers) or mass < 0:
+        raise RobotDescriptionError(f"robot file '{path}': [payload] mass_kg = {mass!r}, com_m = {com!r}; {expected}")
+    return with_payload(robot, float(mass), np.asarray(com, dtype=float))
 

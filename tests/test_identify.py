@@ -126,3 +126,47 @@ def test_nonnegative_lstsq_drops_negative_coefficients():
     x = nonnegative_lstsq(a, np.array([1.0, -1.0, 0.0]))
     assert np.all(x >= 0) and x[1] == 0.0
     assert x[0] == pytest.approx(0.5)
+
+
+def test_recovers_a_payload_the_model_lacks(tmp_path, robot):
+    """A point payload on the last link that the robot file does not know (issue 15,
+    ``--payload``): its mass and the friction come back together; the robot and the written
+    robot file carry it, and the held-back residual drops."""
+    truth = [FrictionParams(coulomb_nm=1.2, viscous_nm_s_rad=0.8, zero_velocity_band_rad_s=1e-3),
+             FrictionParams(coulomb_nm=0.6, viscous_nm_s_rad=1.1, zero_velocity_band_rad_s=1e-3)]
+    com = np.array([0.05, 0.02, 0.0])
+    from jointguard.sim.robot_frames import with_payload
+    loaded = with_payload(robot, 0.8, com)
+    assert loaded.joints[-1].link.mass_kg == pytest.approx(robot.joints[-1].link.mass_kg + 0.8)
+    log = _synthetic_log(tmp_path, loaded, FrictionModel.from_params(truth, "paper"))
+    config = ObserverConfig.for_robot(robot, gain_per_s=30.0, friction_kind="paper", rest_friction="model")
+    result = identify(robot, [log], config, friction_kind="paper", payload=True, payload_com_m=com)
+    assert result.payload_kg == pytest.approx(0.8, rel=0.02)
+    for fitted, true in zip(result.friction, truth):
+        assert fitted.coulomb_nm == pytest.approx(true.coulomb_nm, rel=0.03, abs=0.02)
+        assert fitted.viscous_nm_s_rad == pytest.approx(true.viscous_nm_s_rad, rel=0.03, abs=0.02)
+    assert result.robot.joints[-1].link.mass_kg == pytest.approx(robot.joints[-1].link.mass_kg + result.payload_kg)
+    without = identify(robot, [log], config, friction_kind="paper")
+    held, unloaded = result.validation["identified"]["rms_nm"], without.validation["identified"]["rms_nm"]
+    assert all(a < 0.2 * b for a, b in zip(held, unloaded)), (held, unloaded)
+    # the written robot file's [payload] loads as the identified robot
+    from importlib import resources
+    source = Path(str(resources.files("jointguard.sim.robots") / "paper-2r.toml"))
+    out = write_robot_file(source, result, tmp_path / "identified.toml")
+    table = tomllib.loads(out.read_text())["payload"]
+    assert table["mass_kg"] == pytest.approx(result.payload_kg) and table["com_m"] == pytest.approx(com.tolist())
+    again = load_robot(out)
+    np.testing.assert_allclose(again.joints[-1].link.inertia_kgm2, result.robot.joints[-1].link.inertia_kgm2)
+    np.testing.assert_allclose(again.joints[-1].link.com_m, result.robot.joints[-1].link.com_m)
+
+
+def test_bad_payload_table_is_refused(tmp_path):
+    from importlib import resources
+    from jointguard.sim.robot import RobotDescriptionError
+    text = (resources.files("jointguard.sim.robots") / "paper-2r.toml").read_text()
+    for table, message in (("[payload]\nmass_kg = -1.0\n", "mass_kg = -1.0"),
+                           ("[payload]\nmass = 1.0\n", "expected mass_kg")):
+        path = tmp_path / "arm.toml"
+        path.write_text(text + "\n" + table)
+        with pytest.raises(RobotDescriptionError, match=message):
+            load_robot(path)

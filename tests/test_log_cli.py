@@ -4,6 +4,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from jointguard.cli import main
 from jointguard.sim.robot import load_robot
@@ -51,13 +52,21 @@ def test_bad_log_exits_2_with_one_line(tmp_path, capsys):
 def test_identify_writes_a_loadable_robot_file(tmp_path, capsys):
     out = tmp_path / "ur10-identified.toml"
     code = main(["identify", *UR10_ARGS, "--log", str(UR10 / "no_torque.csv"), str(UR10 / "ur-static.csv"),
-                 "--gain", "10", "--friction", "paper", "--out", str(out)])
+                 "--gain", "10", "--friction", "paper", "--payload", "--out", str(out)])
     assert code == 0
     text = capsys.readouterr().out
-    assert "identified rms" in text and f"wrote {out}" in text
+    assert "identified rms" in text and f"wrote {out}" in text and "payload: " in text
     robot = load_robot(out)
     assert robot.joints[0].friction.coulomb_nm > 5
     assert robot.observer_options.get("friction_kind") == "paper"
+    # the payload fit (a point mass at the last link's origin) is in the file and in the model
+    import tomllib
+    payload = tomllib.loads(out.read_text())["payload"]
+    assert payload["mass_kg"] >= 0 and payload["com_m"] == [0.0, 0.0, 0.0]
+    nominal = load_robot(UR10 / "ur10.toml")
+    assert robot.joints[-1].link.mass_kg == pytest.approx(nominal.joints[-1].link.mass_kg + payload["mass_kg"])
+    assert main(["identify", *UR10_ARGS, "--log", str(UR10 / "none.csv"), "--payload-com", "1,2"]) == 2
+    assert "--payload-com '1,2'; expected X,Y,Z in m" in capsys.readouterr().err
 
 
 def test_calibrate_from_logs_with_motion_thresholds(tmp_path, capsys):
