@@ -426,7 +426,10 @@ class ObserverEmitter:
         """A·(σ(α(q̇ + φ)) − σ(αφ)) (Gaz et al.; the compiler's docstring: the logistic), with A,
         α, φ of ``fr`` (compile-time constants)."""
         b, plan = self.b, self.sigmoid_plan
-        lsb = lambda v: math.ldexp(1.0, -v.fmt.frac_bits)      # noqa: E731 - one full LSB per rounding
+
+        def lsb(v):             # one full LSB per rounding: its own and any operand rescaling
+            return 2 * _rounding(v)
+
         amplitude, alpha, offset = fr.sigmoid_amplitude_nm, fr.sigmoid_steepness_s_rad, fr.sigmoid_offset_rad_s
         x = b.mul(qd, b.const(alpha, f"sigmoid α[{i}]", "s/rad"), f"α·q̇[{i}]", "")
         if offset != 0.0:
@@ -441,8 +444,12 @@ class ObserverEmitter:
         # ε = 1 − d·r at the seed: the quadratic g(e) = 1 − (1 + e)(c0 + c1·e) over the fixed e's
         # range (ends and vertex), plus the roundings of the seed and of d
         e_lo, e_hi = e.low - e.error, e.high + e.error
-        g = lambda t: 1.0 - (1.0 + t) * (c0.code * c0.fmt.lsb + c1.code * c1.fmt.lsb * t)   # noqa: E731
-        vertex = -(c0.code * c0.fmt.lsb + c1.code * c1.fmt.lsb) / (2 * c1.code * c1.fmt.lsb)
+        c0_value, c1_value = c0.code * c0.fmt.lsb, c1.code * c1.fmt.lsb
+
+        def g(t):
+            return 1.0 - (1.0 + t) * (c0_value + c1_value * t)
+
+        vertex = -(c0_value + c1_value) / (2 * c1_value)
         ends = [e_lo, e_hi] + ([vertex] if e_lo < vertex < e_hi else [])
         d_max = d.mag
         eps = max(abs(g(t)) for t in ends) + lsb(d) + d_max * (lsb(r) + lsb(seed_product))

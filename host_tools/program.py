@@ -158,8 +158,8 @@ class ObserverProgram:
         joint, ``logistic_error_bound``: the range analysis's bound on |σ̃ − σ| for |x| with the
         input errors; empty unless "sigmoid".
     threshold_error_bound_nm : per joint, bound on |threshold_fixed − threshold_exact| (N·m) of
-        the motion-dependent thresholds (the larger of the two levels; the register's rounding
-        of the configured c0 for fixed levels, 0 if it is exact).
+        the motion-dependent thresholds (the larger of the two levels); 0 for fixed levels (the
+        comparison is with the register itself).
     """
 
     robot_name: str

@@ -183,6 +183,18 @@ def test_long_run(name, contact_nm, collision_nm, updates, seed):
     assert mismatches == 0
 
 
+@pytest.mark.slow
+def test_long_run_sigmoid_and_motion_thresholds():
+    """The sigmoid friction with thresholds that follow the motion, 3,000 random updates with
+    register writes and strobes: 0 mismatches."""
+    robot = load_robot("paper-2r")
+    config = config_for(robot, PERIOD, friction_kind="sigmoid", contact_threshold_nm=0.3, collision_threshold_nm=0.6)
+    config = config.with_motion_thresholds([[0.3, 1.0, 0.03], [0.3, 1.0, 0.03]], [[0.6, 2.0, 0.06], [0.6, 2.0, 0.06]])
+    program = compile_observer(robot, config)
+    mismatches, _ = compare(program, random_steps(program, 3000, seed=21))
+    assert mismatches == 0
+
+
 @pytest.mark.parametrize("name,count", [("paper-2r", 30), ("ur5", 4)])
 def test_gravity_outputs_match_bit_exact(name, count):
     """The engine's ``gravity`` outputs equal the bit-exact model's at ``done``."""
