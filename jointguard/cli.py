@@ -270,6 +270,8 @@ def _parser() -> argparse.ArgumentParser:
     add_bus_load_parser(bus_sub)
     add_emulate_parser(sub)
     add_protocol_parser(sub)
+    from jointguard.campaign_cli import add_campaign_parser
+    add_campaign_parser(sub)
     from jointguard.daemon.cli import add_ctl_parser, add_daemon_parser
     add_daemon_parser(sub)
     add_ctl_parser(sub)

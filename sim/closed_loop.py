@@ -104,15 +104,22 @@ class ClosedLoop:
     testbench can drive it too (``jointguard.host_tools.loop_observers``).
     """
 
-    def __init__(self, settings: SimulationSettings, record_analog: bool = False, open_ended: bool = False):
+    def __init__(self, settings: SimulationSettings, record_analog: bool = False, open_ended: bool = False,
+                 scenario=None):
         self.settings = settings
         #: With ``open_ended`` the run has no end of its own (:attr:`done` stays False and the
         #: columns grow): a loop driven from outside, e.g. the emulator on a CAN bus, stops it.
         self.open_ended = open_ended
         robot = self.robot = settings.robot
         dynamics = self.dynamics = Dynamics(robot)
-        scenario = self.scenario = build_scenario(settings.scenario, robot, dynamics, seed=settings.seed,
-                                                  duration_s=settings.duration_s)
+        # ``scenario``: a prebuilt ``sim.scenarios.Scenario`` (the campaigns' drawn runs) instead
+        # of the catalogue's ``settings.scenario``
+        if scenario is None:
+            scenario = build_scenario(settings.scenario, robot, dynamics, seed=settings.seed,
+                                      duration_s=settings.duration_s)
+        self.scenario = scenario
+        # faults at the sensors' outputs (``sim.batch_faults``), applied to every sample
+        self._sensor_faults = tuple(f for f in scenario.faults if hasattr(f, "corrupt"))
         duration = settings.duration_s or scenario.default_duration_s
         period = self.period = settings.control_period_s
         self.substeps = int(round(period / settings.plant.step_s))
@@ -174,6 +181,8 @@ class ClosedLoop:
     def sample(self):
         """(current ADC codes, encoder counts, edge-timed velocity rad/s) at this tick."""
         codes, counts = self.sensors.read()
+        for fault in self._sensor_faults:
+            codes, counts = fault.corrupt(self.k * self.period, codes, counts)
         self._codes = codes
         if self.record_analog:
             self.hall_v.append(self.sensors.hall.voltage_v.copy())
@@ -230,14 +239,16 @@ class ClosedLoop:
         return SimulationResult(self.settings, columns, summary, units)
 
 
-def simulate(settings: SimulationSettings, *, make_observer=None, make_controller=None) -> SimulationResult:
+def simulate(settings: SimulationSettings, *, make_observer=None, make_controller=None,
+             scenario=None) -> SimulationResult:
     """Run the closed loop and summarise it.
 
     ``make_observer(loop)`` returns the observer (default: the float observer of
     ``settings.observer_config``); ``make_controller(loop, observer)`` returns ``(controller,
     kind)`` or None to keep the float controller.  An observer with a ``run(loop)`` method drives
-    the loop itself (an HDL testbench); otherwise :func:`run_loop` does."""
-    loop = ClosedLoop(settings)
+    the loop itself (an HDL testbench); otherwise :func:`run_loop` does.  ``scenario``: a
+    prebuilt ``Scenario`` instead of the catalogue's ``settings.scenario``."""
+    loop = ClosedLoop(settings, scenario=scenario)
     if make_observer is None:
         observer = MomentumObserver.from_config(settings.robot, loop.dynamics, settings.observer_config)
     else:

@@ -425,6 +425,31 @@ class MomentumObserver:
         zero = np.zeros(self.n)
         self._history_push(e=zero, tm=zero, q=self._q)
 
+    def load_history(self, residual_nm, motor_torque_nm, position_rad) -> None:
+        """Make recorded rows (oldest first, each (m, n): residual N·m with the friction model in
+        the integrand, motor torque N·m, joint angles rad) the history :meth:`diagnose` looks
+        at, the last row the present output: the diagnosis of a run simulated elsewhere (the
+        batch kernel, ``sim.batch``).  Only the newest ``history_s`` are kept."""
+        rows = {"e": np.asarray(residual_nm, float), "tm": np.asarray(motor_torque_nm, float),
+                "q": np.asarray(position_rad, float)}
+        if any(r.ndim != 2 or r.shape[1] != self.n or r.shape[0] != rows["e"].shape[0] or r.shape[0] < 1
+               for r in rows.values()):
+            raise ValueError(f"history rows: shapes {[r.shape for r in rows.values()]}; expected equal (m >= 1, {self.n})")
+        self._clear_state(rows["q"][-1])
+        kept = min(rows["e"].shape[0], self._history_len)
+        for key, row in rows.items():
+            self._hist[key][:kept] = row[-kept:]
+        self._hist_pos = kept % self._history_len
+        self._hist_count = kept
+        last = rows["e"][-1]
+        zero = np.zeros(self.n)
+        self._last = ObserverOutput(
+            sample_index=rows["e"].shape[0], residual_nm=last, external_torque_nm=last, friction_torque_nm=zero,
+            motor_torque_nm=rows["tm"][-1], momentum_nms=zero, position_rad=rows["q"][-1], velocity_rad_s=zero,
+            contact=np.abs(last) > self.contact_threshold_nm, collision=np.abs(last) > self.collision_threshold_nm,
+            contact_latched=np.zeros(self.n, bool), collision_latched=np.zeros(self.n, bool), stop=False,
+            isolated_link=None)
+
     def clear_latch(self) -> None:
         """Release the latched contact/collision flags (after the reaction is complete)."""
         self._contact_latched[:] = False
