@@ -81,8 +81,10 @@ def _first_run(mask: np.ndarray, length: int) -> int | None:
 class Diagnoser:
     """The monitors and the observer's diagnosis for one robot and observer configuration."""
 
-    def __init__(self, robot: Robot, config: ObserverConfig, dynamics: Dynamics | None = None):
+    def __init__(self, robot: Robot, config: ObserverConfig, dynamics: Dynamics | None = None, **diagnose_options):
         self.robot, self.config = robot, config
+        #: keyword arguments of ``MomentumObserver.diagnose`` (fit_r2, decisive_ratio, ...)
+        self.diagnose_options = {"window_s": 0.5, **diagnose_options}
         self.dynamics = dynamics or Dynamics(robot)
         self.n = robot.n_dof
         self.period = config.sample_period_s
@@ -196,7 +198,7 @@ class Diagnoser:
         verdict = None
         for at in range(decide, last + 1, step):
             observer.load_history(residual[: at + 1], torque[: at + 1], series["q_meas_rad"][: at + 1])
-            attempt = observer.diagnose(contact_points=self.robot.contact_points, window_s=0.5)
+            attempt = observer.diagnose(contact_points=self.robot.contact_points, **self.diagnose_options)
             if attempt.kind == "none":
                 continue
             verdict = attempt

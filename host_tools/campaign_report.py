@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from jointguard.sim.contact import ISO_TS_15066_BODY_REGIONS
+from jointguard.sim.observer_config import ObserverConfig
+from jointguard.sim.robot import load_robot
 
 from .campaign_families import DIAGNOSIS_CLASSES, FAMILIES
 
@@ -67,14 +69,17 @@ def _correct(record) -> bool:
         record["truth_class"] in ("none", "collision") or record["diagnosis_joint"] == record["truth_joint"])
 
 
-def _smallest_detected_torque(records, scale, n) -> list:
-    """Per joint: the smallest level L such that >= 99 % of the collision runs whose true external
-    torque on the joint reached L (within PEAK_TORQUE_WINDOW_S of the onset) were detected."""
+def _smallest_detected_torque(records, scale, collision_nm) -> list:
+    """Per joint j: the smallest level L such that >= 99 % of the collision runs whose true
+    external torque on j reached L (within PEAK_TORQUE_WINDOW_S of the onset) were detected,
+    counting the runs where j carries the largest torque relative to its collision threshold
+    (the joint whose residual decides); None with fewer than 5 such runs."""
     out = []
-    for j in range(n):
-        pairs = sorted((r["peak_tau_ext_nm"][j], _alarm(r, scale) is not None) for r in records
-                       if FAMILIES[r["family"]][0] == "collision" and r["peak_tau_ext_nm"] is not None
-                       and r["peak_tau_ext_nm"][j] > 0)
+    levels = np.asarray(collision_nm, dtype=float)
+    runs = [r for r in records if FAMILIES[r["family"]][0] == "collision" and r["peak_tau_ext_nm"] is not None]
+    for j in range(levels.size):
+        pairs = sorted((r["peak_tau_ext_nm"][j], _alarm(r, scale) is not None) for r in runs
+                       if int(np.argmax(np.asarray(r["peak_tau_ext_nm"]) / levels)) == j and r["peak_tau_ext_nm"][j] > 0)
         level = None
         for k in range(len(pairs)):
             above = pairs[k:]
@@ -89,7 +94,6 @@ def campaign_statistics(spec, records: list, *, wall_s: float, workers: int, sim
     """The ``campaign.json`` object (keys of issue 16 plus the ROC, ISO and torque tables)."""
     gains = sorted({r["gain_per_s"] for r in records})
     primary = spec.primary_scale
-    n = len(records[0]["max_abs_residual_before_onset_nm"]) if records else 0
     per_gain = {}
     for gain in gains:
         runs = [r for r in records if r["gain_per_s"] == gain]
@@ -136,12 +140,15 @@ def campaign_statistics(spec, records: list, *, wall_s: float, workers: int, sim
         count, hours = _false_alarms(runs, primary)
         zero_fa = [row for row in roc if row["false_alarms"] == 0]
         zero_scale = zero_fa[0]["scale"] if zero_fa else None
+        # without a scale free of false alarms: the one with the fewest (said in torque_scale)
+        torque_scale = zero_scale if zero_scale is not None else min(roc, key=lambda r: (r["false_alarms"], r["scale"]))["scale"]
         per_gain[gain] = {
             "families": families, "false_alarms": count, "false_alarm_hours": round(hours, 5),
             "false_alarms_per_hour": round(count / hours, 3) if hours else None, "confusion": confusion,
             "roc": roc, "peak_contact_force_n": forces, "zero_false_alarm_scale": zero_scale,
-            "smallest_detected_torque_nm": (_smallest_detected_torque(runs, zero_scale, n) if zero_scale is not None
-                                            else [None] * n),
+            "smallest_detected_torque_nm": _smallest_detected_torque(
+                runs, torque_scale, ObserverConfig.for_robot(load_robot(spec.robot), gain_per_s=gain).collision_threshold_nm),
+            "smallest_detected_torque_scale": torque_scale,
         }
     recommended = _recommend(spec, records, per_gain)
     head = per_gain[gains[0]] if gains else {"families": {}, "false_alarms_per_hour": None, "confusion": {}}
@@ -159,8 +166,6 @@ def campaign_statistics(spec, records: list, *, wall_s: float, workers: int, sim
 
 def _recommend(spec, records, per_gain) -> dict | None:
     """The (K, scale) with no false alarm that detects most (then fastest); else the fewest false alarms."""
-    from jointguard.sim.observer_config import ObserverConfig
-    from jointguard.sim.robot import load_robot
     best = None
     for gain, stats in per_gain.items():
         for row in stats["roc"]:
@@ -199,7 +204,8 @@ def _figures(stats: dict, records: list, spec, out: Path) -> list[str]:
                 label=f"K = {gain} 1/s")
         for r in rows:
             ax.annotate(f"×{r['scale']:g}", ((r["false_alarms_per_hour"] or 0.0), r["detection_rate"]), fontsize=7)
-    ax.set_xlabel("false alarms per hour of collision-free motion")
+    ax.set_xscale("symlog", linthresh=1.0)
+    ax.set_xlabel("false alarms per hour of collision-free motion (symlog)")
     ax.set_ylabel("detection rate (all fault and collision runs)")
     ax.set_title("ROC over the threshold scale")
     ax.legend(fontsize=8)
@@ -279,8 +285,10 @@ def _markdown(stats: dict) -> str:
         for r in block["roc"]:
             lines.append(f"| {r['scale']:g} | {r['detection_rate']} | {r['false_alarms']} | {r['false_alarms_per_hour']} "
                          f"| {r['median_delay_ms']} |")
+        which = ("the smallest without false alarms" if block["zero_false_alarm_scale"] is not None
+                 else "no scale is free of false alarms: the one with the fewest")
         lines += ["", f"Smallest external torque per joint detected in >= 99 % of collision runs (scale "
-                      f"{block['zero_false_alarm_scale']}, the smallest without false alarms): "
+                      f"{block['smallest_detected_torque_scale']:g}, {which}): "
                       f"{block['smallest_detected_torque_nm']} N·m", ""]
         for family, f in block["peak_contact_force_n"].items():
             extra = f", above {f['permissible_n']} N: {f['share_above']:.3f}" if "permissible_n" in f else ""
@@ -300,8 +308,15 @@ def _markdown(stats: dict) -> str:
 def _html(markdown: str, figures: list) -> str:
     import html
     body = []
-    in_table = False
+    in_table = in_code = False
     for line in markdown.splitlines():
+        if line.startswith("```"):
+            body.append("</pre>" if in_code else "<pre>")
+            in_code = not in_code
+            continue
+        if in_code:
+            body.append(html.escape(line))
+            continue
         if line.startswith("|"):
             cells = [c.strip() for c in line.strip("|").split("|")]
             if set("".join(cells)) <= set("-"):
@@ -317,8 +332,6 @@ def _html(markdown: str, figures: list) -> str:
         if line.startswith("#"):
             level = len(line) - len(line.lstrip("#"))
             body.append(f"<h{level}>{html.escape(line.lstrip('#').strip())}</h{level}>")
-        elif line.startswith("```"):
-            body.append("<pre>" if not body or body[-1] != "<pre>" else "")
         elif line:
             body.append(f"<p>{html.escape(line)}</p>")
     if in_table:
