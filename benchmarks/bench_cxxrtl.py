@@ -7,7 +7,8 @@ Designs, each fed from the recorded runs the tests use (``tests/cocotb_support.p
 
 * the observer engine alone, paper-2r and UR5 (the recorded random-hit run from its collision
   window, with the cocotb tests' strobes);
-* engine + joint control (``EngineWithControl``), the recorded paper-2r paper-sheet run;
+* engine + joint control (``EngineWithControl``), the recorded paper-2r paper-sheet run, by the
+  testbench and by the closed loop's port sequences (``host_tools.hdl_loop.SequencedUpdatePath``);
 * the whole paper-2r pipeline (front end + engine at 2 MHz) with the AD7476 and encoder
   device models as Python processes.
 
@@ -43,6 +44,7 @@ from jointguard.host_tools.control_sim import (EngineWithControl, model_engine_a
                                                simulate_engine_and_control)
 from jointguard.host_tools.recording import record_closed_loop  # noqa: E402
 from jointguard.host_tools.engine_sim import simulate_engine  # noqa: E402
+from jointguard.host_tools.hdl_loop import SequencedUpdatePath  # noqa: E402
 from jointguard.sim.closed_loop import SimulationSettings  # noqa: E402
 from jointguard.sim.robot import load_robot  # noqa: E402
 
@@ -128,6 +130,19 @@ def _control(amaranth_updates: int, cxxrtl_updates: int) -> None:
                                  f"({updates} updates, {mismatches} command mismatches, loop's commands: "
                                  f"{same_as_loop})")
     print(f"  CXXRTL / Amaranth: {rates['cxxrtl'] / rates['amaranth']:.0f}x")
+    # the closed loop's driver: the same port protocol as port sequences, one call per update
+    steps = list(rec.steps(0, cxxrtl_updates))
+    expected = model_engine_and_control(rec.program, rec.config, steps, hold_counts=rec.hold_counts)
+    sim = cxxrtl.CxxrtlSimulator(EngineWithControl(rec.program, rec.config))
+    path = SequencedUpdatePath(sim, rec.program, hold_counts=rec.hold_counts)
+    before = sim.cycles
+    start = time.perf_counter()
+    got = [path.step(step).current_codes for step in steps]
+    wall = time.perf_counter() - start
+    mismatches = sum(g != tuple(w) for g, w in zip(got, expected)) + abs(len(got) - len(expected))
+    rate = _line("sequences", sim.cycles - before, wall, f"({cxxrtl_updates} updates, {mismatches} command "
+                                                          "mismatches; host_tools.hdl_loop's driver)")
+    print(f"  sequences / CXXRTL testbench: {rate / rates['cxxrtl']:.1f}x")
 
 
 def _pipeline(amaranth_updates: int, cxxrtl_updates: int, recording) -> None:

@@ -1,9 +1,11 @@
-"""The emulated FPGA on a CAN bus: the plant, its sensors and the FPGA's bit-exact models, as one process on the bus.
+"""The emulated FPGA on a CAN bus: the plant, its sensors and the FPGA (bit-exact models or gateware), as one process on the bus.
 
 Owns :class:`Emulator` (``jointguard emulate``): ``sim.closed_loop.ClosedLoop`` steps the plant
-and the sensors (its own loop, not a second one), and the FPGA is the bit-exact top
-(``host_tools.bitexact_top.BitExactTop``: register bus + update path) behind the CAN node's
-bit-exact model (``host_tools.bitexact_node.BitExactNode``), which answers on any python-can
+and the sensors (its own loop, not a second one), and the FPGA is (``--fpga model``) the
+bit-exact top (``host_tools.bitexact_top.BitExactTop``: register bus + update path) behind the
+CAN node's bit-exact model (``host_tools.bitexact_node.BitExactNode``), or (``--fpga hdl``) the
+whole gateware FPGA, top + node, on CXXRTL (``host_tools.fpga_sim.HdlFpga``: fed the same
+sample; some hundred times slower than real time at 50 MHz, logged at start), answering on any python-can
 bus (``jointguard.can_bus``: the loopback bus server, ``socketcan``/``vcan0``, ``virtual``).
 The arm is driven by the FPGA's controller only, from the segments / CSP setpoints received on
 the bus; the scenario gives the start pose and what is in the workspace.  It must not
@@ -37,7 +39,9 @@ scenario plans its onset (joint space, along the line from the start pose).
 
 Power-on: the emulated board writes ``reaction_reset`` on the register bus before the first
 update (as ``host_tools.top_sim`` does), so the FPGA holds the position it measures then; the
-joints are homed (``home_offset`` 0: the encoder counts are absolute).
+joints are homed (``home_offset`` 0: the encoder counts are absolute).  The first update comes
+one update period after reset, as on the FPGA (the front end's first tick): the node's
+millisecond timers have run that period at update 0, in both FPGAs.
 """
 
 from __future__ import annotations
@@ -71,7 +75,7 @@ __all__ = ["Emulator", "EmulatorSettings", "FPGA_KINDS", "TIMINGS", "LATE_EMCY_C
 
 log = logging.getLogger("jointguard.emulator")
 
-#: ``--fpga``: the bit-exact models, or the whole FPGA in the Amaranth simulator.
+#: ``--fpga``: the bit-exact models, or the whole FPGA's gateware on CXXRTL.
 FPGA_KINDS = ("model", "hdl")
 #: ``--realtime`` / ``--lockstep``.
 TIMINGS = ("realtime", "lockstep")
@@ -107,10 +111,6 @@ class EmulatorSettings:
     def __post_init__(self):
         if self.fpga not in FPGA_KINDS:
             raise EmulatorError(f"--fpga {self.fpga}; expected one of {', '.join(FPGA_KINDS)}")
-        if self.fpga == "hdl":
-            raise EmulatorError("--fpga hdl is not available yet: the whole FPGA (hdl.fpga) is not wired to the "
-                                "plant in the Amaranth simulator (it would run ~5000x slower than real time at "
-                                "50 MHz); use --fpga model")
         if self.timing not in TIMINGS:
             raise EmulatorError(f"timing {self.timing!r}; expected one of {', '.join(TIMINGS)}")
         if self.duration_s is not None and not self.duration_s > 0:
@@ -174,11 +174,16 @@ class Emulator:
         if abs(self.loop.period * self.update_hz - 1.0) > 1e-9:
             raise EmulatorError(f"the loop's period {self.loop.period} s is not the FPGA's update period "
                                 f"1/{self.update_hz} s")
-        self.top = BitExactTop(self.device.program, self.device.control, self.device.register_map)
-        self.node = BitExactNode(self.profile, self.top, FPGA_CLOCK_HZ)
         self.cycles_per_update = FPGA_CLOCK_HZ // self.update_hz
-        rmap = self.profile.register_map
-        self.top.write(rmap["reaction_reset"].address, 1)           # power-on: hold the measured position
+        if settings.fpga == "hdl":
+            self.top = None
+            self.node = self._hdl_fpga()
+            self.node.power_on()                                    # power-on: hold the measured position
+        else:
+            self.top = BitExactTop(self.device.program, self.device.control, self.device.register_map)
+            self.node = BitExactNode(self.profile, self.top, FPGA_CLOCK_HZ)
+            rmap = self.profile.register_map
+            self.top.write(rmap["reaction_reset"].address, 1)       # power-on: hold the measured position
         self.commands = _FpgaCommands(robot.n_dof)
         self.loop.set_controller(self.commands, "fpga")
         self._front_end = FrontEndCodes(robot)
@@ -201,6 +206,21 @@ class Emulator:
         self._cpu_s = 0.0                      # the emulator thread's CPU time in updates
 
     # ----------------------------------------------------------------- set-up
+    def _hdl_fpga(self):
+        """The whole FPGA on CXXRTL; says up front how fast it will run (measured at start)."""
+        from .cxxrtl import CompilerNotFound, find_compiler
+        from .fpga_sim import HdlFpga
+        try:
+            find_compiler()
+        except CompilerNotFound as error:
+            raise EmulatorError(f"--fpga hdl needs a C++ compiler for CXXRTL: {error}") from None
+        fpga = HdlFpga(self.device)
+        factor = fpga.cycles_per_s / FPGA_CLOCK_HZ
+        log.info("--fpga hdl: the whole FPGA (top + CAN node) on CXXRTL, %d clocks per update at %g MHz; "
+                 "%.0f clocks/s here: about %.3fx real time (1 s emulated takes about %.0f s of computing)",
+                 self.cycles_per_update, FPGA_CLOCK_HZ / 1e6, fpga.cycles_per_s, factor, 1 / factor)
+        return fpga
+
     @staticmethod
     def _reaction_name(code: int) -> str:
         return REACTION_NAMES[code]
@@ -263,6 +283,8 @@ class Emulator:
 
     @property
     def sync_period_updates(self) -> int:
+        if self.top is None:
+            return int(self.node.sync_period_updates)
         return int(self.node.store["sync_period_updates"])
 
     def _log_frame(self, can_id: int, data: bytes, received: bool) -> None:
@@ -301,8 +323,7 @@ class Emulator:
         self._check_fault_pose()
         codes, counts, velocity = loop.sample()
         currents, velocities = self._front_end(codes, velocity)
-        if loop.k:
-            node.advance(self.cycles_per_update)
+        node.advance(self.cycles_per_update)           # update k comes at clock (k + 1)·P (module docstring)
         out = node.update(currents, [int(c) for c in counts], velocities)
         self.commands.current_a = np.array(out.current_command, dtype=float) * CURRENT_A.lsb
         n = self.robot.n_dof
@@ -313,7 +334,8 @@ class Emulator:
             collision=np.array([bool(out.collision >> j & 1) for j in range(n)]), stop=out.reaction != 0)
         k = loop.k
         loop.advance(record)
-        setpoints = [p / (1 << _FRAC_SETPOINT) for p in self.top.control.trajectory.position]
+        position = self.node.setpoints() if self.top is None else self.top.control.trajectory.position
+        setpoints = [p / (1 << _FRAC_SETPOINT) for p in position]
         loop.columns["q_ref_rad"][k] = self.robot.to_rad(setpoints)
         self.stats["updates"] += 1
         self._send_pending()
@@ -420,8 +442,8 @@ class Emulator:
         """The ``SimulationResult`` of the run so far; its summary gains the emulator's figures."""
         result = self.loop.result()
         summary = result.summary
-        control = self.top.control
-        summary["reaction"] = self._reaction_name(control.collision_reaction)
+        reaction = self.node.collision_reaction if self.top is None else self.top.control.collision_reaction
+        summary["reaction"] = self._reaction_name(reaction)
         summary["fpga"] = self.settings.fpga
         summary["timing"] = self.settings.timing
         summary["bus"] = describe(self.bus_config)

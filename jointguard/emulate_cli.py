@@ -102,7 +102,8 @@ def add_emulate_parser(sub) -> None:
     emulate = sub.add_parser("emulate", help="the robot's plant, sensors and FPGA as a node on a CAN bus")
     emulate.add_argument("--robot", required=True, help="built-in name or .toml/.urdf file")
     emulate.add_argument("--fpga", default="model", choices=FPGA_KINDS,
-                         help="model: the bit-exact top and CAN node; hdl: the gateware (not available yet)")
+                         help="model: the bit-exact top and CAN node; hdl: the whole FPGA's gateware on CXXRTL "
+                              "(compiled on first use; far slower than real time)")
     emulate.add_argument("--scenario", default="free", choices=sorted(SCENARIOS),
                          help="what is in the workspace (see 'jointguard scenarios'; default free)")
     timing = emulate.add_mutually_exclusive_group()

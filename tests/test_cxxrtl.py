@@ -6,6 +6,9 @@ gives the same trace cycle for cycle; the observer engine (paper-2r with registe
 strobes, UR5, a recorded run around a collision), engine + joint control (the recorded
 paper-sheet run with its reaction) and the whole pipeline with the AD7476 and encoder device
 models give the Amaranth simulator's outputs and the bit-exact models', with 0 mismatches.
+Port sequences (one call into the model per sequence) give what the same operations give as a
+testbench, on the probe and as the closed loop's update path (engine; engine + control), with
+the one-evaluation clock edge and with the settled two-step edge alike.
 Also: the fallback to Amaranth without a compiler, the model cache, the VCD window.
 Compiled models go to one temporary cache per session (each design compiles once, 5-30 s).
 """
@@ -28,7 +31,10 @@ from configs import config_for
 from jointguard.host_tools import cxxrtl
 from jointguard.host_tools.compiler import compile_observer
 from jointguard.host_tools.control_sim import model_engine_and_control, simulate_engine_and_control
+from jointguard.host_tools.control_sim import EngineWithControl
 from jointguard.host_tools.engine_sim import simulate_engine
+from jointguard.host_tools.hdl_loop import SequencedUpdatePath
+from jointguard.hdl.observer_engine import ObserverEngine
 from jointguard.sim.robot import load_robot
 from test_control_sim import collision_window, record
 from test_observer_engine import model_outputs as engine_model_outputs
@@ -241,6 +247,118 @@ def test_no_compiler_falls_back_to_amaranth(monkeypatch):
 def test_unknown_simulator_is_refused():
     with pytest.raises(ValueError, match="simulator 'verilator'; expected one of amaranth, cxxrtl"):
         cxxrtl.make_simulator(None, "verilator")
+
+
+# ------------------------------------------------------------------------------------ port sequences
+def _probe_script():
+    """Operations as (kind, port or value): the same on a sequence and as a testbench."""
+    dut = Probe()
+    return dut, [("set", dut.wide_in, -(1 << 40) + 7), ("set", dut.small[0], -16), ("set", dut.small[1], 15),
+                 ("get", dut.count_mix), ("set", dut.enable, 1), ("tick", 1), ("get", dut.count),
+                 ("get", dut.mixed), ("get", dut.count_mix), ("until", dut.count_bit3), ("get", dut.count),
+                 ("get", dut.total), ("tick", 5), ("get", dut.count_mix), ("set", dut.enable, 0),
+                 ("set", dut.small[1], -3), ("get", dut.count_mix), ("tick", 2), ("get", dut.count),
+                 ("set", dut.enable, 1), ("until", dut.count_bit3), ("get", dut.count), ("get", dut.total)]
+
+
+def _probe_by_testbench(simulator):
+    dut, script = _probe_script()
+    seen = []
+
+    async def bench(ctx):
+        for kind, target, *value in script:
+            if kind == "set":
+                ctx.set(target, value[0])
+            elif kind == "get":
+                seen.append(ctx.get(target))
+            elif kind == "tick":
+                await ctx.tick().repeat(target)
+            else:
+                await ctx.tick().until(target)
+
+    sim = cxxrtl.make_simulator(dut, simulator)
+    sim.add_clock(1e-6)
+    sim.add_testbench(bench)
+    sim.run()
+    return seen
+
+
+def _probe_by_sequence(fast: bool):
+    dut, script = _probe_script()
+    sim = cxxrtl.CxxrtlSimulator(dut)
+    sim._glue.fast = int(fast)
+    seq = sim.sequence()
+    inputs = []
+    for kind, target, *value in script:
+        if kind == "set":
+            seq.set(target)                 # from the run's inputs
+            inputs.append(value[0])
+        elif kind == "get":
+            seq.get(target)
+        elif kind == "tick":
+            seq.tick(target)
+        else:
+            seq.until(target, 100)
+    return seq.run(inputs), sim
+
+
+def test_port_sequence_is_the_testbench():
+    """The probe's operations as one sequence (one evaluation per edge, and two) read what the
+    same operations read as a testbench on the Amaranth simulator; an ``until`` that does not
+    come is an error naming the port and the cycle budget."""
+    want = _probe_by_testbench("amaranth")
+    fast, sim = _probe_by_sequence(True)
+    slow, _ = _probe_by_sequence(False)
+    assert fast == want and slow == want
+    assert sim._glue.fast == 1 and cxxrtl.CxxrtlSimulator(Probe())._glue.fast == 1    # the design converges
+    seq = sim.sequence()
+    seq.set(sim.component.enable, 0)
+    seq.until(sim.component.enable, 50)
+    with pytest.raises(RuntimeError, match=r"'enable' did not become non-zero within 50 cycles"):
+        seq.run()
+    with pytest.raises(ValueError, match="'wide_out' is 71 bits wide"):
+        sim.sequence().get(sim.component.wide_out)
+
+
+def test_port_sequence_sink_captures_a_stream():
+    """A sink keeps the payload (any width) of every edge where ``valid`` was high before it."""
+    dut = Probe()
+    sim = cxxrtl.CxxrtlSimulator(dut)
+    seq = sim.sequence()
+    seq.set(dut.enable, 1)
+    seq.set(dut.wide_in, -5)
+    seq.capture(dut.count_bit3, dut.wide_reg)
+    seq.tick(20, capture=True)
+    seq.run()
+    # count_bit3 is high for counts 8..15 (before edges 8..15); wide_reg then holds -5 + count - 1
+    assert [c for c, _ in seq.captured] == list(range(8, 16))
+    assert [v for _, v in seq.captured] == [-5 + c - 1 for c in range(8, 16)]        # (positive: raw bits)
+
+
+def test_sequenced_update_path_is_the_testbench(paper_sheet):
+    """The closed loop's update path as port sequences gives the testbenches' outputs, update by
+    update: engine + control on the paper-sheet collision window (restart, clear, reaction reset,
+    segments; cycle counts too) and the engine alone with register writes, clears and restarts."""
+    rec = paper_sheet
+    steps, hold, _offered = collision_window(rec)
+    want, want_info = simulate_engine_and_control(rec.program, rec.config, steps, hold_counts=hold,
+                                                  simulator="cxxrtl")
+    for fast in (1, 0):
+        sim = cxxrtl.CxxrtlSimulator(EngineWithControl(rec.program, rec.config))
+        sim._glue.fast = fast
+        path = SequencedUpdatePath(sim, rec.program, hold_counts=hold)
+        got = [path.step(step) for step in steps]
+        assert got == want
+        assert path.info["cycles"] == want_info["cycles"] and path.info["control_cycles"] == want_info["control_cycles"]
+    robot = load_robot("paper-2r")
+    program = compile_observer(robot, config_for(robot, PERIOD, friction_kind="stribeck", rest_friction="stiction",
+                                                 contact_threshold_nm=5.0, collision_threshold_nm=40.0))
+    engine_steps_ = random_steps(program, 120, seed=3)
+    want, want_info = simulate_engine(program, engine_steps_, simulator="cxxrtl")
+    path = SequencedUpdatePath(cxxrtl.CxxrtlSimulator(ObserverEngine.from_program(program)), program)
+    assert [path.step(step) for step in engine_steps_] == want
+    written = [status for step, status in zip(engine_steps_, want_info["reg_status"]) if step.writes]
+    assert path.info["reg_status"] == written and path.info["cycles"] == want_info["cycles"]
 
 
 # ------------------------------------------------------------------------------------ the engine

@@ -160,9 +160,10 @@ def test_lockstep_runs_are_byte_identical(tmp_path, device_files):
 class _Direct:
     """The emulator with frames handed in directly (no bus thread): a master's frames."""
 
-    def __init__(self, scenario, robot=ROBOT, **kw):
+    def __init__(self, scenario, robot=ROBOT, frames_log=None, **kw):
         self.emu = Emulator(EmulatorSettings(load_robot(robot), scenario=scenario, timing="lockstep", **kw),
-                            {"interface": "virtual", "channel": f"emulator-{scenario}-{id(self)}"})
+                            {"interface": "virtual", "channel": f"emulator-{scenario}-{id(self)}"},
+                            frames_log=frames_log)
         self.emu.__enter__()
         self.emu._update()
         self.dev = self.emu.device
@@ -316,8 +317,8 @@ def test_lateness_is_reported_once_per_episode():
 
 def test_bad_settings_are_refused():
     robot = load_robot(ROBOT)
-    with pytest.raises(EmulatorError, match="--fpga hdl"):
-        EmulatorSettings(robot, fpga="hdl")
+    with pytest.raises(EmulatorError, match="--fpga gates; expected one of model, hdl"):
+        EmulatorSettings(robot, fpga="gates")
     with pytest.raises(EmulatorError, match="--duration"):
         EmulatorSettings(robot, duration_s=0)
     with pytest.raises(EmulatorError, match="timing"):
@@ -339,7 +340,6 @@ def test_a_failed_bus_stops_the_run_cleanly():
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--fpga", "hdl"], "--fpga hdl is not available"),
     (["--interface", "udp_multicast"], "leaves the loopback"),
     (["--node-id", "0"], "node-ID 0"),
     (["--duration", "-1"], "--duration -1"),
@@ -349,6 +349,47 @@ def test_emulate_command_refuses_bad_input_in_one_line(argv, message, capsys):
     assert main(["emulate", "--robot", ROBOT, *argv]) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
+
+
+def test_fpga_hdl_without_a_compiler_is_refused_in_one_line(monkeypatch, capsys):
+    """``--fpga hdl`` needs the C++ compiler of CXXRTL: without one, one line names it."""
+    from jointguard.cli import main
+    monkeypatch.setenv("CXX", "no-such-c++")
+    assert main(["emulate", "--robot", ROBOT, "--fpga", "hdl", "--interface", "virtual", "--channel", "no-cxx"]) == 2
+    err = capsys.readouterr().err
+    assert "--fpga hdl needs a C++ compiler for CXXRTL: C++ compiler CXX='no-such-c++' not found" in err
+    assert err.count("\n") == 1
+
+
+def _scripted_lockstep_run(fpga: str, frames_log):
+    """Bring-up, a move of both joints (0.05 rad in 0.2 s) and 113 SYNCs, frames handed in directly,
+    lockstep."""
+    run = _Direct("free", fpga=fpga, frames_log=frames_log)
+    run.bring_up()
+    run.syncs(3)
+    run.move(np.asarray(run.dev.robot.home_rad, dtype=float) + 0.05, 200)
+    run.syncs(110)
+    result = run.close()
+    return result, {key: np.array(values[:run.emu.loop.k]) for key, values in run.emu.loop.columns.items()}
+
+
+@pytest.mark.slow
+def test_fpga_hdl_gives_the_models_frames_and_time_series(tmp_path):
+    """``--fpga hdl`` (the whole FPGA, top + CAN node, on CXXRTL, fed the same sample) against
+    ``--fpga model`` on one lockstep script (SDO bring-up, NMT, CiA 402, segment RPDOs, SYNCs
+    and their TPDOs, heartbeats): byte-identical frames.log and time series.  Slow: the first
+    run compiles the whole FPGA (minutes; then cached); 227 updates of 50,000 clocks."""
+    runs = {fpga: _scripted_lockstep_run(fpga, tmp_path / f"{fpga}.log") for fpga in ("model", "hdl")}
+    logs = {fpga: (tmp_path / f"{fpga}.log").read_bytes() for fpga in runs}
+    assert logs["hdl"] == logs["model"] and logs["model"].count(b"\n") > 500
+    (model, model_columns), (hdl, hdl_columns) = runs["model"], runs["hdl"]
+    assert model_columns.keys() == hdl_columns.keys()
+    for key in model_columns:
+        floats = model_columns[key].dtype.kind == "f"
+        assert np.array_equal(model_columns[key], hdl_columns[key], equal_nan=floats), key
+    moved = model_columns["q_meas_rad"][-1] - model_columns["q_meas_rad"][0]
+    assert (np.abs(moved - 0.05) < 0.01).all()                # the move happened, in both
+    assert hdl.summary["fpga"] == "hdl" and hdl.summary["updates"] == model.summary["updates"] == 227
 
 
 def test_emulate_command_with_a_bus_config_file(tmp_path, capsys):

@@ -1,0 +1,79 @@
+"""``emulate --fpga hdl``: the whole FPGA (top + CAN node) on CXXRTL behind the bus, against ``--fpga model``.
+
+Run: ``python benchmarks/bench_cxxrtl_emulate.py [--robot paper-2r] [--syncs N]``.
+
+In one process, lockstep, frames handed to the emulator directly (the master script of
+``tests/test_emulator.py``: SDO bring-up, NMT, CiA 402, one segment per joint, then SYNCs): for
+``--fpga hdl`` and ``--fpga model``, the start-up (building the device; for hdl elaborating,
+the CXXRTL cache look-up or compilation and the measured clock rate the emulator logs), the
+simulated seconds per wall second and per CPU second of the timed SYNCs (their updates and
+frames), the simulated clocks per second of the gateware, and whether the two runs' frames.log and time series are identical.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import pathlib
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+from test_emulator import _Direct  # noqa: E402
+
+
+def run(fpga: str, robot: str, syncs: int, log_path) -> dict:
+    start = time.perf_counter()
+    direct = _Direct("free", robot=robot, fpga=fpga, frames_log=log_path)
+    start_up = time.perf_counter() - start
+    direct.bring_up()
+    direct.syncs(2)
+    home = np.asarray(direct.dev.robot.home_rad, dtype=float)
+    direct.move(home + 0.05, 40)
+    emu = direct.emu
+    cycles_before = emu.node.sim.cycles if fpga == "hdl" else 0
+    begun, begun_cpu = time.perf_counter(), time.process_time()
+    direct.syncs(syncs)
+    wall, cpu = time.perf_counter() - begun, time.process_time() - begun_cpu
+    cycles = emu.node.sim.cycles - cycles_before if fpga == "hdl" else None
+    simulated_s = syncs * emu.sync_period_updates / emu.update_hz
+    summary = direct.close().summary
+    columns = {key: np.array(values[:emu.loop.k]) for key, values in emu.loop.columns.items()}
+    return {"start_up": start_up, "summary": summary, "columns": columns, "cycles": cycles, "wall": wall, "cpu": cpu,
+            "simulated_s": simulated_s,
+            "log": pathlib.Path(log_path).read_bytes()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--robot", default="paper-2r")
+    parser.add_argument("--syncs", type=int, default=40, help="timed SYNCs after the bring-up (default 40)")
+    args = parser.parse_args()
+    logging.basicConfig(format="  log: %(message)s", level=logging.INFO)
+    with tempfile.TemporaryDirectory() as tmp:
+        results = {fpga: run(fpga, args.robot, args.syncs, pathlib.Path(tmp) / f"{fpga}.log")
+                   for fpga in ("hdl", "model")}
+    print(f"emulate --lockstep, {args.robot}, free, bring-up + {args.syncs} SYNCs")
+    for fpga, r in results.items():
+        s = r["summary"]
+        line = (f"  --fpga {fpga:5s} start-up {r['start_up']:6.1f} s; {s['updates']} updates; the SYNCs' "
+                f"{r['simulated_s']:g} s: {r['simulated_s'] / r['wall']:.4g}x real time "
+                f"({r['simulated_s'] / r['cpu']:.4g}x per CPU s)")
+        if r["cycles"]:
+            line += f"; {r['cycles']:,} clocks, {r['cycles'] / r['wall']:,.0f} clocks/s"
+        print(line)
+    hdl, model = results["hdl"], results["model"]
+    same_columns = all(np.array_equal(model["columns"][k], hdl["columns"][k],
+                                      equal_nan=model["columns"][k].dtype.kind == "f") for k in model["columns"])
+    frames = model["log"].count(b"\n")
+    print(f"  frames.log identical: {hdl['log'] == model['log']} ({frames} frames); "
+          f"time series identical: {same_columns}")
+
+
+if __name__ == "__main__":
+    main()
