@@ -139,7 +139,6 @@ class HdlFpga:
         self._state_slots["setpoint"] = [seq.get(name) for name in names["setpoint"]]
         seq = self._resume = sim.sequence()
         seq.set(names["resume"], 1)
-        self._last = None
         # power-on: pins idle, the node boots (its boot-up heartbeat); the node's idle state is
         # the one it rests in then
         start = sim.sequence()
@@ -203,7 +202,6 @@ class HdlFpga:
         self._take_captured(self._finish)
         o = self._outputs
         w = self.residual_width
-        self._last = values
         return FpgaOutputs(
             current_command=tuple(values[i] for i in o["current_command"]),
             residual_codes=tuple(_signed(values[i], w) for i in o["residual"]),
@@ -211,6 +209,8 @@ class HdlFpga:
             reaction_level=values[o["reaction_level"]], drive_enable=bool(values[o["drive_enable"]]))
 
     def _state_values(self):
+        """The node's and the controller's state the emulator reads (SYNC period, error register,
+        collision reaction, setpoints)."""
         return self._state.run()
 
     @property

@@ -361,6 +361,52 @@ def test_sequenced_update_path_is_the_testbench(paper_sheet):
     assert path.info["reg_status"] == written and path.info["cycles"] == want_info["cycles"]
 
 
+def _loop_columns(observer: str, scenario: str, duration_s: float):
+    from jointguard.host_tools.runs import simulate_run
+    from jointguard.sim.closed_loop import SimulationSettings
+    settings = SimulationSettings.for_robot(load_robot("paper-2r"), scenario=scenario, observer=observer,
+                                            reaction="zero-g", duration_s=duration_s)
+    result = simulate_run(settings, simulator="cxxrtl")
+    return result.summary, result.series
+
+
+#: Recorded differently by the two observers' loop adapters (not by the gateware): the HDL loop
+#: records the update at which a flag rose, the bit-exact loop the latched flag; compared by
+#: their first rise.
+_FLAG_COLUMNS = ("contact_flag", "collision_flag")
+
+
+def _assert_same_run(a, b) -> None:
+    (summary_a, columns_a), (summary_b, columns_b) = a, b
+    assert columns_a.keys() == columns_b.keys()
+    for key in columns_a:
+        if key in _FLAG_COLUMNS:
+            rise_a, rise_b = np.asarray(columns_a[key]).any(axis=1), np.asarray(columns_b[key]).any(axis=1)
+            assert rise_a.any() == rise_b.any() and np.argmax(rise_a) == np.argmax(rise_b), key
+            continue
+        floats = np.asarray(columns_a[key]).dtype.kind == "f"
+        assert np.array_equal(columns_a[key], columns_b[key], equal_nan=floats), key
+    assert {k: v for k, v in summary_a.items() if k != "observer"} == \
+        {k: v for k, v in summary_b.items() if k != "observer"}
+
+
+def test_hdl_loop_on_cxxrtl_is_the_bit_exact_loop():
+    """``simulate --observer hdl`` on CXXRTL (engine + FPGA controller as port sequences) runs
+    the paper-sheet scenario through its collision and reaction exactly as ``--observer fixed``
+    (the bit-exact models): the same time series, column by column (the flags by their first
+    rise: see ``_FLAG_COLUMNS``), and the same summary."""
+    hdl, fixed = _loop_columns("hdl", "paper-sheet", 2.3), _loop_columns("fixed", "paper-sheet", 2.3)
+    assert hdl[0]["detected"] and hdl[0]["controller"] == "fpga"
+    _assert_same_run(hdl, fixed)
+
+
+@pytest.mark.slow
+def test_hdl_loop_engine_alone_on_cxxrtl_is_the_bit_exact_loop():
+    """The engine alone in the loop (random excitation keeps the float controller): the same
+    time series as the bit-exact observer's loop.  Slow: one more design to compile."""
+    _assert_same_run(_loop_columns("hdl", "random-hit", 1.0), _loop_columns("fixed", "random-hit", 1.0))
+
+
 # ------------------------------------------------------------------------------------ the engine
 def _engine_mismatches(program, steps, got) -> int:
     want = engine_model_outputs(program, steps)
