@@ -114,9 +114,7 @@ class HdlFpga:
         self._outputs = {
             "current_command": [seq.get(dut.current_command[j]) for j in range(n)],
             "residual": [seq.get(name) for name in names["residual"]],
-            "setpoint": [seq.get(name) for name in names["setpoint"]],
-            **{key: seq.get(names[key]) for key in ("contact", "collision", "reaction", "reaction_level",
-                                                    "collision_reaction", "sync_period_updates", "error_register")},
+            **{key: seq.get(names[key]) for key in ("contact", "collision", "reaction", "reaction_level")},
             "drive_enable": seq.get(dut.drive_enable)}
         self._setpoint_width = sim._model.objects(names["setpoint"][0])[0][0].width
         self.residual_width = sim._model.objects(names["residual"][0])[0][0].width
