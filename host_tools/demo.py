@@ -34,7 +34,9 @@ Per run, from the emulator's run file (``summary.json``, ``timeseries.csv``): ``
 ``detection_delay_ms`` (from the first non-zero contact force), ``peak_contact_force_n``,
 ``sheet_torn``; from the daemon's logs: the collision event (``events.jsonl``) and the time
 the FPGA stamped on it, which must agree with the emulator's detection time (``event_time``:
-both, and their difference; the FPGA stamps the cycle of the update that latched the flag).
+both, and their difference): the FPGA stamps the clock cycle (since its reset) of the update
+that latched the flag, which runs within the update period after the sample of simulated time
+t, so the stamp is t plus 0 to one update period.
 ``event_latency_us``: the collision event frame's latency from the sample that shows the
 collision to the frame's end on the wire, in the FPGA's time: the update path (the program's
 ``cycles_per_update`` at the FPGA clock), the node's one clock to offer the frame, and the
@@ -84,9 +86,10 @@ FPGA_KINDS = ("model", "hdl")
 _SYNC_PERIOD_UPDATES = 10          # 10 ms at 1 kHz: SYNC handshakes of the lockstep are the demo's cost
 _SETTLE_S = 0.5                    # simulated time run after the planned end of the move (the arm settles), s
 _GRACE_S = 20.0                    # SIGTERM → SIGKILL, s
-#: Clock cycles per second of the whole FPGA compiled with CXXRTL (``benchmarks/bench_cxxrtl.py``,
-#: README "CXXRTL"), the rate ``--fpga hdl`` runs the gateware at.
-_HDL_CYCLES_PER_S = 1.0e6
+#: Clock cycles per wall second of the whole FPGA (top + CAN node) on CXXRTL in ``emulate --fpga
+#: hdl`` (``benchmarks/bench_cxxrtl_emulate.py``: 729,000 on this 2-core machine, paper-2r), the
+#: rate ``--fpga hdl`` runs at; its first use also compiles the design (minutes, then cached).
+_HDL_CYCLES_PER_S = 7.3e5
 
 
 class DemoError(RuntimeError):
@@ -396,6 +399,8 @@ class _Demo:
         """Both runs at once, each on its own bus server (in lockstep neither depends on the
         other's load); every process stopped at the end, on an error and on an interrupt."""
         self.write_device_files()
+        if self.settings.fpga == "hdl":
+            self.compile_gateware()
         runs = [_Run(self, name) for name in RUNS]
         try:
             for run in runs:
@@ -420,6 +425,18 @@ class _Demo:
                 run.sock.unlink(missing_ok=True)
         return self.summary({run.name: run.result() for run in runs})
 
+    def compile_gateware(self) -> None:
+        """``--fpga hdl``: the whole FPGA compiled with CXXRTL here, once, so that the two
+        emulators load it from the cache instead of compiling it side by side."""
+        from .cxxrtl import CompilerNotFound, find_compiler
+        try:
+            find_compiler()
+        except CompilerNotFound as error:
+            raise DemoError(f"--fpga hdl needs a C++ compiler for CXXRTL: {error}") from None
+        from .fpga_sim import HdlFpga
+        self.progress({name: ("compiling the gateware", 0.0) for name in RUNS})
+        HdlFpga(self.device)
+
     def summary(self, results: dict) -> dict:
         with_d, without = results["with_detection"], results["without_detection"]
         figures = _figures(self.out, self.robot, with_d, without, self.device)
@@ -439,8 +456,10 @@ class _Demo:
             "reaction_latency_ms": None if not latency.get("count") else round(latency["median_ms"], 3),
             "reaction_latency": latency,
             "bus_load_percent": max(loads) if loads else None,
+            # the FPGA stamps clocks since its reset; the update that samples at simulated time
+            # t runs within the update period after it
             "event_times_agree": None if event is None or event["difference_ms"] is None
-            else abs(event["difference_ms"]) <= 1e3 / self.device.profile.update_hz,
+            else 0.0 <= event["difference_ms"] <= 1e3 / self.device.profile.update_hz + 1e-6,
             "log_dir": str(self.out), "figures": figures, "pids": self.processes.pids,
             "program_sha256": program.sha256, "cycles_per_update": program.cycles_per_update(),
         }
@@ -529,8 +548,8 @@ def estimate_wall_s(settings: DemoSettings) -> dict:
     rate = _HDL_CYCLES_PER_S
     wall = _PROCESS_OVERHEAD_S + cycles / rate
     return {"sim_s": sim_s, "wall_s": wall,
-            "text": f"about {wall / 60:.0f} min (the HDL simulated cycle by cycle: {cycles:.3g} clocks a run at "
-                    f"~{rate:.2g} clocks/s)"}
+            "text": f"about {wall / 60:.0f} min (the whole FPGA simulated cycle by cycle on CXXRTL: {cycles:.3g} "
+                    f"clocks a run at ~{rate:.2g} clocks/s), plus its compilation the first time (several minutes)"}
 
 
 def run_demo(settings: DemoSettings, progress=None) -> dict:

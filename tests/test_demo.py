@@ -61,9 +61,10 @@ def test_the_demo_runs_the_papers_experiment_and_leaves_no_process(tmp_path):
     assert with_d["peak_contact_force_n"] < 20.0
     assert not without["detected"] and without["sheet_torn"]
     assert without["peak_contact_force_n"] > with_d["peak_contact_force_n"]
-    # the FPGA's and the daemon's logs agree on the event time (within one update)
+    # the FPGA's and the daemon's logs agree on the event time: the FPGA's stamp (clocks since its
+    # reset) of the update that latched the flag is within the update period after its sample
     event = with_d["event_time"]
-    assert summary["event_times_agree"] and abs(event["difference_ms"]) <= 1.0
+    assert summary["event_times_agree"] and 0.0 <= event["difference_ms"] <= 1.0 + 1e-6
     assert summary["event_latency_us"] > summary["event_latency_parts_us"]["frame_on_wire_1mbit"] > 0
     assert summary["reaction_latency_ms"] > 0 and 0 < summary["bus_load_percent"] < 70
     # the logs and figures are where the summary says
