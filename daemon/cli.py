@@ -17,9 +17,6 @@ import sys
 import time
 import tomllib
 
-#: The interpreter's thread switch interval in the daemon, s (CPython's default: 5 ms).
-_SWITCH_INTERVAL_S = 0.0005
-
 __all__ = ["cmd_daemon", "cmd_ctl", "add_daemon_parser", "add_ctl_parser", "socket_path_of"]
 
 
@@ -33,10 +30,8 @@ def cmd_daemon(args) -> int:
         from .motion import read_waypoints
         waypoints = read_waypoints(args.waypoints, config.n_joints)     # MotionError (ValueError): exit 2
     faulthandler.register(signal.SIGUSR1)           # kill -USR1 PID: every thread's stack on stderr
-    # the reaction worker wakes on an event the notifier thread queued; with CPython's default
-    # 5 ms switch interval it could wait that long for the interpreter while the notifier goes on
-    # decoding frames: the reaction latency's tail (README "The daemon")
-    sys.setswitchinterval(_SWITCH_INTERVAL_S)
+    from jointguard.can_bus import respond_quickly
+    respond_quickly()                               # the reaction worker wakes without waiting 5 ms
     daemon = JointGuardDaemon(config)
 
     def stop(signum, frame):

@@ -18,7 +18,8 @@ import pathlib
 
 import can
 
-__all__ = ["DEFAULT_PORT", "LOOPBACK", "remote_channel", "remote_config", "bus_config", "open_bus", "describe"]
+__all__ = ["DEFAULT_PORT", "LOOPBACK", "remote_channel", "remote_config", "bus_config", "open_bus", "describe",
+           "SWITCH_INTERVAL_S", "respond_quickly"]
 
 #: python-can-remote's default port (``can_remote.DEFAULT_PORT``); ``jointguard bus serve`` uses it.
 DEFAULT_PORT = 54701
@@ -90,3 +91,17 @@ def open_bus(config: dict, **extra) -> can.BusABC:
         gc.collect()           # python-can-remote's half-built bus raises in __del__: now, not at a random later point
         hint = " (is 'jointguard bus serve' running?)" if config.get("interface") == "remote" else ""
         raise ValueError(f"cannot open the CAN bus ({describe(config)}): {message}{hint}") from None
+
+
+#: The interpreter's thread switch interval of a process on the bus, s (CPython's default: 5 ms).
+SWITCH_INTERVAL_S = 0.0005
+
+
+def respond_quickly() -> None:
+    """Shorten the interpreter's thread switch interval to :data:`SWITCH_INTERVAL_S`: a thread
+    woken by a frame that python-can's notifier thread queued (the daemon's reaction worker,
+    the emulator's loop) could otherwise wait up to CPython's default 5 ms for the interpreter
+    while the notifier goes on decoding frames — the tail of a reaction latency, or an update
+    late by more than a UR5 SYNC period (4 ms)."""
+    import sys
+    sys.setswitchinterval(SWITCH_INTERVAL_S)

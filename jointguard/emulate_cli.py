@@ -48,6 +48,8 @@ def cmd_emulate(args) -> int:
     from jointguard.cli import _load_robot, _print_report
     from jointguard.host_tools.emulator import Emulator, EmulatorSettings
     logging.basicConfig(format="jointguard emulate: %(message)s", level=logging.INFO, stream=sys.stderr)
+    from jointguard.can_bus import respond_quickly
+    respond_quickly()                               # frames act when received, not 5 ms later
     robot = _load_robot(args.robot)
     config = bus_config(args.interface, args.channel, args.bus_config)
     settings = EmulatorSettings(robot, scenario=args.scenario, fpga=args.fpga,
