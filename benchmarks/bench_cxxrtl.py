@@ -8,14 +8,15 @@ Designs, each fed from the recorded runs the tests use (``tests/cocotb_support.p
 * the observer engine alone, paper-2r and UR5 (the recorded random-hit run from its collision
   window, with the cocotb tests' strobes);
 * engine + joint control (``EngineWithControl``), the recorded paper-2r paper-sheet run;
-* the whole paper-2r pipeline (front end + engine at 2 MHz) with the AD7476 and encoder
-  device models as Python processes.
+* the whole paper-2r FPGA top (``host_tools.top_sim.replay_top``: front end, engine, joint
+  control and register bus at 2 MHz) with the AD7476 and encoder device models as Python
+  processes, against the bit-exact top.
 
 For each: compile time of the CXXRTL model cold (an empty cache: RTLIL, Yosys ``write_cxxrtl``,
 ``g++ -O2``) and cached (RTLIL, cache look-up, loading the library), and simulated clock cycles
 per second of wall time of the run itself in both simulators (the testbench, its Python work per
 update included; start-up excluded: engine runs are timed as the difference between N updates
-and 1, the pipeline's as ``sim.run()``).  ``--long``: the 100,000-update paper-2r engine run and the
+and 1, the top's as the whole ``replay_top``, the cached model's loading included).  ``--long``: the 100,000-update paper-2r engine run and the
 10,000-update UR5 run on CXXRTL against the bit-exact model (recording included in the time
 printed separately).
 """
@@ -34,15 +35,16 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import numpy as np  # noqa: E402
 
-from cocotb_support import (SIM_CLOCK_HZ, amaranth_pipeline, count_mismatches, engine_steps,  # noqa: E402
-                            engine_stimulus, flag_plan, model_outputs, observer_program, outputs_as_results,
-                            pipeline_stimulus, record_run)
+from cocotb_support import (SIM_CLOCK_HZ, count_mismatches, engine_steps, engine_stimulus,  # noqa: E402
+                            flag_plan, model_outputs, observer_program, outputs_as_results, record_run)
 from jointguard.hdl.observer_engine import ObserverEngine  # noqa: E402
 from jointguard.host_tools import cxxrtl  # noqa: E402
 from jointguard.host_tools.control_sim import (EngineWithControl, model_engine_and_control,  # noqa: E402
                                                simulate_engine_and_control)
 from jointguard.host_tools.recording import record_closed_loop  # noqa: E402
 from jointguard.host_tools.engine_sim import simulate_engine  # noqa: E402
+from jointguard.host_tools.fpga import build_fpga  # noqa: E402
+from jointguard.host_tools.top_sim import replay_top  # noqa: E402
 from jointguard.sim.closed_loop import SimulationSettings  # noqa: E402
 from jointguard.sim.robot import load_robot  # noqa: E402
 
@@ -130,26 +132,24 @@ def _control(amaranth_updates: int, cxxrtl_updates: int) -> None:
     print(f"  CXXRTL / Amaranth: {rates['cxxrtl'] / rates['amaranth']:.0f}x")
 
 
-def _pipeline(amaranth_updates: int, cxxrtl_updates: int, recording) -> None:
+def _top(amaranth_updates: int, cxxrtl_updates: int, recording) -> None:
     robot = recording.robot
     program = observer_program(robot)
     clock = SIM_CLOCK_HZ[robot.name]
-    print(f"pipeline, {robot.name} at {clock / 1e6:g} MHz with device models (Python processes)")
-    from jointguard.host_tools.export import robot_pipeline
-    _compile_times(lambda: robot_pipeline(robot, clock_hz=clock, update_hz=1000.0, program=program),
-                   "CXXRTL model")
-    start, updates = 1770, max(amaranth_updates, cxxrtl_updates)
-    window = slice(start, start + updates)
-    relative = recording.position[window] - recording.position[start - 1]
-    strobes = flag_plan(program, recording.current[window], relative, recording.velocity[window],
-                        min(15, updates // 2))
-    stimulus = pipeline_stimulus(recording, updates, clock, start=start, strobes=strobes)
+    print(f"whole top, {robot.name} at {clock / 1e6:g} MHz with device models (Python processes)")
+    design = build_fpga(robot, clock_hz=clock, program=program)
+    _compile_times(design.top, "CXXRTL model")
+    start, clear_at = 1770, min(15, max(amaranth_updates, cxxrtl_updates) // 2)
+    rmap = design.register_map
+    requests = {clear_at: [(rmap["clear_flags"].address, 1), (rmap["reaction_reset"].address, 1)]}
     rates = {}
     for simulator, count in (("amaranth", amaranth_updates), ("cxxrtl", cxxrtl_updates)):
-        got, wall, cycles = amaranth_pipeline(robot, program, stimulus, count, simulator=simulator)
-        want = model_outputs(program, got["current"], got["position"], got["velocity"], strobes)
-        rates[simulator] = _line(simulator, cycles, wall, f"({count} updates, {count_mismatches(got, want)} "
-                                                          "mismatches)")
+        top = design.top()
+        began = time.perf_counter()
+        replay = replay_top(top, robot, recording, start=start, updates=count, requests=requests, simulator=simulator)
+        wall = time.perf_counter() - began
+        rates[simulator] = _line(simulator, replay.cycles, wall, f"({count} updates, {replay.mismatches} "
+                                                                 "mismatches against the bit-exact top)")
     print(f"  CXXRTL / Amaranth: {rates['cxxrtl'] / rates['amaranth']:.0f}x")
 
 
@@ -199,7 +199,7 @@ def _run(args) -> None:
     _engine("paper-2r", int(50 * scale) or 2, int(1000 * scale), paper)
     _engine("ur5", 4, int(200 * scale))
     _control(int(30 * scale) or 2, int(1000 * scale))
-    _pipeline(4, max(20, int(40 * scale)), paper)
+    _top(4, max(20, int(40 * scale)), paper)
     if args.long:
         _long("paper-2r", 100_000)
         _long("ur5", 10_000)

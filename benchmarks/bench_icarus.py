@@ -1,13 +1,14 @@
 """Simulation speed: the Amaranth simulator against Icarus Verilog on the same design.
 
 Run: ``python benchmarks/bench_icarus.py [--robot paper-2r] [--engine-updates N]
-[--pipeline-updates N] [--amaranth-engine-updates N] [--amaranth-pipeline-updates N]``.
+[--top-updates N] [--amaranth-engine-updates N] [--amaranth-top-updates N]``.
 
 Two designs, both fed from the same recorded closed-loop run (``tests/cocotb_support.py``):
 
 * the observer engine alone, update after update (the recorded engine inputs);
-* the whole pipeline (front end + engine) at the reduced clock of the cocotb tests, with the
-  AD7476 and encoder device models.
+* the whole FPGA top (front end, engine, joint control, register bus) at the reduced clock of
+  the cocotb tests, with the AD7476 and encoder device models (Amaranth: ``replay_top``, timed
+  whole, its set-up included).
 
 For each it prints simulated clock cycles per second of wall time in the Amaranth simulator
 (``sim.run()`` only: elaboration and the simulator's set-up excluded) and in Icarus under cocotb
@@ -34,16 +35,18 @@ sys.path.insert(0, str(ROOT / "tests"))
 import numpy as np  # noqa: E402
 from amaranth.sim import Simulator  # noqa: E402
 
-from cocotb_support import (SIM_CLOCK_HZ, amaranth_pipeline, count_mismatches, engine_stimulus,  # noqa: E402
-                            icarus_available, model_outputs, observer_program, pipeline_stimulus, record_run,
-                            run_cocotb, write_engine, write_pipeline)
+from cocotb_support import (SIM_CLOCK_HZ, count_mismatches, engine_stimulus, homing_requests,  # noqa: E402
+                            icarus_available, icarus_top, model_outputs, observer_program, record_run, run_cocotb,
+                            write_engine)
 from jointguard.hdl.observer_engine import ObserverEngine  # noqa: E402
 from jointguard.hdl.qformat import CURRENT_A  # noqa: E402
+from jointguard.host_tools.fpga import build_fpga  # noqa: E402
+from jointguard.host_tools.top_sim import replay_top  # noqa: E402
 from jointguard.sim.robot import load_robot  # noqa: E402
 
 RUN_TICKS = 3000
 ENGINE_START = 1700          # around the collision of the 3 s random-hit run
-PIPELINE_START = 1770
+TOP_START = 1770
 
 
 def _amaranth_engine(program, recording, updates: int) -> tuple[float, int, dict]:
@@ -154,8 +157,8 @@ def main() -> None:
     parser.add_argument("--robot", default="paper-2r", choices=sorted(SIM_CLOCK_HZ))
     parser.add_argument("--engine-updates", type=int, default=300, help="Icarus engine updates")
     parser.add_argument("--amaranth-engine-updates", type=int, default=100)
-    parser.add_argument("--pipeline-updates", type=int, default=40, help="Icarus pipeline updates")
-    parser.add_argument("--amaranth-pipeline-updates", type=int, default=8)
+    parser.add_argument("--top-updates", type=int, default=40, help="Icarus updates of the whole top")
+    parser.add_argument("--amaranth-top-updates", type=int, default=8)
     args = parser.parse_args()
     if not icarus_available():
         sys.exit("Icarus Verilog (iverilog, vvp) not found: apt-get install iverilog")
@@ -185,16 +188,20 @@ def main() -> None:
         print(f"  ratio Icarus/Amaranth: {icarus / amaranth:.2f} under cocotb, {plain / amaranth:.2f} alone")
 
         clock = SIM_CLOCK_HZ[robot.name]
-        print(f"pipeline at {clock / 1e6:g} MHz")
-        stimulus = pipeline_stimulus(recording, args.pipeline_updates, clock, start=PIPELINE_START)
-        twin, wall, cycles = amaranth_pipeline(robot, program, stimulus, args.amaranth_pipeline_updates)
-        amaranth = _line("Amaranth", cycles, wall)
-        path, top, _ = write_pipeline(robot, program, clock, work / "pipeline")
-        got, _ = run_cocotb(path, top, "cocotb_pipeline", stimulus, work / "pipeline")
-        mismatches = count_mismatches(got, model_outputs(program, got["current"], got["position"], got["velocity"]))
-        same = all(np.array_equal(twin[key], got[key][:len(twin[key])]) for key in twin)
+        print(f"whole top at {clock / 1e6:g} MHz")
+        design = build_fpga(robot, clock_hz=clock, program=program)
+        top = design.top()
+        requests = {-1: homing_requests(top, robot, recording, TOP_START)}
+        began = time.perf_counter()
+        twin = replay_top(design.top(), robot, recording, start=TOP_START, updates=args.amaranth_top_updates)
+        amaranth = _line(f"Amaranth ({twin.mismatches} mismatches)", twin.cycles, time.perf_counter() - began)
+        got = icarus_top(top, robot, recording, start=TOP_START, updates=args.top_updates, requests=requests,
+                         work_dir=work / "top")
+        mismatches = got["mismatches"]
+        same = all(tuple(got["current_command"][k]) == twin.hdl[k][0] and tuple(got["residual"][k]) == twin.residuals[k][0]
+                   for k in range(len(twin.hdl)))
         icarus = _line(f"Icarus + cocotb ({mismatches} mismatches)", int(got["sim_cycles"]), float(got["wall_s"]))
-        print(f"  Amaranth and Icarus agree on the first {args.amaranth_pipeline_updates} updates: {same}")
+        print(f"  Amaranth and Icarus agree on the first {args.amaranth_top_updates} updates: {same}")
         print(f"  ratio Icarus/Amaranth: {icarus / amaranth:.2f}")
 
 

@@ -6,10 +6,8 @@ design file (clock, rates, fixed-point formats, the register map, latencies, cyc
 ``program_sha256``).  The design is the whole FPGA top (``hdl.top.JointGuardTop``: sensor front
 end → observer engine → joint control → the register-bus host port), built by
 ``host_tools.fpga.build_fpga`` from the robot's ``ObserverConfig`` — the one ``simulate`` and
-``verify`` run — so that the report (``host_tools.report``) and the tests build exactly what is
-exported.  It also keeps the front end + engine pipeline (:func:`robot_pipeline`) that the
-device-model replays of ``verify`` and the cocotb tests run.  It does not parse command lines
-and holds no gateware of its own.
+``verify`` run — so that the report (``host_tools.report``), ``verify`` and the tests build exactly what is
+exported.  It does not parse command lines and holds no gateware of its own.
 """
 
 from __future__ import annotations
@@ -24,13 +22,12 @@ from amaranth.hdl import Const, ValueCastable
 from jointguard.board import FPGA_CLOCK_HZ
 from jointguard.hdl import qformat
 from jointguard.hdl.frontend import SensorFrontEnd
-from jointguard.hdl.pipeline import ObserverPipeline
 from jointguard.sim.observer_config import ObserverConfig
 from jointguard.sim.robot import Robot, load_robot
 
 from .fpga import FpgaDesign, build_fpga
 
-__all__ = ["export_verilog", "component_ports", "observer_program", "robot_pipeline", "write_verilog",
+__all__ = ["export_verilog", "component_ports", "observer_program", "write_verilog",
            "module_name", "design_description"]
 
 
@@ -52,8 +49,8 @@ def _file_stem(robot_name: str) -> str:
 
 
 def module_name(kind: str, robot_name: str) -> str:
-    """Verilog top-module name: ``jointguard_<kind>_<robot>`` (``kind``: top, board, pipeline,
-    frontend, engine), the robot name reduced to a Verilog identifier."""
+    """Verilog top-module name: ``jointguard_<kind>_<robot>`` (``kind``: top, board, frontend,
+    engine, ...), the robot name reduced to a Verilog identifier."""
     return f"jointguard_{kind}_" + re.sub(r"[^0-9A-Za-z_]", "_", robot_name)
 
 
@@ -79,28 +76,6 @@ def observer_program(robot: Robot | str | pathlib.Path, config: ObserverConfig |
     robot = _robot(robot)
     config = config if config is not None else ObserverConfig.for_robot(robot)
     return compile_observer(robot, config, **options)
-
-
-def robot_pipeline(robot: Robot | str | pathlib.Path, *, clock_hz: float = FPGA_CLOCK_HZ, program=None,
-                   config: ObserverConfig | None = None) -> ObserverPipeline:
-    """The whole pipeline of ``robot``: ``SensorFrontEnd.from_robot`` at the program's update
-    rate and ``program`` (default :func:`observer_program` of ``config``).  Raises ValueError if
-    the clock cannot follow the encoders or the engine does not fit in one update period."""
-    robot = _robot(robot)
-    if program is None:
-        program = observer_program(robot, config)
-    update_hz = 1.0 / program.sample_period_s
-    # check the rates and the engine's budget before any component exists (a component made and
-    # then dropped by a failed check would be reported as an unused elaboratable)
-    settings = SensorFrontEnd.check_parameters(robot.n_dof, clock_hz=clock_hz, update_hz=update_hz)
-    period = settings["update_period_cycles"]
-    cycles = program.cycles_per_update()
-    if cycles >= period:
-        raise ValueError(f"robot '{robot.name}': the observer needs {cycles} cycles per update; the update period "
-                         f"is only {period} cycles at clock_hz = {clock_hz:g}, update_hz = {update_hz:g} (raise "
-                         "the clock or lower the rate)")
-    frontend = SensorFrontEnd.from_robot(robot, clock_hz=clock_hz, update_hz=update_hz)
-    return ObserverPipeline(frontend, program)
 
 
 def _formats(program) -> dict:

@@ -6,7 +6,9 @@ through device models — one AD7476 per joint, one quadrature encoder per motor
 top's sensor pins, at a reduced clock, with host requests on the register bus between updates,
 and the comparison of every update with the bit-exact model of the top
 (``host_tools.bitexact_top.BitExactTop``) fed with the sample the gateware's front end produced
-(:func:`replay_top`).  It must not model the gateware or the devices.
+(:func:`replay_top`), in the Amaranth simulator or the compiled CXXRTL one
+(``host_tools.cxxrtl.make_simulator``: the same testbench and device models).  It must not
+model the gateware or the devices.
 """
 
 from __future__ import annotations
@@ -15,14 +17,13 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from amaranth.sim import Simulator
-
 from jointguard.hdl.qformat import POSITION_COUNTS
 from jointguard.protocol.registers import DATA_BITS, Status
 from jointguard.sim.ad7476 import Ad7476Model, ClockEdgeCounter
 from jointguard.sim.encoder_model import EncoderModel, counts_of_angles
 
 from .bitexact_top import BitExactTop
+from .cxxrtl import CxxrtlSimulator, make_simulator
 
 __all__ = ["AnalogRecording", "replay_top", "TopReplay", "home_counts", "LEAD_PERIODS"]
 
@@ -51,16 +52,26 @@ class AnalogRecording:
 class TopReplay:
     """What :func:`replay_top` saw: per update the HDL's and the model's outputs (``(commands,
     contact, collision, reaction, level, drive_enable)``), the bus answers ``(address, word,
-    hdl status, model status)`` and the number of mismatching updates."""
+    hdl status, model status)`` and the number of mismatching updates.  Per update also the
+    sample the engine ran on (``samples``: CURRENT_A codes, homed POSITION_COUNTS, VELOCITY_CPS
+    codes, sensor flags; what a float reference is fed) and the residual codes of the HDL and of
+    the model (``residuals``, program format); ``cycles``: clock cycles simulated;
+    ``simulator``: the one that ran (``"cxxrtl"`` or ``"amaranth"``)."""
 
     hdl: list = field(default_factory=list)
     model: list = field(default_factory=list)
     requests: list = field(default_factory=list)
     adc_violations: int = 0
+    samples: list = field(default_factory=list)
+    residuals: list = field(default_factory=list)
+    cycles: int = 0
+    simulator: str = "amaranth"
 
     @property
     def mismatches(self) -> int:
-        return sum(1 for a, b in zip(self.hdl, self.model) if a != b) + abs(len(self.hdl) - len(self.model))
+        """Updates whose outputs or residuals differ between HDL and model (missing ones count)."""
+        differ = [a != b or ra != rb for a, b, (ra, rb) in zip(self.hdl, self.model, self.residuals)]
+        return sum(differ) + abs(len(self.hdl) - len(self.model))
 
 
 def home_counts(robot, recording: AnalogRecording, start: int) -> list[int]:
@@ -76,7 +87,8 @@ def home_counts(robot, recording: AnalogRecording, start: int) -> list[int]:
             for j, joint in enumerate(robot.joints)]
 
 
-def replay_top(top, robot, recording: AnalogRecording, *, start: int, updates: int, requests=None) -> TopReplay:
+def replay_top(top, robot, recording: AnalogRecording, *, start: int, updates: int, requests=None,
+               simulator: str = "amaranth") -> TopReplay:
     """Replay updates ``start`` .. ``start + updates`` of ``recording`` through ``top`` (built
     for ``robot``, its front end's clock the simulation clock) and through its bit-exact model.
 
@@ -84,7 +96,8 @@ def replay_top(top, robot, recording: AnalogRecording, *, start: int, updates: i
     host homes each joint there (``home_offset``) and resets the reaction (the trajectory holds
     the position measured at the first update).  ``requests``: ``{update index: [(address,
     word), ...]}`` bus writes issued after that update (between updates, in order, to the HDL
-    and the model).
+    and the model).  ``simulator``: ``"amaranth"`` or ``"cxxrtl"`` (``make_simulator``; without
+    a C++ compiler it warns and runs the Amaranth simulator).
     """
     fe = top.frontend
     n = robot.n_dof
@@ -146,9 +159,12 @@ def replay_top(top, robot, recording: AnalogRecording, *, start: int, updates: i
             await ctx.tick().until(top.update_done)
             homed = [ctx.get(top.engine_position[j]) for j in range(n)]
             raw = [POSITION_COUNTS.wrap(q - model.held["home_offset", j]) for j, q in enumerate(homed)]
-            want = model.update([ctx.get(top.engine_current[j]) for j in range(n)], raw,
-                                [ctx.get(top.engine_velocity[j]) for j in range(n)],
-                                [ctx.get(top.sample_flags[j]) for j in range(n)])
+            sample = (tuple(ctx.get(top.engine_current[j]) for j in range(n)), tuple(homed),
+                      tuple(ctx.get(top.engine_velocity[j]) for j in range(n)),
+                      tuple(ctx.get(top.sample_flags[j]) for j in range(n)))
+            want = model.update(sample[0], raw, sample[2], sample[3])
+            result.samples.append(sample)
+            result.residuals.append((tuple(ctx.get(top.residual[j]) for j in range(n)), want.residual_codes))
             result.model.append((want.current_command, want.contact, want.collision, want.reaction,
                                  want.reaction_level, want.drive_enable))
             result.hdl.append((tuple(ctx.get(top.current_command[j]) for j in range(n)), ctx.get(top.contact),
@@ -158,7 +174,7 @@ def replay_top(top, robot, recording: AnalogRecording, *, start: int, updates: i
             for address, word in requests.get(len(result.hdl) - 1, ()):
                 await request(ctx, address, word)
 
-    sim = Simulator(top)
+    sim = make_simulator(top, simulator)
     sim.add_clock(1 / clock)
     sim.add_process(timebase.process)
     for device in adcs + encoders:
@@ -166,4 +182,6 @@ def replay_top(top, robot, recording: AnalogRecording, *, start: int, updates: i
     sim.add_testbench(bench)
     sim.run()
     result.adc_violations = sum(len(adc.violations) for adc in adcs)
+    result.cycles = timebase.edges
+    result.simulator = "cxxrtl" if isinstance(sim, CxxrtlSimulator) else "amaranth"
     return result

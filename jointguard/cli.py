@@ -231,7 +231,7 @@ def _parser() -> argparse.ArgumentParser:
     ident.add_argument("--json", action="store_true")
     ident.set_defaults(func=cmd_identify)
 
-    ver = sub.add_parser("verify", help="one sensor stream through the HDL pipeline, the bit-exact model and the float reference")
+    ver = sub.add_parser("verify", help="one sensor stream through the whole FPGA top, its bit-exact model and the float reference")
     ver.add_argument("--robot", required=True)
     ver.add_argument("--updates", type=int, default=300, help="observer updates (1 kHz)")
     ver.add_argument("--seed", type=int, default=0)

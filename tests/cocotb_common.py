@@ -1,5 +1,5 @@
 """Pieces shared by the cocotb testbenches (``tests/cocotb_engine.py``, ``tests/cocotb_control.py``,
-``tests/cocotb_pipeline.py``).
+``tests/cocotb_top.py``; the sensor models are ``tests/cocotb_devices.py``).
 
 Owns port access that does not depend on a port's declared signedness, the clock, and the
 control strobes between updates (flag clears, observer register writes) read from a stimulus

@@ -6,18 +6,20 @@ Owns what the pytest entry (``tests/test_cocotb.py``) and the benchmark
 turning the analog record into device-model stimulus for a given clock (encoder pin changes
 per cycle, ADC codes per update period, as ``host_tools.verify`` replays them in the Amaranth
 simulator); the control strobes of a run (flag clears, observer register writes) and the
-bit-exact model's outputs under them; writing the Verilog of the engine or of the pipeline
-(``host_tools.export``); running a cocotb module on it with ``cocotb_tools.runner`` (Icarus,
-``timescale=("1ns", "1ps")``); and the same pipeline run in the Amaranth simulator for a
-cross-check.  The HDL-side testbenches are ``tests/cocotb_engine.py`` and
-``tests/cocotb_pipeline.py``; stimulus and results travel as ``.npz`` files named by the
+bit-exact model's outputs under them; the whole top's stimulus (device models and host
+requests) and the bit-exact top's check of what it recorded; writing the Verilog of the engine
+or of the top (``host_tools.export``); running a cocotb module on it with
+``cocotb_tools.runner`` (Icarus, ``timescale=("1ns", "1ps")``).  The Amaranth (and CXXRTL) twin
+of a top run is ``host_tools.top_sim.replay_top``.  The HDL-side testbenches are
+``tests/cocotb_engine.py``, ``tests/cocotb_control.py`` and ``tests/cocotb_top.py`` (device
+models: ``tests/cocotb_devices.py``); stimulus and results travel as ``.npz`` files named by the
 environment variables ``JG_STIMULUS`` and ``JG_RESULTS``.
-It must not model the observer: expected outputs come from ``host_tools.bitexact``.
+It must not model the observer: expected outputs come from ``host_tools.bitexact`` and
+``host_tools.bitexact_top``.
 """
 
 from __future__ import annotations
 
-import math
 import pathlib
 import shutil
 import sys
@@ -26,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from jointguard.host_tools.export import module_name, observer_program, robot_pipeline, write_verilog
+from jointguard.host_tools.export import module_name, observer_program, write_verilog
 from jointguard.hdl.observer_engine import ObserverEngine
 from jointguard.host_tools.bitexact import BitExactObserver
 from jointguard.host_tools.loop_observers import front_end_codes
@@ -34,17 +36,20 @@ from jointguard.sim.ad7476 import voltage_to_code
 from jointguard.sim.encoder_model import EncoderModel
 
 __all__ = ["Recording", "Strobes", "record_run", "flag_plan", "model_outputs", "count_mismatches",
-           "engine_stimulus", "engine_steps", "outputs_as_results", "pipeline_stimulus", "adc_code_at",
-           "encoder_events", "write_engine", "write_pipeline", "run_cocotb", "amaranth_pipeline",
-           "simulation_clock_hz", "icarus_available", "observer_program", "UPDATE_HZ", "SIM_CLOCK_HZ"]
+           "engine_stimulus", "engine_steps", "outputs_as_results", "sensor_stimulus", "top_stimulus",
+           "homing_requests", "top_model_check", "icarus_top", "write_engine", "write_top", "run_cocotb",
+           "icarus_available",
+           "observer_program", "UPDATE_HZ", "SIM_CLOCK_HZ"]
 
 TESTS_DIR = pathlib.Path(__file__).resolve().parent
 UPDATE_HZ = 1000.0
 #: The first update tick comes one period after reset: the replayed tick k is hardware tick k + 1.
 LEAD_PERIODS = 1
-#: Reduced simulation clocks (Hz) that still follow the encoders at the velocity limit and leave
-#: room for the engine in the 1 ms period (the rule of ``host_tools.verify``).
-SIM_CLOCK_HZ = {"paper-2r": 2_000_000, "ur5": 5_000_000}
+#: Reduced clocks (Hz) of the whole top's runs with device models: they follow the encoders at
+#: the velocity limit and fit the update path (observer + the controller's bound: paper-2r 1,388,
+#: UR5 5,262 clocks) in the 1 ms period, as ``host_tools.verify.simulation_clock_hz`` asks, and
+#: their period is a whole, even number of picoseconds (cocotb's clock).
+SIM_CLOCK_HZ = {"paper-2r": 2_000_000, "ur5": 6_250_000}
 #: Engine-only runs are clocked at the target's 50 MHz (the period only scales the time axis).
 ENGINE_CLOCK_PERIOD_PS = 20_000
 
@@ -65,6 +70,11 @@ class Recording:
     hall_v: np.ndarray           # (updates, n) Hall sensor voltage at each tick (V)
     q_steps: np.ndarray          # (updates * substeps + 1, n) joint angles at every plant step (rad)
     step_s: float                # plant step (s)
+
+    @property
+    def period_s(self) -> float:
+        """The update period (s), as ``host_tools.top_sim.AnalogRecording`` names it."""
+        return 1.0 / UPDATE_HZ
 
 
 def record_run(robot, updates: int, *, seed: int = 0, scenario: str = "random-hit") -> Recording:
@@ -202,15 +212,15 @@ def outputs_as_results(outputs) -> dict:
             "torque_enable": np.array([int(o.torque_enable) for o in outputs])}
 
 
-def pipeline_stimulus(recording: Recording, updates: int, clock_hz: int, *, start: int = 0,
-                      strobes: Strobes | None = None) -> dict:
-    """Device-model stimulus of ``updates`` hardware updates at ``clock_hz``, replaying the
-    recording from its tick ``start`` (reset comes ``LEAD_PERIODS`` before it): the encoder pin
-    changes (``event_cycle``, ``event_pin``, ``event_value``; pin ``3 j + (0 A, 1 B, 2 Z)``; the
-    level of cycle c is driven after c clock edges), the initial levels, the ADC code of every
-    joint for each update period (``adc_codes[k]``, period k as ``verify`` counts them), and the
-    strobes."""
-    robot = recording.robot
+def sensor_stimulus(robot, recording, updates: int, clock_hz: int, *, start: int = 0,
+                    strobes: Strobes | None = None) -> dict:
+    """Device-model stimulus of ``updates`` hardware updates at ``clock_hz``, replaying
+    ``recording`` (a :class:`Recording` or a ``host_tools.top_sim.AnalogRecording``: ``hall_v``,
+    ``q_steps``, ``step_s``) from its tick ``start`` (reset comes ``LEAD_PERIODS`` before it):
+    the encoder pin changes (``event_cycle``, ``event_pin``, ``event_value``; pin ``3 j + (0 A,
+    1 B, 2 Z)``; the level of cycle c is driven after c clock edges), the initial levels, the
+    ADC code of every joint for each update period (``adc_codes[k]``, period k as
+    ``host_tools.top_sim.replay_top`` counts them), and the strobes."""
     n = robot.n_dof
     if not 0 <= start <= len(recording.hall_v) - updates:
         raise ValueError(f"start = {start}, updates = {updates}: the recording has {len(recording.hall_v)} ticks")
@@ -243,22 +253,52 @@ def pipeline_stimulus(recording: Recording, updates: int, clock_hz: int, *, star
     }
 
 
-def adc_code_at(stimulus: dict, edge: int) -> np.ndarray:
-    """The codes the ADCs convert when CS falls after clock edge ``edge`` (0-based)."""
-    period = int(stimulus["period_cycles"])
-    k = (edge - int(stimulus["lead_periods"]) * period) // period + 1
-    codes = stimulus["adc_codes"]
-    return codes[min(max(k, 0), len(codes) - 1)]
+def top_stimulus(robot, recording, updates: int, clock_hz: int, *, start: int, requests: dict) -> dict:
+    """:func:`sensor_stimulus` plus the host's bus writes of ``tests/cocotb_top.py``:
+    ``requests`` ``{update: [(address, word), ...]}``, issued after that update's
+    ``update_done`` (-1: before the first update)."""
+    stimulus = sensor_stimulus(robot, recording, updates, clock_hz, start=start)
+    flat = [(k, a, w) for k, items in sorted(requests.items()) for a, w in items]
+    stimulus.update(req_after=np.array([f[0] for f in flat], dtype=np.int64).reshape(-1),
+                    req_address=np.array([f[1] for f in flat], dtype=np.int64).reshape(-1),
+                    req_word=np.array([f[2] for f in flat], dtype=np.int64).reshape(-1))
+    return stimulus
 
 
-def encoder_events(stimulus: dict) -> list:
-    """The pin changes grouped by cycle: ``[(cycle, [(pin, level), ...]), ...]``."""
-    cycles, pins, values = stimulus["event_cycle"], stimulus["event_pin"], stimulus["event_value"]
-    if not len(cycles):
-        return []
-    starts = np.flatnonzero(np.r_[True, cycles[1:] != cycles[:-1]])
-    ends = np.r_[starts[1:], len(cycles)]
-    return [(int(cycles[a]), list(zip(pins[a:b].tolist(), values[a:b].tolist()))) for a, b in zip(starts, ends)]
+def homing_requests(top, robot, recording, start: int) -> list:
+    """The bus writes before the first update of a replay from ``start``: each joint's
+    ``home_offset`` (``host_tools.top_sim.home_counts``), then ``reaction_reset``, as
+    ``replay_top`` issues them."""
+    from jointguard.host_tools.top_sim import home_counts
+
+    rmap = top.register_map
+    return ([(rmap["home_offset", j].address, h) for j, h in enumerate(home_counts(robot, recording, start))]
+            + [(rmap["reaction_reset"].address, 1)])
+
+
+def top_model_check(top, got: dict, requests: dict) -> tuple[int, list]:
+    """The bit-exact top (``host_tools.bitexact_top``) on the samples an HDL run of ``top``
+    recorded (``tests/cocotb_top.py``'s results) under the same ``requests``: (updates whose
+    commands, flags, reaction, drive enable or residuals differ; the model's status of every request, in
+    order)."""
+    from jointguard.hdl.qformat import POSITION_COUNTS
+    from jointguard.host_tools.bitexact_top import BitExactTop
+
+    model = BitExactTop(top.program, top.control_config, top.register_map)
+    statuses = [model.write(a, w) for a, w in requests.get(-1, ())]
+    mismatches = 0
+    for k in range(len(got["current_command"])):
+        raw = [POSITION_COUNTS.wrap(int(q) - model.held["home_offset", j])
+               for j, q in enumerate(got["engine_position"][k])]
+        out = model.update([int(c) for c in got["engine_current"][k]], raw,
+                           [int(v) for v in got["engine_velocity"][k]], [int(f) for f in got["sample_flags"][k]])
+        row = (tuple(int(c) for c in got["current_command"][k]), int(got["contact"][k]), int(got["collision"][k]),
+               int(got["reaction"][k]), int(got["reaction_level"][k]), bool(got["drive_enable"][k]),
+               tuple(int(r) for r in got["residual"][k]))
+        mismatches += row != (out.current_command, out.contact, out.collision, out.reaction, out.reaction_level,
+                              out.drive_enable, out.residual_codes)
+        statuses += [model.write(a, w) for a, w in requests.get(k, ())]
+    return mismatches, [int(s) for s in statuses]
 
 
 # ------------------------------------------------------------------------------------ Verilog + runner
@@ -268,11 +308,24 @@ def write_engine(program, build_dir) -> tuple[pathlib.Path, str]:
     return path, name
 
 
-def write_pipeline(robot, program, clock_hz: int, build_dir) -> tuple[pathlib.Path, str, object]:
-    """The pipeline's Verilog: (path, top-module name, the ``ObserverPipeline`` converted)."""
-    pipeline = robot_pipeline(robot, clock_hz=clock_hz, program=program)
-    name = module_name("pipeline", robot.name)
-    return write_verilog(pipeline, pathlib.Path(build_dir) / f"{name}.v", name), name, pipeline
+def write_top(top, build_dir) -> tuple[pathlib.Path, str]:
+    """The Verilog of ``top`` (an ``hdl.top.JointGuardTop``): (path, top-module name)."""
+    name = module_name("top", top.program.robot_name)
+    return write_verilog(top, pathlib.Path(build_dir) / f"{name}.v", name), name
+
+
+def icarus_top(top, robot, recording, *, start: int, updates: int, requests: dict, work_dir) -> dict:
+    """``top``'s Verilog on Icarus (``tests/cocotb_top.py``) over ``updates`` updates of
+    ``recording`` from ``start`` with the host's ``requests`` (:func:`top_stimulus`), checked
+    by :func:`top_model_check`: the cocotb module's results plus ``mismatches``,
+    ``model_status`` (list), ``encoder_edges`` and ``run_s`` (the runner's wall time, start-up
+    included)."""
+    stimulus = top_stimulus(robot, recording, updates, int(top.frontend.clock_hz), start=start, requests=requests)
+    path, name = write_top(top, work_dir)
+    got, wall = run_cocotb(path, name, "cocotb_top", stimulus, pathlib.Path(work_dir) / "run")
+    mismatches, model_status = top_model_check(top, got, requests)
+    return {**got, "mismatches": mismatches, "model_status": model_status,
+            "encoder_edges": len(stimulus["event_cycle"]), "run_s": wall}
 
 
 def run_cocotb(verilog_path, toplevel: str, test_module: str, stimulus: dict, work_dir) -> tuple[dict, float]:
@@ -309,103 +362,3 @@ def run_cocotb(verilog_path, toplevel: str, test_module: str, stimulus: dict, wo
     with np.load(results_path) as data:
         results = {key: data[key] for key in data.files}
     return results, elapsed
-
-
-# ------------------------------------------------------------------------------------ Amaranth twin
-def amaranth_pipeline(robot, program, stimulus: dict, updates: int, *,
-                      simulator: str = "amaranth") -> tuple[dict, float, int]:
-    """The same pipeline and stimulus in the Amaranth simulator (``simulator="cxxrtl"``: the
-    same testbench and processes on ``host_tools.cxxrtl``), with ``sim.ad7476`` as the ADC
-    model and the encoder change list replayed by a process.  Returns the results (as the cocotb
-    module writes them), the wall time of ``sim.run()`` (s) and the simulated cycles."""
-    from jointguard.host_tools.cxxrtl import make_simulator
-
-    from jointguard.sim.ad7476 import Ad7476Model, ClockEdgeCounter
-
-    clock = int(stimulus["clock_hz"])
-    n = robot.n_dof
-    dut = robot_pipeline(robot, clock_hz=clock, program=program)
-    pins = [pin for j in range(n) for pin in (dut.encoder[j].a, dut.encoder[j].b, dut.encoder[j].z)]
-    timebase = ClockEdgeCounter(clock)
-    adcs = []
-    for j, joint in enumerate(robot.joints):
-        vref = joint.current_sensor.adc_reference_v
-
-        def volts(t_s, j=j, vref=vref):
-            # the middle of the code's interval: voltage_to_code gives the code back
-            return (int(adc_code_at(stimulus, int(round(t_s * clock)))[j]) + 0.5) * vref / 4096
-        adcs.append(Ad7476Model(dut.adc.cs_n, dut.adc.sclk, dut.adc.sdata[j], clock_hz=clock, vref_v=vref,
-                                voltage=volts, name=f"adc{j}", timebase=timebase))
-    results = {key: [] for key in ("current", "position", "velocity", "residual", "contact", "collision",
-                                   "torque_enable")}
-    clears = set(stimulus["clear_before"].tolist())
-    writes = list(zip(stimulus["write_before"].tolist(), stimulus["write_address"].tolist(),
-                      stimulus["write_code"].tolist()))
-    cycles = {"last": 0}
-
-    async def bench(ctx):
-        ctx.set(dut.driven, (1 << n) - 1)
-        while len(results["residual"]) < updates:
-            k = len(results["residual"])
-            if k in clears:
-                ctx.set(dut.clear, 1)
-                await ctx.tick()
-                ctx.set(dut.clear, 0)
-            for before, address, code in writes:
-                if before == k:
-                    ctx.set(dut.reg_address, address)
-                    ctx.set(dut.reg_data, code)
-                    ctx.set(dut.reg_write, 1)
-                    await ctx.tick()
-                    ctx.set(dut.reg_write, 0)
-            await ctx.tick().until(dut.done)
-            results["current"].append([ctx.get(dut.engine_current[j]) for j in range(n)])
-            results["position"].append([ctx.get(dut.engine_position[j]) for j in range(n)])
-            results["velocity"].append([ctx.get(dut.engine_velocity[j]) for j in range(n)])
-            results["residual"].append([ctx.get(dut.residual[j]) for j in range(n)])
-            results["contact"].append(ctx.get(dut.contact))
-            results["collision"].append(ctx.get(dut.collision))
-            results["torque_enable"].append(ctx.get(dut.torque_enable))
-        cycles["last"] = timebase.edges
-
-    sim = make_simulator(dut, simulator)
-    sim.add_clock(1 / clock)
-    sim.add_process(timebase.process)
-    for model in adcs:
-        sim.add_process(model.process)
-    sim.add_process(_encoder_process(pins, stimulus))
-    sim.add_testbench(bench)
-    start = time.perf_counter()
-    sim.run()
-    elapsed = time.perf_counter() - start
-    for model in adcs:
-        model.check()
-    return {key: np.array(value, dtype=np.int64) for key, value in results.items()}, elapsed, cycles["last"]
-
-
-def _encoder_process(pins, stimulus: dict):
-    """The encoders as an Amaranth process: the level of cycle c is set after c clock edges
-    (``sim.encoder_model.EncoderModel.process``'s convention), from the same change list the
-    cocotb driver replays."""
-    events = encoder_events(stimulus)
-
-    async def process(ctx):
-        for pin, level in zip(pins, stimulus["initial_levels"].tolist()):
-            ctx.set(pin, level)
-        now = 0
-        for cycle, changes in events:
-            for _ in range(cycle - now):
-                await ctx.tick()
-            now = cycle
-            for pin, level in changes:
-                ctx.set(pins[pin], level)
-    return process
-
-
-def simulation_clock_hz(robot, program) -> int:
-    """Clock of a pipeline simulation: the table above, else the rule it was made with."""
-    if robot.name in SIM_CLOCK_HZ:
-        return SIM_CLOCK_HZ[robot.name]
-    rates = [j.velocity_limit / (2 * math.pi) * j.counts_per_joint_rev for j in robot.joints]
-    need = max(1.5 * (program.cycles_per_update() + 400) * UPDATE_HZ, 4 * max(rates))
-    return int(math.ceil(need / 100e3) * 100e3)

@@ -1,14 +1,15 @@
 """cocotb testbench of the whole FPGA top (``hdl.top.JointGuardTop``) on the Verilog Amaranth emits.
 
-Drives the sensor pins with the device models of ``tests/cocotb_pipeline.py`` (AD7476s,
+Drives the sensor pins with the device models of ``tests/cocotb_devices.py`` (AD7476s,
 encoders) from a recorded run, issues host requests on the register bus between updates, and
-records every update.  Stimulus (``JG_STIMULUS``): the pipeline stimulus
-(``tests/cocotb_support.pipeline_stimulus``) plus the requests ``req_after`` (the update after
+records every update.  Stimulus (``JG_STIMULUS``): the sensor stimulus
+(``tests/cocotb_support.sensor_stimulus``) plus the requests ``req_after`` (the update after
 whose ``update_done`` the request is issued; -1: before the first), ``req_address``,
 ``req_word``.  Results (``JG_RESULTS``), per update read at ``update_done``: the sample taps
 (``engine_current/position/velocity``, ``sample_flags``), ``current_command``, ``contact``,
-``collision``, ``reaction``, ``reaction_level``, ``drive_enable``; the status of every request
-(``req_status``); ``sim_cycles`` and ``wall_s``.
+``collision``, ``reaction``, ``reaction_level``, ``drive_enable``, ``residual`` (the engine's
+codes); the status of every request (``req_status``); ``frames`` (ADC frames completed),
+``sim_cycles`` and ``wall_s``.
 """
 
 from __future__ import annotations
@@ -23,22 +24,34 @@ from cocotb.simtime import get_sim_time
 from cocotb.triggers import FallingEdge, ReadOnly, RisingEdge, with_timeout
 
 from cocotb_common import start_clock
-from cocotb_pipeline import ad7476, encoders
+from cocotb_devices import ad7476, encoders
+
+
+#: Clocks a request may take before its ``ack`` (a segment write waits for a running update).
+ACK_TIMEOUT_CYCLES = 5000
 
 
 async def bus_write(dut, address: int, word: int) -> int:
-    """One register-bus write, starting and ending between clock edges; returns the status."""
+    """One register-bus write, starting and ending between clock edges; returns the status.
+
+    ``ack`` is high in the clock after its edge; the bus goes back to idle at the next edge, so
+    this returns after that edge: a strobe in the ``ack`` clock would be a strobe while the
+    request is outstanding, which ``hdl.regbus`` ignores (the next write would never be
+    acknowledged)."""
     dut.host__address.value = address
     dut.host__write_data.value = word & 0xFFFF_FFFF
     dut.host__write.value = 1
     await RisingEdge(dut.clk)
     dut.host__write.value = 0
-    while True:
+    for _ in range(ACK_TIMEOUT_CYCLES):
         await RisingEdge(dut.clk)
         await ReadOnly()
         if int(dut.host__ack.value):
             status = int(dut.host__status.value)
             break
+    else:
+        raise AssertionError(f"no ack {ACK_TIMEOUT_CYCLES} clocks after the write of {word} to address {address:#06x}")
+    await RisingEdge(dut.clk)                  # the ack clock ends: the bus is idle again
     await FallingEdge(dut.clk)
     return status
 
@@ -66,7 +79,8 @@ async def top_stream(dut):
         requests.setdefault(after, []).append((address, word))
 
     ports = {kind: [getattr(dut, f"{kind}__{j}") for j in range(n)]
-             for kind in ("engine_current", "engine_position", "engine_velocity", "sample_flags", "current_command")}
+             for kind in ("engine_current", "engine_position", "engine_velocity", "sample_flags", "current_command",
+                          "residual")}
     per_joint = {kind: np.zeros((updates, n), dtype=np.int64) for kind in ports}
     scalars = ("contact", "collision", "reaction", "reaction_level", "drive_enable")
     flags = np.zeros((updates, len(scalars)), dtype=np.int64)

@@ -1,21 +1,24 @@
 """Independent verification of the emitted Verilog: cocotb 2 testbenches on Icarus Verilog.
 
-The Verilog that ``host_tools/export.py`` writes (the observer engine alone, and the whole pipeline of
-front end + engine) is simulated by Icarus under cocotb (``cocotb_tools.runner``), on recorded
-closed-loop runs, and compared update by update with the bit-exact model
-(``host_tools.bitexact``): residuals, latched contact/collision flags and torque enable.  The
-pipeline runs with cocotb device models of the AD7476 ADCs and of the encoders and is also
-compared with the Amaranth simulation of the same design on the same stimulus.  The HDL-side
-modules are ``tests/cocotb_engine.py`` and ``tests/cocotb_pipeline.py``; the host side is
-``tests/cocotb_support.py``.  Build artefacts go to pytest's ``tmp_path``.
+The Verilog that ``host_tools/export.py`` writes (the observer engine alone, and the whole FPGA
+top: front end → engine → joint control → register bus) is simulated by Icarus under cocotb
+(``cocotb_tools.runner``), on recorded closed-loop runs, and compared update by update with the
+bit-exact models: the engine's residuals, latched contact/collision flags and torque enable with
+``host_tools.bitexact``; the top's current commands, flags, reaction, drive enable and residuals
+with ``host_tools.bitexact_top`` fed with the samples the Verilog's front end produced.  The top
+runs with cocotb device models of the AD7476 ADCs and of the encoders, the host homing it over
+the register bus.  (``tests/test_top.py`` runs the top on Icarus against its Amaranth
+simulation.)  The HDL-side modules are ``tests/cocotb_engine.py`` and ``tests/cocotb_top.py``;
+the host side is ``tests/cocotb_support.py``.  Build artefacts go to pytest's ``tmp_path``.
 """
 
 import numpy as np
 import pytest
 
-from cocotb_support import (SIM_CLOCK_HZ, count_mismatches, engine_stimulus, flag_plan, icarus_available,
-                            amaranth_pipeline, model_outputs, observer_program, pipeline_stimulus, record_run,
-                            run_cocotb, write_engine, write_pipeline)
+from cocotb_support import (SIM_CLOCK_HZ, count_mismatches, engine_stimulus, flag_plan, homing_requests,
+                            icarus_available, icarus_top, model_outputs, observer_program, record_run, run_cocotb,
+                            write_engine)
+from jointguard.host_tools.fpga import build_fpga
 from jointguard.sim.robot import load_robot
 
 pytestmark = pytest.mark.skipif(not icarus_available(),
@@ -54,41 +57,35 @@ def _check_engine(program, recording, tmp_path, *, start: int, updates: int, cle
     return results
 
 
-def _check_pipeline(robot, program, recording, tmp_path, *, start: int, updates: int, clear_at: int,
-                    amaranth_updates: int) -> dict:
+def _check_top(robot, program, recording, tmp_path, *, start: int, updates: int, clear_at: int) -> dict:
+    """The whole top's Verilog (``build_fpga``: front end → engine → joint control → register
+    bus) on ``updates`` updates of the recording from ``start``, with AD7476 and encoder models:
+    the host homes the encoders, resets the reaction, and after update ``clear_at`` clears the
+    flags (the observer starts afresh in motion: its start-up residual latches them)."""
     clock = SIM_CLOCK_HZ[robot.name]
-    window = slice(start, start + updates)
-    # the pipeline's counters start at 0 at reset: plan the thresholds on relative positions
-    relative = recording.position[window] - recording.position[start - 1]
-    strobes = flag_plan(program, recording.current[window], relative, recording.velocity[window], clear_at)
-    stimulus = pipeline_stimulus(recording, updates, clock, start=start, strobes=strobes)
-    path, top, pipeline = write_pipeline(robot, program, clock, tmp_path)
-    got, _ = run_cocotb(path, top, "cocotb_pipeline", stimulus, tmp_path / "run")
-    assert len(got["residual"]) == updates
-    want = model_outputs(program, got["current"], got["position"], got["velocity"], strobes)
-    mismatches = count_mismatches(got, want)
-    print(f"{robot.name} pipeline at {clock / 1e6:g} MHz: {updates} updates, {mismatches} mismatches against the "
-          f"bit-exact model fed with the engine's inputs, {len(stimulus['event_cycle'])} encoder edges, "
+    top = build_fpga(robot, clock_hz=clock, program=program).top()
+    rmap = top.register_map
+    requests = {-1: homing_requests(top, robot, recording, start),
+                clear_at: [(rmap["clear_flags"].address, 1), (rmap["reaction_reset"].address, 1)]}
+    got = icarus_top(top, robot, recording, start=start, updates=updates, requests=requests, work_dir=tmp_path)
+    assert len(got["current_command"]) == updates
+    print(f"{robot.name} top at {clock / 1e6:g} MHz: {updates} updates, {got['mismatches']} mismatches against the "
+          f"bit-exact top fed with the front end's samples, {got['encoder_edges']} encoder edges, "
           f"{int(got['frames'])} ADC frames, {_speed(got)}")
-    assert mismatches == 0
+    assert got["mismatches"] == 0
+    assert got["req_status"].tolist() == got["model_status"]
+    window = slice(start, start + updates)
     # the sensor path: every update's current is the front end's correction of the recorded code
-    assert np.array_equal(got["current"], recording.current[window])
-    # the encoders: the decoded motion is the recorded one (within a count or two: the front end
-    # captures the position at its sampling instant, the recording at the tick)
-    moved = got["position"][-1] - got["position"][0]
-    assert np.all(np.abs(moved - (recording.position[start + updates - 1] - recording.position[start])) <= 2)
-    assert np.count_nonzero(moved) >= 1 and np.any(got["velocity"] != 0)
+    assert np.array_equal(got["engine_current"], recording.current[window])
+    # the encoders, homed: the recording's absolute counts within a few (the front end captures
+    # the position at its sampling instant, before the tick at which the recording counts), and
+    # its motion within a count or two
+    assert np.all(np.abs(got["engine_position"] - recording.position[window]) <= 4)
+    moved, recorded = got["engine_position"] - got["engine_position"][0], recording.position[window] - recording.position[start]
+    assert np.all(np.abs(moved - recorded) <= 2) and np.count_nonzero(moved[-1]) >= 1
+    assert np.any(got["engine_velocity"] != 0)
     # R conversions per update, none lost (the next period's may have started by the end)
-    assert int(got["frames"]) // updates == pipeline.frontend.schedule.oversampling
-    assert np.all(np.diff(got["done_edge"]) == stimulus["period_cycles"])
-    # the flags say something: released at the clear, raised again later
-    assert got["torque_enable"][clear_at] == 1 and (got["contact"][clear_at:] != 0).any()
-    if amaranth_updates:
-        twin, wall, cycles = amaranth_pipeline(robot, program, stimulus, amaranth_updates)
-        print(f"{robot.name} pipeline, Amaranth simulator: {amaranth_updates} updates, {cycles} cycles in "
-              f"{wall:.1f} s ({cycles / wall:.0f} cycles/s)")
-        for key in ("current", "position", "velocity", "residual", "contact", "collision", "torque_enable"):
-            assert np.array_equal(twin[key], got[key][:amaranth_updates]), key
+    assert int(got["frames"]) // updates == top.frontend.schedule.oversampling
     return got
 
 
@@ -99,11 +96,12 @@ def test_engine_paper_2r(paper_2r, tmp_path):
     assert results["torque_enable"][60] == 1 and results["torque_enable"][-1] == 0
 
 
-def test_pipeline_paper_2r(paper_2r, tmp_path):
-    """Front end + engine on the 2R run at 2 MHz, with AD7476 and encoder models: equal to the
-    bit-exact model on the engine's inputs, and to the Amaranth simulation of the same design."""
+def test_top_paper_2r(paper_2r, tmp_path):
+    """The whole top on 12 updates of the 2R run at 2 MHz, with AD7476 and encoder models: equal
+    to the bit-exact top on the front end's samples; the flags cleared, drives enabled."""
     robot, program, recording = paper_2r
-    _check_pipeline(robot, program, recording, tmp_path, start=1770, updates=80, clear_at=15, amaranth_updates=8)
+    got = _check_top(robot, program, recording, tmp_path, start=1770, updates=12, clear_at=3)
+    assert all(got["drive_enable"])
 
 
 @pytest.mark.slow
@@ -117,9 +115,8 @@ def test_engine_long(tmp_path, name, updates):
 
 
 @pytest.mark.slow
-def test_pipeline_ur5(tmp_path):
-    """The 6-DOF pipeline at 5 MHz around the UR5's collision."""
+def test_top_ur5(tmp_path):
+    """The 6-DOF whole top at 6.25 MHz, 80 updates around the UR5's collision."""
     robot = load_robot("ur5")
     recording = record_run(robot, RUN_TICKS)
-    _check_pipeline(robot, observer_program(robot), recording, tmp_path, start=1740, updates=80, clear_at=30,
-                    amaranth_updates=3)
+    _check_top(robot, observer_program(robot), recording, tmp_path, start=1740, updates=80, clear_at=30)

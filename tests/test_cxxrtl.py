@@ -4,8 +4,9 @@ The same testbench coroutines run on both simulators: a small probe design (sign
 ports, arrays, a struct port, every wait the interface offers, device-model-like processes)
 gives the same trace cycle for cycle; the observer engine (paper-2r with register writes and
 strobes, UR5, a recorded run around a collision), engine + joint control (the recorded
-paper-sheet run with its reaction) and the whole pipeline with the AD7476 and encoder device
-models give the Amaranth simulator's outputs and the bit-exact models', with 0 mismatches.
+paper-sheet run with its reaction) give the Amaranth simulator's outputs and the bit-exact
+models', with 0 mismatches.  (The whole FPGA top with the AD7476 and encoder device models on
+CXXRTL against Amaranth and the bit-exact top: ``tests/test_verify.py``.)
 Also: the fallback to Amaranth without a compiler, the model cache, the VCD window.
 Compiled models go to one temporary cache per session (each design compiles once, 5-30 s).
 """
@@ -21,9 +22,8 @@ from amaranth.lib import data, wiring
 from amaranth.lib.wiring import In, Out
 from amaranth.sim import Simulator
 
-from cocotb_support import (SIM_CLOCK_HZ, amaranth_pipeline, count_mismatches, engine_steps, engine_stimulus,
-                            flag_plan, model_outputs, observer_program, outputs_as_results, pipeline_stimulus,
-                            record_run)
+from cocotb_support import (count_mismatches, engine_steps, engine_stimulus, flag_plan, model_outputs,
+                            observer_program, outputs_as_results, record_run)
 from configs import config_for
 from jointguard.host_tools import cxxrtl
 from jointguard.host_tools.compiler import compile_observer
@@ -338,27 +338,6 @@ def test_engine_and_control_around_the_collision(paper_sheet):
     theirs = simulate_engine_and_control(rec.program, rec.config, start, hold_counts=rec.hold_counts)
     assert mine == theirs
     assert np.array_equal(np.array([o.current_codes for o in mine[0]]), rec.command[:8])
-
-
-# ------------------------------------------------------------------------------------ the pipeline
-def test_pipeline_with_device_models(paper_2r_run):
-    """Front end + engine at 2 MHz with the AD7476 and encoder models as processes: the same
-    results as the Amaranth simulator (first updates) and 0 mismatches against the bit-exact
-    model fed with the engine's inputs."""
-    robot, program, recording = paper_2r_run
-    start, updates, clear_at = 1770, 40, 15
-    window = slice(start, start + updates)
-    relative = recording.position[window] - recording.position[start - 1]
-    strobes = flag_plan(program, recording.current[window], relative, recording.velocity[window], clear_at)
-    stimulus = pipeline_stimulus(recording, updates, SIM_CLOCK_HZ[robot.name], start=start, strobes=strobes)
-    got, _wall, cycles = amaranth_pipeline(robot, program, stimulus, updates, simulator="cxxrtl")
-    assert len(got["residual"]) == updates and cycles > updates * int(stimulus["period_cycles"])
-    want = model_outputs(program, got["current"], got["position"], got["velocity"], strobes)
-    assert count_mismatches(got, want) == 0
-    assert np.array_equal(got["current"], recording.current[window])
-    twin, _, twin_cycles = amaranth_pipeline(robot, program, stimulus, 4)
-    for key in twin:
-        assert np.array_equal(twin[key], got[key][:4]), key
 
 
 # ------------------------------------------------------------------------------------ VCD

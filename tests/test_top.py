@@ -384,52 +384,58 @@ def test_whole_top_detects_the_recorded_collision(paper_sheet_run):
     assert all(out[5] for out in replay.hdl)
 
 
-@pytest.mark.slow
-@needs_icarus
-@pytest.mark.skip(reason="unfinished: the first Icarus run of the top (cocotb_top.py) waited 2.9 s of simulated time "
-                  "without the expected updates and was stopped; not yet diagnosed (cocotb_top now fails after "
-                  "3 periods without update_done instead of hanging)")
-def test_whole_top_on_icarus(paper_sheet_run, tmp_path):
-    """The top's Verilog on Icarus (cocotb, ``tests/cocotb_top.py``) over the 110-update window
-    of the slow Amaranth test: the same device models' stimulus, the same host requests; every
-    update equals the bit-exact top fed with the samples the Verilog's front end produced, and
-    the sheet is detected (zero-g)."""
-    from cocotb_support import Recording, pipeline_stimulus, run_cocotb
+def _icarus_window(paper_sheet_run, tmp_path, *, before: int, after: int, settle: int, twin_updates: int):
+    """The window of :func:`_replay_window` on the top's Verilog on Icarus (cocotb,
+    ``tests/cocotb_top.py``): the same device models' stimulus, the same host requests (homing
+    and the reaction reset before the first update, as ``replay_top`` issues them).  Every
+    update equals the bit-exact top fed with the samples the Verilog's front end produced, every
+    request's status the model's; the first ``twin_updates`` updates (samples and outputs) equal
+    the Amaranth simulation's (``replay_top``)."""
+    from cocotb_support import homing_requests, icarus_top
 
-    from jointguard.host_tools.export import module_name, write_verilog
-    from jointguard.host_tools.top_sim import home_counts
+    from jointguard.host_tools.top_sim import replay_top
 
     robot, program, controller, recording, reacted = paper_sheet_run
-    before, after, settle = 90, 20, 60
     start, updates = reacted - before, before + after
-    _, _, control, _, rmap, top = build_top("paper-2r", REPLAY_CLOCK_HZ, program=program, control=controller.config)
-    requests = {-1: [(rmap["home_offset", j].address, h) for j, h in enumerate(home_counts(robot, recording, start))]
-                + [(rmap["reaction_reset"].address, 1)], **_window_requests(rmap, controller, start, settle)}
-    empty = np.zeros((0, robot.n_dof), dtype=np.int64)
-    stimulus = pipeline_stimulus(Recording(robot, empty, empty, empty, recording.hall_v, recording.q_steps,
-                                           recording.step_s), updates, REPLAY_CLOCK_HZ, start=start)
-    flat = [(k, a, w) for k, items in sorted(requests.items()) for a, w in items]
-    stimulus.update(req_after=np.array([f[0] for f in flat], dtype=np.int64),
-                    req_address=np.array([f[1] for f in flat], dtype=np.int64),
-                    req_word=np.array([f[2] for f in flat], dtype=np.int64))
-    name = module_name("top", robot.name)
-    path = write_verilog(top, tmp_path / f"{name}.v", name)
-    got, wall = run_cocotb(path, name, "cocotb_top", stimulus, tmp_path / "run")
+    *_, top = build_top("paper-2r", REPLAY_CLOCK_HZ, program=program, control=controller.config)
+    window = _window_requests(top.register_map, controller, start, settle)
+    requests = {-1: homing_requests(top, robot, recording, start), **window}
+    got = icarus_top(top, robot, recording, start=start, updates=updates, requests=requests, work_dir=tmp_path)
     assert len(got["current_command"]) == updates
+    print(f"paper-2r top on Icarus: {updates} updates, {got['mismatches']} mismatches, {int(got['sim_cycles'])} "
+          f"cycles in {float(got['wall_s']):.1f} s ({got['run_s']:.1f} s with start-up)")
+    assert got["mismatches"] == 0
+    assert got["req_status"].tolist() == got["model_status"] and set(got["model_status"]) == {int(Status.OK)}
+    # R conversions per update, none lost (the next period's may have started by the end)
+    assert int(got["frames"]) // updates == top.frontend.schedule.oversampling
+    *_, twin_top = build_top("paper-2r", REPLAY_CLOCK_HZ, program=program, control=controller.config)
+    twin = replay_top(twin_top, robot, recording, start=start, updates=twin_updates,
+                      requests={k: v for k, v in window.items() if k < twin_updates})
+    for k in range(twin_updates):
+        current, position, velocity, flags = twin.samples[k]
+        assert (tuple(got["engine_current"][k]), tuple(got["engine_position"][k]), tuple(got["engine_velocity"][k]),
+                tuple(got["sample_flags"][k])) == (current, position, velocity, flags), k
+        assert tuple(got["residual"][k]) == twin.residuals[k][0], k
+        assert (tuple(got["current_command"][k]), got["contact"][k], got["collision"][k], got["reaction"][k],
+                got["reaction_level"][k], bool(got["drive_enable"][k])) == twin.hdl[k], k
+    return got
 
-    model = BitExactTop(program, control, rmap)
-    want_status = [model.write(a, w) for a, w in requests[-1]]
-    mismatches = 0
-    for k in range(updates):
-        raw = [POSITION_COUNTS.wrap(int(q) - model.held["home_offset", j]) for j, q in enumerate(got["engine_position"][k])]
-        out = model.update(got["engine_current"][k], raw, got["engine_velocity"][k], got["sample_flags"][k])
-        row = (tuple(int(c) for c in got["current_command"][k]), int(got["contact"][k]), int(got["collision"][k]),
-               int(got["reaction"][k]), int(got["reaction_level"][k]), bool(got["drive_enable"][k]))
-        mismatches += row != (out.current_command, out.contact, out.collision, out.reaction, out.reaction_level,
-                              out.drive_enable)
-        want_status += [model.write(a, w) for a, w in requests.get(k, ())]
-    print(f"paper-2r top on Icarus: {updates} updates, {mismatches} mismatches, {int(got['sim_cycles'])} cycles in "
-          f"{float(got['wall_s']):.1f} s ({wall:.1f} s with start-up)")
-    assert mismatches == 0
-    assert got["req_status"].tolist() == [int(s) for s in want_status]
+
+@needs_icarus
+def test_whole_top_on_icarus(paper_sheet_run, tmp_path):
+    """The 16-update window of the Amaranth test above on Icarus: 0 mismatches with the
+    bit-exact top, and the Amaranth simulation's samples and outputs on its first 4 updates;
+    zero-g entered at once (the start-up residual), left at the host's reset, drives enabled."""
+    got = _icarus_window(paper_sheet_run, tmp_path, before=8, after=8, settle=3, twin_updates=4)
+    assert got["reaction"][:4].tolist() == [REACTION_ZERO_G] * 4 and set(got["reaction"][5:]) == {REACTION_NONE}
+    assert all(got["drive_enable"])
+
+
+@pytest.mark.slow
+@needs_icarus
+def test_whole_top_on_icarus_detects_the_recorded_collision(paper_sheet_run, tmp_path):
+    """The 110-update window of the slow Amaranth test on Icarus: 0 mismatches with the
+    bit-exact top; the sheet is detected (zero-g) after the host's clear."""
+    before = 90
+    got = _icarus_window(paper_sheet_run, tmp_path, before=before, after=20, settle=60, twin_updates=2)
     assert got["reaction"][-1] == REACTION_ZERO_G and all(got["reaction"][62:before - 3] == REACTION_NONE)

@@ -1,8 +1,9 @@
-"""host_tools.verify: HDL pipeline (front end + engine) vs bit-exact model vs float reference."""
+"""host_tools.verify: the whole FPGA top (device models → front end → engine → joint control)
+vs its bit-exact model vs the float reference."""
 
 import pytest
 
-from jointguard.host_tools.verify import verify
+from jointguard.host_tools.verify import simulation_clock_hz, verify
 from jointguard.sim.robot import load_robot
 
 
@@ -38,6 +39,17 @@ def test_too_few_updates_refused():
         verify(load_robot("paper-2r"), updates=5)
 
 
+def test_simulation_clock_fits_the_update_path():
+    """The reduced clock leaves the top's update path (observer + the controller's bound) room
+    in the period; a clock too slow for it is refused by the top's check, naming the cycles."""
+    robot = load_robot("paper-2r")
+    clock = simulation_clock_hz(robot, 904 + 484, 1000.0)
+    assert clock % 100_000 == 0 and (904 + 484 + 4) * 1000 < clock <= 2_000_000
+    assert simulation_clock_hz(robot, 904 + 484, 1000.0, peak_counts_s=1e6) == 4_000_000
+    with pytest.raises(ValueError, match="update path needs"):
+        verify(robot, updates=20, clock_hz=1_000_000)
+
+
 @pytest.mark.slow
 def test_an_unseen_urdf_arm_verifies_with_no_code_change():
     from jointguard.sim.robot import example_robot_data_dir, robot_from_urdf
@@ -48,7 +60,7 @@ def test_an_unseen_urdf_arm_verifies_with_no_code_change():
 
 def test_cxxrtl_gives_the_amaranth_simulators_report():
     """``--simulator cxxrtl`` (the command line's default where g++ exists) runs the same
-    pipeline, device models and comparison: the same report, update for update."""
+    top, device models and comparison: the same report, update for update."""
     robot = load_robot("paper-2r")
     amaranth = verify(robot, updates=20, seed=3, simulator="amaranth")
     compiled = verify(robot, updates=20, seed=3, simulator="cxxrtl")
