@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from jointguard.hdl.qformat import POSITION_COUNTS
 from jointguard.protocol.registers import DATA_BITS, Status
 from jointguard.sim.ad7476 import Ad7476Model, ClockEdgeCounter
