@@ -98,15 +98,16 @@ class DemoError(RuntimeError):
 
 @dataclass
 class DemoSettings:
-    """``jointguard demo``'s options.  ``wall_timeout_s``: per run, for the processes to come
-    up and the motion to end (a stuck process ends the demo with its log)."""
+    """``jointguard demo``'s options.  ``wall_timeout_s``: for the processes to come up and the
+    runs to end (a stuck process ends the demo with its log); None: three times the estimate,
+    at least 300 s."""
 
     robot: Robot
     robot_spec: str | None = None          # what --robot said (a name or a file), passed to the emulator
     fpga: str = "model"
     out_dir: pathlib.Path = field(default_factory=lambda: pathlib.Path("out/demo"))
     seed: int = 0
-    wall_timeout_s: float = 300.0
+    wall_timeout_s: float | None = None
 
     def __post_init__(self):
         if self.fpga not in FPGA_KINDS:
@@ -386,6 +387,7 @@ class _Demo:
         self.servers: list[BusServer] = []
         self.eds = None
         self.duration_s = run_duration_s()
+        self.wall_timeout_s = settings.wall_timeout_s or max(300.0, 3.0 * estimate_wall_s(settings)["wall_s"])
 
     def write_device_files(self) -> None:
         device_dir = self.out / "device"
@@ -405,7 +407,7 @@ class _Demo:
         try:
             for run in runs:
                 run.start()
-            deadline = time.monotonic() + self.settings.wall_timeout_s
+            deadline = time.monotonic() + self.wall_timeout_s
             while True:
                 self.processes.check(except_=[run.key("emulator") for run in runs])   # they stop by themselves
                 over = [run.step() for run in runs]
@@ -415,7 +417,7 @@ class _Demo:
                 if time.monotonic() > deadline:
                     slow = ", ".join(f"{r.name} (daemon {r.phase} at simulated t = {r.t:.2f} s)"
                                      for r, done in zip(runs, over) if not done)
-                    raise DemoError(f"not finished within {self.settings.wall_timeout_s:g} s: {slow}; logs in {self.out}")
+                    raise DemoError(f"not finished within {self.wall_timeout_s:.0f} s: {slow}; logs in {self.out}")
                 time.sleep(0.1)
         finally:
             self.processes.stop_all()

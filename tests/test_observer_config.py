@@ -63,7 +63,9 @@ def _hashes(robot_name, options, tmp_path, capsys, monkeypatch, *, with_verify: 
                      "--duration", "0.02", "--json", *options], capsys)
     out["simulate"] = (run["program_sha256"], run["cycles_per_update"])
     if with_verify:
-        report = _cli_json(["verify", "--robot", robot_name, "--updates", "20", "--json", *options], capsys)
+        # the Amaranth simulator: a CXXRTL model of each program would be compiled first (~1 min)
+        report = _cli_json(["verify", "--robot", robot_name, "--updates", "20", "--simulator", "amaranth", "--json",
+                            *options], capsys)
         out["verify"] = (report["program_sha256"], report["cycles_per_update"])
     assert main(["hdl", "export", "--robot", robot_name, "--out", str(tmp_path / "v"), *options]) == 0
     capsys.readouterr()
@@ -97,10 +99,14 @@ def test_every_command_builds_the_same_program(robot_name, options, with_verify,
     assert len(sha) == 64 and cycles > 0
 
 
-def test_the_gain_changes_the_program(tmp_path, capsys, monkeypatch):
-    default = _hashes("paper-2r", [], tmp_path / "a", capsys, monkeypatch, with_verify=False)["export"]
-    tuned = _hashes("paper-2r", ["--gain", "25"], tmp_path / "b", capsys, monkeypatch, with_verify=False)["export"]
-    assert default[0] != tuned[0]
+def test_the_gain_changes_the_program():
+    """--gain is not ignored by the program the commands share (they build it as here: the
+    parametrized test above shows every command's program is this one)."""
+    from jointguard.host_tools.compiler import compile_observer
+    robot = load_robot("paper-2r")
+    default = compile_observer(robot, ObserverConfig.for_robot(robot)).sha256
+    tuned = compile_observer(robot, ObserverConfig.for_robot(robot, gain_per_s=25.0)).sha256
+    assert default != tuned
 
 
 @pytest.mark.slow
