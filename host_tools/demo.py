@@ -34,9 +34,10 @@ Per run, from the emulator's run file (``summary.json``, ``timeseries.csv``): ``
 ``detection_delay_ms`` (from the first non-zero contact force), ``peak_contact_force_n``,
 ``sheet_torn``; from the daemon's logs: the collision event (``events.jsonl``) and the time
 the FPGA stamped on it, which must agree with the emulator's detection time (``event_time``:
-both, and their difference): the FPGA stamps the clock cycle (since its reset) of the update
-that latched the flag, which runs within the update period after the sample of simulated time
-t, so the stamp is t plus 0 to one update period.
+both, and their difference): the FPGA stamps the clock cycle (since its reset) at which it
+latched the flag; the update that samples at simulated time t runs in the update period after
+it and latches within its update path, so the stamp is t plus 0 to one update period and the
+update path (the bit-exact models stamp the update's start, the HDL the latch cycle itself).
 ``event_latency_us``: the collision event frame's latency from the sample that shows the
 collision to the frame's end on the wire, in the FPGA's time: the update path (the program's
 ``cycles_per_update`` at the FPGA clock), the node's one clock to offer the frame, and the
@@ -427,6 +428,11 @@ class _Demo:
                 run.sock.unlink(missing_ok=True)
         return self.summary({run.name: run.result() for run in runs})
 
+    def event_window_ms(self) -> float:
+        """How much later than the sample's simulated time the FPGA may stamp its event, ms:
+        one update period and the update path (the program's cycles at the FPGA clock)."""
+        return 1e3 / self.device.profile.update_hz + 1e3 * self.device.program.cycles_per_update() / FPGA_CLOCK_HZ
+
     def compile_gateware(self) -> None:
         """``--fpga hdl``: the whole FPGA compiled with CXXRTL here, once, so that the two
         emulators load it from the cache instead of compiling it side by side."""
@@ -459,9 +465,10 @@ class _Demo:
             "reaction_latency": latency,
             "bus_load_percent": max(loads) if loads else None,
             # the FPGA stamps clocks since its reset; the update that samples at simulated time
-            # t runs within the update period after it
+            # t runs in the update period after it, and latches the flag within its update path
+            "event_window_ms": round(self.event_window_ms(), 4),
             "event_times_agree": None if event is None or event["difference_ms"] is None
-            else 0.0 <= event["difference_ms"] <= 1e3 / self.device.profile.update_hz + 1e-6,
+            else 0.0 <= event["difference_ms"] <= self.event_window_ms() + 1e-6,
             "log_dir": str(self.out), "figures": figures, "pids": self.processes.pids,
             "program_sha256": program.sha256, "cycles_per_update": program.cycles_per_update(),
         }

@@ -64,7 +64,8 @@ def test_the_demo_runs_the_papers_experiment_and_leaves_no_process(tmp_path):
     # the FPGA's and the daemon's logs agree on the event time: the FPGA's stamp (clocks since its
     # reset) of the update that latched the flag is within the update period after its sample
     event = with_d["event_time"]
-    assert summary["event_times_agree"] and 0.0 <= event["difference_ms"] <= 1.0 + 1e-6
+    assert summary["event_times_agree"] and 0.0 <= event["difference_ms"] <= summary["event_window_ms"] + 1e-6
+    assert summary["event_window_ms"] == pytest.approx(1.0 + summary["cycles_per_update"] / 50e3, abs=1e-3)
     assert summary["event_latency_us"] > summary["event_latency_parts_us"]["frame_on_wire_1mbit"] > 0
     assert summary["reaction_latency_ms"] > 0 and 0 < summary["bus_load_percent"] < 70
     # the logs and figures are where the summary says
