@@ -59,7 +59,9 @@ contact_reaction, ``3·n + 1`` collision_reaction, ``3·n + 2`` fault_reaction (
 ``3·n + 3 + 4·j + k``: joint j's acceleration_limit (counts/s², 1..2^31−1), position_min,
 position_max (counts, signed), velocity_max (VELOCITY_CPS code, 1..2^31−1), k = 0..3: the
 trajectory's limits.  ``reg_status`` is the last write's ``protocol.registers.Status``;
-``reg_read_address`` → ``reg_read_data`` reads a register back (combinational).
+``reg_read_address`` → ``reg_read_data`` reads a register back (combinational; ``hdl.top``
+reads its own copy instead).  The registers are reset-less: a reset of the ``sync`` domain keeps
+the configuration (as the observer's parameter RAM does).
 """
 
 from __future__ import annotations
@@ -344,7 +346,9 @@ class JointControl(wiring.Component):
             name, joint = cfg.register_kind(address)
             low, high = cfg.register_range(name)
             shape = signed(32) if low < 0 else unsigned(max(1, high.bit_length()))
-            storage[address] = Signal(shape, name=name if joint is None else f"{name}{joint}",
+            # reset-less: a reset keeps the configuration, as the observer's parameter RAM and
+            # the top's read-back copy of these registers do
+            storage[address] = Signal(shape, name=name if joint is None else f"{name}{joint}", reset_less=True,
                                       init=cfg.register_init(name, joint))
         kp = Array(storage[cfg.register_address("kp", j)] for j in range(n))
         kd = Array(storage[cfg.register_address("kd", j)] for j in range(n))

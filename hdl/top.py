@@ -31,7 +31,12 @@ write to an ``ro`` register READ_ONLY, a code outside ``[min_code, max_code]`` O
 each without changing anything; otherwise the write is applied in that clock (front-end,
 observer and control registers in their blocks, the rest here) and ``ack`` follows one clock
 later (``ack`` in the second clock after the strobe's, ``read_data`` = 0).  A read answers the register's code
-(sign-extended), a ``wo`` register 0, with the same timing.  A ``segment_duration`` write
+(sign-extended), a ``wo`` register 0, with the same timing.  The registers held in flip-flops
+by this top and the joint control (the control's gains, reactions and limits, the homing offsets,
+the segment targets) are read from a copy in block RAM written with every accepted write (one
+multiplexer fewer over hundreds of flip-flops; the observer's parameters are read from the
+engine's RAM): these registers, like that RAM, keep their contents over a reset of the ``sync``
+domain (reset-less), so that the copy and the registers never differ.  A ``segment_duration`` write
 offers the segment (``segment_target``, duration) to the trajectory as soon as it takes one
 (it does not while an update runs, at most ``ControlConfig.cycles_bound`` clocks); its refusal
 (:data:`REFUSAL_STATUS`) is the status, the ``REFUSE_*`` reason is ``segment_status``.
@@ -41,8 +46,9 @@ them next (the bit-exact model applies writes between updates).
 
 from __future__ import annotations
 
-from amaranth.hdl import Const, Module, Mux, Signal, signed, unsigned
+from amaranth.hdl import Cat, Const, Module, Mux, Signal, signed, unsigned
 from amaranth.lib import wiring
+from amaranth.lib.memory import Memory
 from amaranth.lib.wiring import In, Out
 
 from jointguard.protocol.registers import DATA_BITS, MAX_JOINTS, RegisterMap, Status
@@ -224,10 +230,11 @@ class JointGuardTop(wiring.Component):
         for j in range(n):
             wiring.connect(m, wiring.flipped(self.encoder[j]), fe.encoder[j])
         m.d.comb += fe.driven.eq(Mux(ctl.drive_enable, (1 << n) - 1, 0))
-        homes = [Signal(POSITION_COUNTS.shape(), name=f"home_offset{j}",
+        # reset-less, as their read-back copy (``shadow``) and the observer's parameter RAM
+        homes = [Signal(POSITION_COUNTS.shape(), name=f"home_offset{j}", reset_less=True,
                         init=rmap["home_offset", j].reset_code) for j in range(n)]
-        targets = [Signal(signed(32), name=f"segment_target{j}", init=rmap["segment_target", j].reset_code)
-                   for j in range(n)]
+        targets = [Signal(signed(32), name=f"segment_target{j}", reset_less=True,
+                          init=rmap["segment_target", j].reset_code) for j in range(n)]
         payload = fe.samples.payload
         flags = [Signal(4, name=f"sample_flags{j}") for j in range(n)]
         with m.If(fe.samples.valid):
@@ -288,6 +295,27 @@ class JointGuardTop(wiring.Component):
         status = Signal(3)
         read_data = Signal(DATA_BITS)
         from_engine = Signal()
+        # The read-back copy of the registers this top and the joint control hold in flip-flops
+        # (the control's, the homing offsets, the segment targets): written with every accepted
+        # write, read in the clock after DECODE like the engine's parameter RAM, so that their
+        # reads need no multiplexer over the flip-flops.  Row ``slot << 4 | joint``, one slot per
+        # block (``_shadow_slots``).
+        slots = _shadow_slots(rmap)
+        shadow_init = [0] * (len(slots) << _JOINT_BITS)
+        for reg in rmap:
+            if reg.block in slots:
+                shadow_init[slots[reg.block] << _JOINT_BITS | (reg.joint or 0)] = reg.reset_code & ((1 << DATA_BITS) - 1)
+        m.submodules.shadow = shadow = Memory(shape=unsigned(DATA_BITS), depth=len(shadow_init), init=shadow_init)
+        shadow_write = shadow.write_port()
+        shadow_read = shadow.read_port()
+        shadow_row = Signal(range(len(shadow_init)))
+        from_shadow = Signal()
+        block_slot = Signal(range(len(slots)))
+        with m.Switch(bus.address[_JOINT_BITS:]):
+            for block, slot in slots.items():
+                with m.Case(block):
+                    m.d.comb += block_slot.eq(slot)
+        m.d.comb += [shadow_read.addr.eq(shadow_row), shadow_write.addr.eq(shadow_row), shadow_write.data.eq(data)]
         seg_joint = Signal(range(max(n, 2)))
         seg_duration = Signal(16)
         m.d.comb += [ctl.segment.payload.joint.eq(seg_joint), ctl.segment.payload.duration.eq(seg_duration),
@@ -302,7 +330,8 @@ class JointGuardTop(wiring.Component):
             with m.State("IDLE"):
                 with m.If(bus.write | bus.read):
                     m.d.sync += [address.eq(bus.address), data.eq(bus.write_data), is_write.eq(bus.write),
-                                 read_data.eq(0), from_engine.eq(0)]
+                                 read_data.eq(0), from_engine.eq(0), from_shadow.eq(0),
+                                 shadow_row.eq(Cat(bus.address[:_JOINT_BITS], block_slot))]
                     m.next = "DECODE"
             with m.State("DECODE"):
                 m.next = "ACK"
@@ -318,7 +347,8 @@ class JointGuardTop(wiring.Component):
                                 for reg in regs:
                                     with m.Case(reg.address & ((1 << _JOINT_BITS) - 1)):
                                         self._decode(m, reg, is_write, data, status, read_data, from_engine, params,
-                                                     sources, commands, homes, targets, seg_joint, seg_duration)
+                                                     sources, commands, homes, targets, seg_joint, seg_duration,
+                                                     slots, shadow_write, from_shadow)
                                 with m.Default():
                                     m.d.sync += status.eq(Status.BAD_ADDRESS)
                     with m.Default():
@@ -332,12 +362,13 @@ class JointGuardTop(wiring.Component):
                 m.next = "ACK"
             with m.State("ACK"):
                 m.d.comb += [bus.ack.eq(1), bus.status.eq(status),
-                             bus.read_data.eq(Mux(from_engine, eng.reg_read_data[:DATA_BITS], read_data))]
+                             bus.read_data.eq(Mux(from_shadow, shadow_read.data,
+                                                  Mux(from_engine, eng.reg_read_data[:DATA_BITS], read_data)))]
                 m.next = "IDLE"
         return m
 
     def _decode(self, m, reg, is_write, data, status, read_data, from_engine, params, sources, commands, homes,
-                targets, seg_joint, seg_duration):
+                targets, seg_joint, seg_duration, slots, shadow_write, from_shadow):
         """The DECODE clock of a request to ``reg`` (inside its ``Case``)."""
         j = reg.joint if reg.joint is not None else 0
         code = data.as_signed() if reg.signed else data
@@ -350,9 +381,13 @@ class JointGuardTop(wiring.Component):
                 with m.Else():
                     m.d.sync += status.eq(Status.OK)
                     self._write(m, reg, j, code, data, params, commands, homes, targets, seg_joint, seg_duration)
+                    if reg.block in slots:
+                        m.d.comb += shadow_write.en.eq(1)
         with m.Else():
             m.d.sync += status.eq(Status.OK)
-            if reg.readable:                            # a wo register reads as 0
+            if reg.block in slots:
+                m.d.sync += from_shadow.eq(1)
+            elif reg.readable:                          # a wo register reads as 0
                 self._read(m, reg, j, read_data, from_engine, params, sources)
 
     def _write(self, m, reg, j, code, data, params, commands, homes, targets, seg_joint, seg_duration):
@@ -396,6 +431,18 @@ class JointGuardTop(wiring.Component):
             m.d.sync += read_data.eq(sources[reg.name](j))
         else:
             raise AssertionError(f"register {reg.name}: no read route")
+
+
+def _shadow_slots(rmap) -> dict:
+    """``{block: slot}`` of the blocks whose reads come from the top's read-back copy: the
+    joint control's registers, the homing offsets and the segment targets (all ``rw``)."""
+    slots = {}
+    for reg in rmap:
+        if reg.group == "control" or reg.name in ("home_offset", "segment_target"):
+            if not reg.readable or not reg.writable:
+                raise ValueError(f"register map: {reg.name} is {reg.access}; the top holds it read-write")
+            slots.setdefault(reg.block, len(slots))
+    return slots
 
 
 def _select(values, index):

@@ -36,7 +36,8 @@ Arithmetic each update (per joint; ``rnd(x, f)`` = round half up of x/2^f)
 ----------------------------------------------------------------------------
 One multiplier (42 × 42 bit signed, exact), shared with the checks and lent to the outside: the
 sum of 3 × 3 limb products, one 18 × 18 product (one MULT18X18D) per clock, accumulated in a
-register; a product takes ``MULTIPLY_CYCLES`` clocks of the state that needs it.
+register (the limb product registered before its accumulation); a product takes
+``MULTIPLY_CYCLES`` clocks of the state that needs it.
 At the start of a segment: ``inv = ⌊2^32/N⌋`` (restoring divider, 33 clocks, UQ1.32) and the
 speed scale ``rate = rnd(rnd(Δ·inv, 16)·update_hz, 8)`` (counts/s, Q.8; |Δ|/N is bounded by the
 velocity check, so it fits 41 bits).  Then, with 32 fraction bits (UQ0.32 / Q4.32):
@@ -99,10 +100,10 @@ MULTIPLIER_BITS = 42
 _LIMB_BITS = 17
 _LIMBS = -(-(MULTIPLIER_BITS - 1) // _LIMB_BITS)
 #: Clocks an FSM state that multiplies lasts (:func:`multiply_step`): the start, one limb
-#: product per clock, the product's use.
-MULTIPLY_CYCLES = _LIMBS ** 2 + 2
+#: product per clock, the last product's accumulation, the product's use.
+MULTIPLY_CYCLES = _LIMBS ** 2 + 3
 #: Clocks from a segment's ``valid`` to its transfer (``ready``), at most: the check.
-CHECK_CYCLES = 2 + 6 * MULTIPLY_CYCLES
+CHECK_CYCLES = 3 + 6 * MULTIPLY_CYCLES
 
 
 @dataclass(frozen=True)
@@ -142,8 +143,10 @@ def _rnd(x, f):
 def _sequential_multiplier(m, a, b, start, done):
     """The product of the signed ``a`` and ``b`` (``MULTIPLIER_BITS`` each, taken at ``start``)
     as a register of 2·MULTIPLIER_BITS bits, exact: the sum of the _LIMBS² limb products (one
-    18 × 18 bit product per clock, shifted and accumulated); ``done`` pulses when it is final
-    (``_LIMBS² + 1`` clocks after ``start``) and it holds until the next ``start``."""
+    18 × 18 bit product per clock, registered, then shifted and accumulated in the next clock:
+    the limb select and the MULT18X18D in one clock, the wide sum in the other); ``done`` pulses
+    when it is final (``_LIMBS² + 2`` clocks after ``start``) and it holds until the next
+    ``start``."""
     a_r, b_r = Signal.like(a), Signal.like(b)
     acc = Signal(signed(2 * MULTIPLIER_BITS))
     ia, kb = Signal(range(_LIMBS)), Signal(range(_LIMBS))
@@ -155,24 +158,33 @@ def _sequential_multiplier(m, a, b, start, done):
 
     la, lb = Signal(signed(_LIMB_BITS + 1)), Signal(signed(_LIMB_BITS + 1))
     m.d.comb += [la.eq(Array(limbs(a_r))[ia]), lb.eq(Array(limbs(b_r))[kb])]
-    partial = Signal(signed(2 * _LIMB_BITS + 2))
-    m.d.comb += partial.eq(la * lb)
+    partial = Signal(signed(2 * _LIMB_BITS + 2))        # the limb product of the previous clock
+    weight = Signal(range(2 * _LIMBS - 1))             # its ia + kb
+    partial_valid = Signal()
+    partial_last = Signal()
+    m.d.sync += [partial.eq(la * lb), weight.eq(ia + kb), partial_valid.eq(running),
+                 partial_last.eq(running & (ia == _LIMBS - 1) & (kb == _LIMBS - 1))]
     shifted = Signal(signed(2 * MULTIPLIER_BITS))
-    with m.Switch(ia + kb):
+    with m.Switch(weight):
         for w in range(2 * _LIMBS - 1):
             with m.Case(w):
                 m.d.comb += shifted.eq(partial << (_LIMB_BITS * w))
     m.d.sync += done.eq(0)
     with m.If(start):
-        m.d.sync += [a_r.eq(a), b_r.eq(b), acc.eq(0), ia.eq(0), kb.eq(0), running.eq(1)]
-    with m.Elif(running):
-        m.d.sync += acc.eq(acc + shifted)
-        with m.If(kb == _LIMBS - 1):
-            m.d.sync += [kb.eq(0), ia.eq(ia + 1)]
-            with m.If(ia == _LIMBS - 1):
-                m.d.sync += [running.eq(0), done.eq(1)]
-        with m.Else():
-            m.d.sync += kb.eq(kb + 1)
+        m.d.sync += [a_r.eq(a), b_r.eq(b), acc.eq(0), ia.eq(0), kb.eq(0), running.eq(1), partial_valid.eq(0),
+                     partial_last.eq(0)]
+    with m.Else():
+        with m.If(partial_valid):
+            m.d.sync += acc.eq(acc + shifted)
+            with m.If(partial_last):
+                m.d.sync += done.eq(1)
+        with m.If(running):
+            with m.If(kb == _LIMBS - 1):
+                m.d.sync += [kb.eq(0), ia.eq(ia + 1)]
+                with m.If(ia == _LIMBS - 1):
+                    m.d.sync += running.eq(0)
+            with m.Else():
+                m.d.sync += kb.eq(kb + 1)
     return acc
 
 
@@ -223,7 +235,7 @@ class TrajectoryInterpolator(wiring.Component):
     mul_a, mul_b : In(signed(MULTIPLIER_BITS)); mul_start : In(1); mul_product : Out(signed(2·MULTIPLIER_BITS));
     mul_done : Out(1)
         The multiplier, for the outside while the trajectory is idle (module docstring):
-        operands taken at ``mul_start``, the product valid from the ``mul_done`` pulse (10
+        operands taken at ``mul_start``, the product valid from the ``mul_done`` pulse (11
         clocks later) until the next start (:func:`multiply_step`).
     busy : Out(1), done : Out(1)
     """
@@ -301,22 +313,25 @@ class TrajectoryInterpolator(wiring.Component):
         m.d.comb += [self.pending[j].eq(queued[j]) for j in range(n)]
 
         # ---------------------------------------------------------------- segment check
+        # Registered in stages, never the payload to the queue in one clock: the first clock
+        # takes the segment (joint, target, duration, the joint's validity, ``inhibit``); the
+        # first multiply's clocks look up the queue (origin, then |Δ|) and the limits; the
+        # products give the two verdicts; REASON registers the code that VERDICT applies.
         seg = self.segment.payload
         m.d.sync += [self.refused.eq(0), self.accepted.eq(0)]
         pos_min = Array(self.position_min[jj] for jj in range(n))
         pos_max = Array(self.position_max[jj] for jj in range(n))
         v_max = Array(self.velocity_max[jj] for jj in range(n))
         a_max = Array(self.acceleration_max[jj] for jj in range(n))
-        jsel = Signal(range(max(n, 2)))
-        m.d.comb += jsel.eq(Mux(seg.joint < n, seg.joint, 0))
-        origin = Signal(signed(32))
-        m.d.comb += origin.eq(Mux(queued_sel[jsel], q_target_sel[jsel], hold_sel[jsel]))
-        d_seg = Signal(signed(34))
-        m.d.comb += d_seg.eq(seg.target - origin)
-        dur = seg.duration
-        # taken when the check starts; the products and their verdicts (module docstring)
-        d_abs = Signal(unsigned(32))                    # |target − origin| < 2^32 counts
+        c_joint = Signal(range(max(n, 2)))              # the segment's joint (0 if there is none)
+        c_target = Signal(signed(32))
+        dur = Signal(unsigned(16))
+        bad_joint = Signal()
         inhibited = Signal()
+        origin = Signal(signed(32))
+        d_abs = Signal(unsigned(32))                    # |target − origin| < 2^32 counts
+        queue_full = Signal()
+        beyond = Signal()                               # target outside the position limits
         bound = Signal(unsigned(64))                    # v_max·N, then N², then a_max·N²
         partial = Signal(unsigned(64))                  # |Δ|·(C_A >> 41), if C_A has more bits
         too_fast = Signal()
@@ -325,20 +340,21 @@ class TrajectoryInterpolator(wiring.Component):
         accel_const = ACCEL_PEAK_Q16 * f_hz * f_hz
         accel_low, accel_high = accel_const & ((1 << piece) - 1), accel_const >> piece
         reason = Signal(3)
-        with m.If(seg.joint >= n):
+        with m.If(bad_joint):
             m.d.comb += reason.eq(REFUSE_JOINT)
         with m.Elif(inhibited):
             m.d.comb += reason.eq(REFUSE_INHIBITED)
-        with m.Elif(queued_sel[jsel]):
+        with m.Elif(queue_full):
             m.d.comb += reason.eq(REFUSE_QUEUE_FULL)
         with m.Elif(dur == 0):
             m.d.comb += reason.eq(REFUSE_DURATION)
-        with m.Elif((seg.target < pos_min[jsel]) | (seg.target > pos_max[jsel])):
+        with m.Elif(beyond):
             m.d.comb += reason.eq(REFUSE_POSITION)
         with m.Elif(too_fast):
             m.d.comb += reason.eq(REFUSE_VELOCITY)
         with m.Elif(too_sharp):
             m.d.comb += reason.eq(REFUSE_ACCELERATION)
+        verdict = Signal(3)
 
         # ---------------------------------------------------------------- update sequencer
         j = Signal(range(n + 1))
@@ -376,10 +392,18 @@ class TrajectoryInterpolator(wiring.Component):
                             m.d.sync += [active[jj].eq(0), queued[jj].eq(0), hold[jj].eq(self.hold_position[jj])]
                     m.next = "JOINT"
                 with m.Elif(self.segment.valid & ~self.segment_hold):
-                    m.d.sync += [d_abs.eq(Mux(d_seg < 0, -d_seg, d_seg)), inhibited.eq(self.inhibit)]
+                    m.d.sync += [c_joint.eq(Mux(seg.joint < n, seg.joint, 0)), bad_joint.eq(seg.joint >= n),
+                                 c_target.eq(seg.target), dur.eq(seg.duration), inhibited.eq(self.inhibit)]
                     m.next = "CHECK_V"
             with m.State("CHECK_V"):
-                m.d.comb += [ma.eq(v_max[jsel]), mb.eq(dur)]
+                # the queue and limit look-ups, registered each clock of this product (valid
+                # from its second clock; the queue does not change while a check runs)
+                d_seg = Signal(signed(33))
+                m.d.comb += d_seg.eq(c_target - origin)
+                m.d.sync += [origin.eq(Mux(queued_sel[c_joint], q_target_sel[c_joint], hold_sel[c_joint])),
+                             d_abs.eq(Mux(d_seg < 0, -d_seg, d_seg)), queue_full.eq(queued_sel[c_joint]),
+                             beyond.eq((c_target < pos_min[c_joint]) | (c_target > pos_max[c_joint]))]
+                m.d.comb += [ma.eq(v_max[c_joint]), mb.eq(dur)]
                 with multiply_step(m, waiting, mul_start, mul_done):
                     m.d.sync += bound.eq(prod)
                     m.next = "CHECK_VD"
@@ -394,7 +418,7 @@ class TrajectoryInterpolator(wiring.Component):
                     m.d.sync += bound.eq(prod)
                     m.next = "CHECK_A"
             with m.State("CHECK_A"):
-                m.d.comb += [ma.eq(a_max[jsel]), mb.eq(bound[:32])]
+                m.d.comb += [ma.eq(a_max[c_joint]), mb.eq(bound[:32])]
                 with multiply_step(m, waiting, mul_start, mul_done):
                     m.d.sync += bound.eq(prod)
                     m.next = "CHECK_AH" if accel_high else "CHECK_AD"
@@ -409,14 +433,17 @@ class TrajectoryInterpolator(wiring.Component):
                 with multiply_step(m, waiting, mul_start, mul_done):
                     lhs = (partial << piece) + prod[:32 + piece] if accel_high else prod[:32 + piece]
                     m.d.sync += too_sharp.eq(lhs > (bound << 16))
-                    m.next = "VERDICT"
+                    m.next = "REASON"
+            with m.State("REASON"):
+                m.d.sync += verdict.eq(reason)
+                m.next = "VERDICT"
             with m.State("VERDICT"):
                 m.d.comb += self.segment.ready.eq(1)
                 with m.If(self.segment.valid):
-                    m.d.sync += self.status.eq(reason)
-                    with m.If(reason == REFUSE_NONE):
-                        m.d.sync += [self.accepted.eq(1), queued_sel[jsel].eq(1), q_target_sel[jsel].eq(seg.target),
-                                     q_length_sel[jsel].eq(dur)]
+                    m.d.sync += self.status.eq(verdict)
+                    with m.If(verdict == REFUSE_NONE):
+                        m.d.sync += [self.accepted.eq(1), queued_sel[c_joint].eq(1), q_target_sel[c_joint].eq(c_target),
+                                     q_length_sel[c_joint].eq(dur)]
                     with m.Else():
                         m.d.sync += self.refused.eq(1)
                 m.next = "IDLE"

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from amaranth.hdl import ClockDomain, Module
 from amaranth.sim import Simulator
 
 from top_support import build_top
@@ -197,6 +198,44 @@ def test_register_bus_from_the_map(paper_2r):
     assert sum(1 for c in checks if c[1].startswith("refuse")) >= len(writable) // 2
 
 
+def test_reset_keeps_the_read_back_registers_and_their_copy(paper_2r):
+    """The registers read from the top's block-RAM copy (control gains and limits, homing
+    offsets, segment targets) are reset-less like it: after a reset of the sync domain they
+    read back what was written and the control holds it, while the rest restarts (timestamp)."""
+    robot, program, control, frontend, rmap, top = paper_2r
+    bench = HostBench(top, BitExactTop(program, control, rmap), frontend.update_period_cycles,
+                      program.cycles_per_update() + control.cycles_bound)
+    written = {(name, j): _inside(rmap[name, j]) for name, j in (("kp", 1), ("position_max", 0), ("home_offset", 0),
+                                                                   ("segment_target", 1))}
+    m = Module()
+    m.domains.sync = sync = ClockDomain("sync")
+    m.submodules.top = top
+    seen = {}
+
+    async def bench_process(ctx):
+        for key, code in written.items():
+            assert (await bench.request(ctx, rmap[key].address, code))[0] == Status.OK
+        seen["timestamp before"] = (await bench.request(ctx, rmap["timestamp"].address))[1]
+        ctx.set(sync.rst, 1)
+        await bench.tick(ctx)
+        await bench.tick(ctx)
+        ctx.set(sync.rst, 0)
+        await bench.tick(ctx)
+        ctx.set(top.control.reg_read_address, control.register_address("kp", 1))   # the control's own port
+        seen["control kp"] = ctx.get(top.control.reg_read_data)
+        seen["timestamp after"] = (await bench.request(ctx, rmap["timestamp"].address))[1]
+        for key in written:
+            seen[key] = await bench.request(ctx, rmap[key].address)
+
+    sim = Simulator(m)
+    sim.add_clock(1 / CLOCK_HZ, domain="sync")
+    sim.add_testbench(bench_process)
+    sim.run()
+    assert {key: seen[key] for key in written} == {key: (Status.OK, code & MASK) for key, code in written.items()}
+    assert seen["control kp"] == written["kp", 1]
+    assert seen["timestamp after"] < seen["timestamp before"]
+
+
 def test_refused_segment_statuses_map_the_reasons(paper_2r):
     """Segment refusals on the model: zero duration and an out-of-limits target are
     OUT_OF_RANGE, a full queue and an active reaction BUSY; segment_status names the reason."""
@@ -351,7 +390,7 @@ def _replay_window(paper_sheet_run, before: int, after: int, settle: int):
     return replay
 
 
-#: The replay's clock: the paper-2r update path (observer 904 + control bound 484 clocks) fits 2000
+#: The replay's clock: the paper-2r update path (observer 904 + control bound 521 clocks) fits 2000
 #: per update (and the clock period is a whole, even number of picoseconds, as cocotb's clock needs).
 REPLAY_CLOCK_HZ = 2_000_000
 
