@@ -103,6 +103,10 @@ def test_flow_on_a_small_design(tmp_path):
     assert result["yosys_cells"].get("TRELLIS_FF", 0) >= 24
     assert (tmp_path / "nextpnr_report.json").is_file()
     assert result["synthesis"] == "read_rtlil counter.il; synth_ecp5 -top counter"
+    # the clock on the 25k CABGA256's clock pin (nextpnr accepted the constraint)
+    assert (tmp_path / "clock.lpf").read_text() == 'LOCATE COMP "clk" SITE "P6";\n'
+    log = (tmp_path / "nextpnr.log").read_text()
+    assert "pin 'clk$tr_io' constrained to Bel" in log and "IO 'clk' is unconstrained" not in log
 
 
 def _failing_first_yosys(monkeypatch, check_text):
