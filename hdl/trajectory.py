@@ -382,6 +382,15 @@ class TrajectoryInterpolator(wiring.Component):
         with m.If(self.start & ~self.busy):
             m.d.sync += [start_pending.eq(1), abort_pending.eq(abort_pending | self.abort)]
 
+        @contextmanager
+        def product(state, a, b, busy=True):
+            """FSM state ``state``: the product a·b on the shared multiplier; the body (what is
+            done with ``prod``, ``m.next``) runs in the clock it is ready."""
+            with m.State(state):
+                m.d.comb += [ma.eq(a), mb.eq(b)] + ([self.busy.eq(1)] if busy else [])
+                with multiply_step(m, waiting, mul_start, mul_done):
+                    yield
+
         with m.FSM():
             with m.State("IDLE"):
                 m.d.comb += [ma.eq(self.mul_a), mb.eq(self.mul_b), mul_start.eq(self.mul_start)]
@@ -407,33 +416,23 @@ class TrajectoryInterpolator(wiring.Component):
                 with multiply_step(m, waiting, mul_start, mul_done):
                     m.d.sync += bound.eq(prod)
                     m.next = "CHECK_VD"
-            with m.State("CHECK_VD"):
-                m.d.comb += [ma.eq(d_abs), mb.eq(15 * f_hz * 256)]
-                with multiply_step(m, waiting, mul_start, mul_done):
-                    m.d.sync += too_fast.eq(prod[:65] > (bound << 3))
-                    m.next = "CHECK_NN"
-            with m.State("CHECK_NN"):
-                m.d.comb += [ma.eq(dur), mb.eq(dur)]
-                with multiply_step(m, waiting, mul_start, mul_done):
-                    m.d.sync += bound.eq(prod)
-                    m.next = "CHECK_A"
-            with m.State("CHECK_A"):
-                m.d.comb += [ma.eq(a_max[c_joint]), mb.eq(bound[:32])]
-                with multiply_step(m, waiting, mul_start, mul_done):
-                    m.d.sync += bound.eq(prod)
-                    m.next = "CHECK_AH" if accel_high else "CHECK_AD"
+            with product("CHECK_VD", d_abs, 15 * f_hz * 256, busy=False):
+                m.d.sync += too_fast.eq(prod[:65] > (bound << 3))
+                m.next = "CHECK_NN"
+            with product("CHECK_NN", dur, dur, busy=False):
+                m.d.sync += bound.eq(prod)
+                m.next = "CHECK_A"
+            with product("CHECK_A", a_max[c_joint], bound[:32], busy=False):
+                m.d.sync += bound.eq(prod)
+                m.next = "CHECK_AH" if accel_high else "CHECK_AD"
             if accel_high:
-                with m.State("CHECK_AH"):
-                    m.d.comb += [ma.eq(d_abs), mb.eq(accel_high)]
-                    with multiply_step(m, waiting, mul_start, mul_done):
-                        m.d.sync += partial.eq(prod)
-                        m.next = "CHECK_AD"
-            with m.State("CHECK_AD"):
-                m.d.comb += [ma.eq(d_abs), mb.eq(accel_low)]
-                with multiply_step(m, waiting, mul_start, mul_done):
-                    lhs = (partial << piece) + prod[:32 + piece] if accel_high else prod[:32 + piece]
-                    m.d.sync += too_sharp.eq(lhs > (bound << 16))
-                    m.next = "REASON"
+                with product("CHECK_AH", d_abs, accel_high, busy=False):
+                    m.d.sync += partial.eq(prod)
+                    m.next = "CHECK_AD"
+            with product("CHECK_AD", d_abs, accel_low, busy=False):
+                lhs = (partial << piece) + prod[:32 + piece] if accel_high else prod[:32 + piece]
+                m.d.sync += too_sharp.eq(lhs > (bound << 16))
+                m.next = "REASON"
             with m.State("REASON"):
                 m.d.sync += verdict.eq(reason)
                 m.next = "VERDICT"
@@ -480,63 +479,41 @@ class TrajectoryInterpolator(wiring.Component):
                 m.d.sync += bit.eq(bit - 1)
                 with m.If(bit == 1):
                     m.next = "RATE"
-            with m.State("RATE"):
-                m.d.comb += [self.busy.eq(1), ma.eq(delta[0]), mb.eq(quo)]
-                with multiply_step(m, waiting, mul_start, mul_done):
-                    m.d.sync += [inv[0].eq(quo), acc.eq(_rnd(prod, 16))]
-                    m.next = "RATE_HZ"
-            with m.State("RATE_HZ"):
-                m.d.comb += [self.busy.eq(1), ma.eq(acc), mb.eq(f_hz)]
-                with multiply_step(m, waiting, mul_start, mul_done):
-                    m.d.sync += rate[0].eq(_rnd(prod, 8))
-                    m.next = "JOINT"                                # now active: evaluates k = 1
-            with m.State("S"):
-                m.d.comb += [self.busy.eq(1), ma.eq(k[0]), mb.eq(inv[0])]
-                with multiply_step(m, waiting, mul_start, mul_done):
-                    m.d.sync += s.eq(prod)
-                    m.next = "S2"
-            with m.State("S2"):
-                m.d.comb += [self.busy.eq(1), ma.eq(s), mb.eq(s)]
-                with multiply_step(m, waiting, mul_start, mul_done):
-                    m.d.sync += s2.eq(_rnd(prod, _FRAC))
-                    m.next = "S3"
-            with m.State("S3"):
-                m.d.comb += [self.busy.eq(1), ma.eq(s2), mb.eq(s)]
-                with multiply_step(m, waiting, mul_start, mul_done):
-                    m.d.sync += s3.eq(_rnd(prod, _FRAC))
-                    m.next = "H"
-            with m.State("H"):
-                m.d.comb += [self.busy.eq(1), ma.eq((s << 2) + (s << 1) - 15 * _ONE), mb.eq(s)]
-                with multiply_step(m, waiting, mul_start, mul_done):
-                    m.d.sync += h.eq(_rnd(prod, _FRAC) + 10 * _ONE)
-                    m.next = "B"
-            with m.State("B"):
-                m.d.comb += [self.busy.eq(1), ma.eq(h), mb.eq(s3)]
-                with multiply_step(m, waiting, mul_start, mul_done):
-                    m.d.sync += blend.eq(_rnd(prod, _FRAC))
-                    m.next = "U"
-            with m.State("U"):
-                m.d.comb += [self.busy.eq(1), ma.eq(s), mb.eq(_ONE - s)]
-                with multiply_step(m, waiting, mul_start, mul_done):
-                    m.d.sync += u.eq(_rnd(prod, _FRAC))
-                    m.next = "U2"
-            with m.State("U2"):
-                m.d.comb += [self.busy.eq(1), ma.eq(u), mb.eq(u)]
-                with multiply_step(m, waiting, mul_start, mul_done):
-                    sq = Signal(signed(36))
-                    m.d.comb += sq.eq(_rnd(prod, _FRAC))
-                    m.d.sync += vel.eq((sq << 5) - (sq << 1))
-                    m.next = "POSITION"
-            with m.State("POSITION"):
-                m.d.comb += [self.busy.eq(1), ma.eq(delta[0]), mb.eq(blend)]
-                with multiply_step(m, waiting, mul_start, mul_done):
-                    m.d.sync += out_pos[0].eq((start_pos[0] << 16) + _rnd(prod, 16))
-                    m.next = "VELOCITY"
-            with m.State("VELOCITY"):
-                m.d.comb += [self.busy.eq(1), ma.eq(rate[0]), mb.eq(vel)]
-                with multiply_step(m, waiting, mul_start, mul_done):
-                    m.d.sync += out_vel[0].eq(_rnd(prod, _FRAC))
-                    m.next = "ROTATE"
+            with product("RATE", delta[0], quo):
+                m.d.sync += [inv[0].eq(quo), acc.eq(_rnd(prod, 16))]
+                m.next = "RATE_HZ"
+            with product("RATE_HZ", acc, f_hz):
+                m.d.sync += rate[0].eq(_rnd(prod, 8))
+                m.next = "JOINT"                                # now active: evaluates k = 1
+            with product("S", k[0], inv[0]):
+                m.d.sync += s.eq(prod)
+                m.next = "S2"
+            with product("S2", s, s):
+                m.d.sync += s2.eq(_rnd(prod, _FRAC))
+                m.next = "S3"
+            with product("S3", s2, s):
+                m.d.sync += s3.eq(_rnd(prod, _FRAC))
+                m.next = "H"
+            with product("H", (s << 2) + (s << 1) - 15 * _ONE, s):
+                m.d.sync += h.eq(_rnd(prod, _FRAC) + 10 * _ONE)
+                m.next = "B"
+            with product("B", h, s3):
+                m.d.sync += blend.eq(_rnd(prod, _FRAC))
+                m.next = "U"
+            with product("U", s, _ONE - s):
+                m.d.sync += u.eq(_rnd(prod, _FRAC))
+                m.next = "U2"
+            with product("U2", u, u):
+                sq = Signal(signed(36))
+                m.d.comb += sq.eq(_rnd(prod, _FRAC))
+                m.d.sync += vel.eq((sq << 5) - (sq << 1))
+                m.next = "POSITION"
+            with product("POSITION", delta[0], blend):
+                m.d.sync += out_pos[0].eq((start_pos[0] << 16) + _rnd(prod, 16))
+                m.next = "VELOCITY"
+            with product("VELOCITY", rate[0], vel):
+                m.d.sync += out_vel[0].eq(_rnd(prod, _FRAC))
+                m.next = "ROTATE"
             with m.State("ROTATE"):                             # joint j + 1 into slot 0
                 m.d.comb += self.busy.eq(1)
                 for ring in rings:
