@@ -51,7 +51,7 @@ from jointguard.sim.closed_loop import SimulationSettings  # noqa: E402
 from jointguard.sim.robot import load_robot  # noqa: E402
 
 RUN_TICKS = 3000
-ENGINE_START = 1700          # around the collision of the 3 s random-hit run
+ENGINE_START = 1900          # around the collision of the 3 s random-hit run (2.0 s)
 
 
 def _compile_times(component_factory, label: str) -> None:

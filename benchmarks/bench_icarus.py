@@ -45,7 +45,7 @@ from jointguard.host_tools.top_sim import replay_top  # noqa: E402
 from jointguard.sim.robot import load_robot  # noqa: E402
 
 RUN_TICKS = 3000
-ENGINE_START = 1700          # around the collision of the 3 s random-hit run
+ENGINE_START = 1900          # around the collision of the 3 s random-hit run (2.0 s)
 TOP_START = 1770
 
 

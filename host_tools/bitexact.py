@@ -13,7 +13,13 @@ Owns two executable readings of an :class:`~jointguard.host_tools.compiler.Obser
   and motion-dependent thresholds included) in floating point with exact sin/cos, e^{−y} and
   logistic and the nominal parameters,
   from the same input codes: a reference that isolates the arithmetic from the input rounding
-  (``tests/test_fixed_vs_float.py`` compares with ``sim.observer`` itself).
+  (``tests/test_fixed_vs_float.py`` compares with ``sim.observer`` itself).  Its disturbance
+  and residual are clamped at ±τ_clamp as the program's are, so the compiler's error bound holds
+  against it for any input.
+* :class:`ClampAllowance` bounds what those clamps can take from the residual of a float
+  observer that has none (``sim.observer.MomentumObserver``): where the float observer's
+  disturbance leaves ±τ_clamp (a loop that chatters at the current limit can do that), the
+  fixed-point residual may differ from it by the compiler's bound plus this allowance.
 
 It must not change the program, and it holds no format of its own.
 """
@@ -32,11 +38,11 @@ from jointguard.hdl.isa import NO_WRITE, Opcode, Space
 # the engine's register-write status codes (``reg_status``: the register bus's)
 from jointguard.hdl.observer_engine import REG_BAD_ADDRESS, REG_OK, REG_OUT_OF_RANGE
 from jointguard.sim.friction import FrictionModel
-from jointguard.sim.observer import motion_threshold_nm
+from jointguard.sim.observer import lag_weights, motion_threshold_nm
 
 from .program import PARAM_KINDS, ObserverProgram
 
-__all__ = ["ObserverOutputs", "BitExactObserver", "ProgramFloatObserver", "round_shift",
+__all__ = ["ObserverOutputs", "BitExactObserver", "ProgramFloatObserver", "ClampAllowance", "round_shift",
            "REG_OK", "REG_BAD_ADDRESS", "REG_OUT_OF_RANGE"]
 
 
@@ -363,8 +369,8 @@ class ProgramFloatObserver:
         self.i_clamp = np.array(program.current_range_a)
         self.sigmoid = (FrictionModel.from_params(program.config.friction, "sigmoid")
                         if program.friction_kind == "sigmoid" else None)
-        kt = self.values["gain_per_s"] * program.sample_period_s
-        self.weight = -np.expm1(-kt) if program.integration == "exact" else kt
+        _, self.weight = lag_weights(self.values["gain_per_s"], program.sample_period_s, program.integration)
+        self.torque_clamp = _torque_clamp_nm(program)
         self.residual = np.zeros(n)
         self.momentum_prev = np.zeros(n)
 
@@ -399,7 +405,9 @@ class ProgramFloatObserver:
             friction = np.where(np.abs(v_codes) > self.band_code, sliding, at_rest)
         known = applied - friction if prog.friction_compensation == "integrand" else applied
         disturbance = (p - self.momentum_prev) / prog.sample_period_s - known
-        self.residual = (1.0 - self.weight) * self.residual + self.weight * disturbance
+        clamp = self.torque_clamp
+        self.residual = np.clip((1.0 - self.weight) * self.residual
+                                + self.weight * np.clip(disturbance, -clamp, clamp), -clamp, clamp)
         self.momentum_prev = p
         detect = self.residual + friction if prog.friction_compensation == "comparison" else self.residual
         motion = prog.config.motion_thresholds if prog.config is not None else None
@@ -409,4 +417,56 @@ class ProgramFloatObserver:
             levels[f"{level}_threshold_nm"] = fixed if motion is None else motion_threshold_nm(
                 np.column_stack([fixed, motion[k][:, 1:]]), qd, tau_m)
         return {"residual_nm": self.residual.copy(), "detection_nm": detect, "momentum_nms": p, "bias_nm": beta,
-                "friction_nm": friction, "disturbance_nm": disturbance, **levels}
+                "friction_nm": friction, "disturbance_nm": disturbance,
+                "disturbance_clamped": np.abs(disturbance) > clamp, **levels}
+
+
+def _torque_clamp_nm(program: ObserverProgram) -> np.ndarray:
+    """τ_clamp per joint as the program holds it: the constant of the residual format at or
+    below ``program.torque_clamp_nm`` (the compiler's ``τ_clamp{i}``)."""
+    lsb = program.residual_format.lsb
+    return np.floor(np.asarray(program.torque_clamp_nm, dtype=float) / lsb) * lsb
+
+
+class ClampAllowance:
+    """Bound on |r_clamped − r| per joint (N·m): how far the program's clamps (disturbance and
+    residual at ±τ_clamp) can take its residual from that of a float observer without them
+    (``sim.observer.MomentumObserver``, same gain and discretization).
+
+    The clamped recursion r̃_k = (1 − w)·r̃_{k−1} + w·clamp(d_k) never reaches its own residual
+    clamp (a convex combination of values within ±τ_clamp), so the difference follows
+    e_k = (1 − w)·e_{k−1} + w·max(0, |d_k| − τ_clamp), e_0 = 0: zero while the disturbance stays
+    inside the clamp, then forgotten at the observer's own rate.  |r_fixed − r| is within
+    ``program.error_bound_nm`` + e_k (the residual; "comparison" adds the same to r + τ̂_f).
+
+    Parameters
+    ----------
+    program : ObserverProgram (its initial K and integration, as the float observer is configured).
+
+    Attributes
+    ----------
+    allowance_nm : e_k of the last update; peak_nm : its largest value so far, per joint.
+    outside_updates : updates in which some joint's |d_k| exceeded τ_clamp.
+    """
+
+    def __init__(self, program: ObserverProgram):
+        gains = [program.param("gain_per_s", i).nominal for i in range(program.n_dof)]
+        self._old, self._new = lag_weights(np.array(gains), program.sample_period_s, program.integration)
+        self.torque_clamp = _torque_clamp_nm(program)
+        self.allowance_nm = np.zeros(program.n_dof)
+        self.peak_nm = np.zeros(program.n_dof)
+        self.outside_updates = 0
+        self._residual = np.zeros(program.n_dof)
+
+    def update(self, residual_nm) -> np.ndarray:
+        """The float observer's residual of this update (N·m; it starts from 0 like the
+        program's): its disturbance follows from r_k = (1 − w)·r_{k−1} + w·d_k.  Returns e_k."""
+        residual = np.asarray(residual_nm, dtype=float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            disturbance = np.where(self._new > 0, (residual - self._old * self._residual) / self._new, 0.0)
+        excess = np.maximum(np.abs(disturbance) - self.torque_clamp, 0.0)
+        self.outside_updates += bool(np.any(excess > 0))
+        self.allowance_nm = self._old * self.allowance_nm + self._new * excess
+        self.peak_nm = np.maximum(self.peak_nm, self.allowance_nm)
+        self._residual = residual
+        return self.allowance_nm

@@ -53,9 +53,12 @@ with ``friction=FrictionModel.from_robot(robot, friction_kind)`` and ``rest_fric
 with ``w = K·T`` ("euler") or ``w = 1 − e^{−KT}`` ("exact"; a Horner polynomial evaluated in the
 program from the run-time register K, truncation error included in the bound).  After reset (and
 after the engine's ``restart``) the state reads as p_prev = 0, r = 0 — the float observer's
-``reset(q0_counts)`` at rest.  The clamps are never active for physical data (τ_clamp is
-``torque_clamp_factor`` times the drive's torque limit); they make overflow impossible for *any*
-input, so the engine needs no saturation logic.
+``reset(q0_counts)`` at rest.  The clamps make overflow impossible for *any* input, so the
+engine needs no saturation logic (τ_clamp is ``torque_clamp_factor`` times the drive's torque
+limit).  They are part of the update, not only a guard: a loop that chatters at the current
+limit gives d = Δp/T − u far beyond any torque the drives make (the Franka Panda of
+example-robot-data under the default PD loop: up to 310 N·m against τ_clamp = 100 N·m), and
+the engine then follows the clamped d.
 
 The Stribeck decay ``EXPNEG(y) ≈ e^{−y}`` for ``y = x² ∈ [0, Y]``, ``Y = x_cut²``: a polynomial
 of degree D in y (the Taylor coefficients of ``e^{−y/2^S}``, generated data) raised to the power
@@ -148,7 +151,10 @@ The motion-dependent thresholds have their own bound (``threshold_error_bound_nm
 is further from θ than the two bounds together.
 The residual bound uses the contraction of the lag (rounding in the state accumulates at most
 1/w times; momentum errors telescope: 2·w·e_p/T) and is evaluated at the programmed gain K; it
-holds while the exact disturbance stays inside ±τ_clamp.
+holds for every input against the update as written, clamps included (``host_tools.bitexact.
+ProgramFloatObserver``); against an observer without the clamps (``sim.observer``) it holds while
+the exact disturbance stays inside ±τ_clamp, and beyond that with the allowance of
+``host_tools.bitexact.ClampAllowance`` added (what the clamp took, forgotten at the lag's rate).
 """
 
 from __future__ import annotations

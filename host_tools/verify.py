@@ -12,8 +12,11 @@ encoders over the register bus before the first update.  At every update the top
 (residuals, current commands, flags, reaction, drive enable) are compared with the bit-exact
 top (``host_tools.bitexact_top.BitExactTop``) fed with the sample the front end produced, and
 the residuals with the float reference (``sim.observer.MomentumObserver`` in the compiled
-program's configuration) fed with the same sample in physical units.  It must not change any of
-the three models.
+program's configuration) fed with the same sample in physical units: within the compiler's
+error bound plus what the program's disturbance clamp (±τ_clamp) can account for where the
+reference's disturbance leaves it (``host_tools.bitexact.ClampAllowance``; such updates are
+counted and reported as out of the program's range, not as a mismatch).  It must not change any
+of the three models.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from jointguard.sim.closed_loop import ClosedLoop, SimulationSettings, run_loop
 from jointguard.sim.observer import MomentumObserver
 from jointguard.sim.observer_config import ObserverConfig
 
+from .bitexact import ClampAllowance
 from .fpga import build_fpga, control_config_for
 from .runs import fixed_point_observer
 from .top_sim import AnalogRecording, replay_top
@@ -93,13 +97,18 @@ def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None =
     reference = MomentumObserver.from_config(robot, loop.dynamics, config)
     reference.reset(np.array(replay.samples[0][1]))
     errors = np.zeros(n)
+    allowance = ClampAllowance(program)
+    bound = np.array(program.error_bound_nm)
+    within = True
     first_detection = {"hdl": None, "model": None, "float": None}
     lsb = program.residual_format.lsb
     for k, ((currents, positions, velocities, _flags), hdl, model, (codes, _)) in enumerate(
             zip(replay.samples, replay.hdl, replay.model, replay.residuals)):
         ref = reference.update_currents(np.array(currents) * CURRENT_A.lsb, np.array(positions),
                                         robot.to_rad(np.array(velocities) * VELOCITY_CPS.lsb))
-        errors = np.maximum(errors, np.abs(np.array(codes) * lsb - ref.residual_nm))
+        error = np.abs(np.array(codes) * lsb - ref.residual_nm)
+        errors = np.maximum(errors, error)
+        within = within and bool(np.all(error <= bound + allowance.update(ref.residual_nm)))
         # a detection: some joint's collision flag latched (what starts the collision reaction)
         if first_detection["hdl"] is None and hdl[2]:
             first_detection["hdl"] = k
@@ -118,7 +127,12 @@ def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None =
         "hdl_vs_model_mismatches": replay.mismatches,
         "max_abs_error_vs_float_nm": errors.round(9).tolist(),
         "error_bound_nm": [round(b, 9) for b in program.error_bound_nm],
-        "within_bound": bool(np.all(errors <= np.array(program.error_bound_nm))),
+        "within_bound": within,
+        # the reference's disturbance beyond ±τ_clamp: the program clamps it (by design), the
+        # float observer does not; the comparison then allows what the clamp took
+        "disturbance_outside_clamp_updates": allowance.outside_updates,
+        "torque_clamp_nm": [round(c, 9) for c in program.torque_clamp_nm],
+        "max_clamp_allowance_nm": allowance.peak_nm.round(9).tolist(),
         "cycles_per_update": cycles,
         "program_sha256": program.sha256,
         "clock_hz": TARGET_CLOCK_HZ,

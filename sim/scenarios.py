@@ -34,8 +34,8 @@ SCENARIOS = {
     "stiff-hit": "the link hits a stiff obstacle (50 kN/m)",
     "clamp": "the link pushes a soft object (2 kN/m for 10 mm) against a wall (50 kN/m)",
     "iso-hand": "transient contact with a human hand, ISO/TS 15066 (75 N/mm, 0.6 kg, 140 N permissible)",
-    "random-hit": "random smooth excitation that runs into a padded obstacle (5 kN/m) at 60 % of "
-                  "the run (what `jointguard verify` replays)",
+    "random-hit": "random smooth excitation that runs into a padded obstacle (5 kN/m) near 60 % of "
+                  "the run, from outside it (what `jointguard verify` replays)",
     "torque-loss": "actuator fault: the last joint's drive loses 50 % of its torque mid-motion",
     "sensor-offset": "current-sensor fault: joint 1's Hall sensor reads +0.1 V high mid-motion",
 }
@@ -94,7 +94,8 @@ def build_scenario(name: str, robot: Robot, dynamics: Dynamics, seed: int = 0,
     """The scenario ``name`` for ``robot`` (see :data:`SCENARIOS`).
 
     ``duration_s`` (s) matters to ``random-hit`` only: its excitation is sped up to show some
-    motion within a short run, and the obstacle is placed where the arm is at 60 % of it.
+    motion within a short run, and the obstacle is placed where the arm is near 60 % of it
+    (:func:`_free_onset_s`: the arm must not be inside it before).
     """
     if name not in SCENARIOS:
         raise ScenarioError(f"unknown scenario '{name}'; expected one of {sorted(SCENARIOS)}")
@@ -120,6 +121,8 @@ def build_scenario(name: str, robot: Robot, dynamics: Dynamics, seed: int = 0,
         return Scenario(name, home, move, None, (SensorOffset(0, 0.1, onset),), duration, onset)
     link, point = _contact_point(robot)
     kinematics = dynamics.point_kinematics(link, point)
+    if name == "random-hit":
+        onset = _free_onset_s(move, kinematics, onset, duration)
     q_c, qd_c, _ = move.sample(onset)
     position, jac = kinematics(list(q_c))
     velocity = jac @ qd_c
@@ -143,6 +146,25 @@ def build_scenario(name: str, robot: Robot, dynamics: Dynamics, seed: int = 0,
                              body_mass_kg=region["mass_kg"], region="hand",
                              permissible_force_n=region["permissible_force_n"], **common)
     return Scenario(name, home, move, contact, (), duration, onset)
+
+
+def _free_onset_s(motion, kinematics, preferred_s: float, duration_s: float, samples: int = 240) -> float:
+    """The planned collision time of a wandering motion: the time nearest ``preferred_s``, within
+    30–90 % of the run, such that the contact point's path before it stays on the free side of
+    the plane placed there (through the point, facing its velocity).  A random excitation can
+    come back: the plane at an arbitrary time may have the start pose, or an earlier part of the
+    path, inside the obstacle (a run in contact from t = 0)."""
+    times = np.linspace(0.0, duration_s, samples + 1)
+    states = [motion.sample(t) for t in times]
+    positions = np.array([kinematics(list(q))[0] for q, _, _ in states])
+    candidates = [k for k in range(1, samples + 1) if 0.3 * duration_s <= times[k] <= 0.9 * duration_s]
+    for k in sorted(candidates, key=lambda k: abs(times[k] - preferred_s)):
+        velocity = kinematics(list(states[k][0]))[1] @ states[k][1]
+        speed = float(np.linalg.norm(velocity))
+        if speed >= 1e-6 and np.all((positions[:k] - positions[k]) @ (velocity / speed) < 0.0):
+            return float(times[k])
+    raise ScenarioError(f"scenario 'random-hit': the contact point's path comes back over every plane placed in "
+                        f"30-90 % of the {duration_s:g} s run; try another seed or duration")
 
 
 #: Duration of the scenarios' quintic move, s (``_MOVE_S``): what a master must plan for the

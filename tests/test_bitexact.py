@@ -6,9 +6,9 @@ compiler's bound on physically consistent data."""
 import numpy as np
 import pytest
 
-from jointguard.hdl.qformat import CURRENT_A, FixedPointRangeError
+from jointguard.hdl.qformat import CURRENT_A, VELOCITY_CPS, FixedPointRangeError
 from jointguard.host_tools.bitexact import (REG_BAD_ADDRESS, REG_OUT_OF_RANGE, BitExactObserver,
-                                            ProgramFloatObserver)
+                                            ClampAllowance, ProgramFloatObserver)
 from jointguard.host_tools.compiler import compile_observer
 from jointguard.host_tools.streams import smooth_motion_codes
 from jointguard.sim.dynamics import Dynamics
@@ -146,3 +146,47 @@ def test_motion_thresholds_flags(setup):
     levels = np.array(levels)
     assert np.all(levels.max(axis=0) - levels.min(axis=0) > 0.1)          # the level moved
     assert raised.any() and not fixed.update(*codes).torque_enable
+
+
+def test_panda_chatter_beyond_the_disturbance_clamp():
+    """Regression: ``jointguard verify`` on the Franka Panda (example-robot-data, default drives:
+    25 N·m) exited 1, fixed against float 3–16 N·m apart.  Its PD loop chatters at the current
+    limit (joints 1 and 3 are coaxial at the start pose), and the disturbance estimate leaves the
+    program's ±τ_clamp (100 N·m): the engine clamps it, as the compiler documents.  The compiled
+    equations with their clamps (ProgramFloatObserver) stay within the bound; sim.observer, which
+    has no clamp, stays within the bound plus the clamp's allowance, and only with it."""
+    from jointguard.sim.closed_loop import SimulationSettings, simulate
+    from jointguard.sim.observer import MomentumObserver
+    from jointguard.sim.robot import example_robot_data_dir, robot_from_urdf
+    robot = robot_from_urdf(example_robot_data_dir() / "panda_description/urdf/panda.urdf")
+    dyn = Dynamics(robot)
+    settings = SimulationSettings.for_robot(robot, scenario="random-hit", reaction="none", duration_s=0.06, seed=0)
+    run = simulate(settings)
+    program = compile_observer(robot, settings.observer_config, dynamics=dyn)
+    fixed, equations = BitExactObserver(program), ProgramFloatObserver(program, dyn)
+    reference = MomentumObserver.from_config(robot, dyn, settings.observer_config)
+    allowance = ClampAllowance(program)
+    cpr = np.array([j.counts_per_joint_rev for j in robot.joints])
+    counts = np.rint(run.series["q_meas_rad"] * cpr / (2 * np.pi)).astype(int)
+    bound = np.array(program.error_bound_nm)
+    reference.reset(counts[0])
+    worst_equations, worst_reference, clamped = np.zeros(robot.n_dof), np.zeros(robot.n_dof), 0
+    for current_a, position, velocity_rad_s in zip(run.series["current_meas_a"], counts, run.series["qd_est_rad_s"]):
+        codes = program.input_codes(current_a, position, velocity_rad_s * cpr / (2 * np.pi))
+        n = robot.n_dof
+        out = fixed.update_checked(codes[:n], codes[n:2 * n], codes[2 * n:])   # no value leaves its format
+        expected = equations.update(codes[:n], codes[n:2 * n], codes[2 * n:])
+        clamped += bool(expected["disturbance_clamped"].any())
+        residual = np.array(out.residual_nm)
+        worst_equations = np.maximum(worst_equations, np.abs(residual - expected["detection_nm"]))
+        ref = reference.update_currents(np.array(codes[:n]) * CURRENT_A.lsb, position,
+                                        robot.to_rad(np.array(codes[2 * n:]) * VELOCITY_CPS.lsb))
+        error = np.abs(residual - ref.residual_nm)
+        worst_reference = np.maximum(worst_reference, error)
+        assert np.all(error <= bound + allowance.update(ref.residual_nm)), (error, bound, allowance.allowance_nm)
+    print(f"panda: max |fixed − equations| {np.array2string(worst_equations, precision=7)}, |fixed − sim.observer| "
+          f"{np.array2string(worst_reference, precision=4)}, bound {np.array2string(bound, precision=5)}, "
+          f"clamp allowance {np.array2string(allowance.peak_nm, precision=3)}, {clamped} updates clamped")
+    assert clamped > 0 and allowance.outside_updates == clamped      # the same event, seen two ways
+    assert np.all(worst_equations <= bound), (worst_equations, bound)
+    assert np.any(worst_reference > bound)                            # the allowance was needed

@@ -456,7 +456,7 @@ def test_engine_recorded_run_around_the_collision(paper_2r_run):
     """The recorded paper-2r run around its collision (the cocotb test's window and strobes):
     0 mismatches against the bit-exact model; the flags are released, then latch."""
     _robot, program, recording = paper_2r_run
-    results, want, info = replay_engine(program, recording, start=1700, updates=200, clear_at=60)
+    results, want, info = replay_engine(program, recording, start=1900, updates=200, clear_at=60)
     assert count_mismatches(results, want) == 0 and len(results["residual"]) == 200
     assert results["torque_enable"][60] == 1 and (results["contact"][60:] != 0).any()
     assert results["torque_enable"][-1] == 0
