@@ -66,3 +66,17 @@ def test_cxxrtl_gives_the_amaranth_simulators_report():
     compiled = verify(robot, updates=20, seed=3, simulator="cxxrtl")
     assert amaranth.pop("simulator") == "amaranth" and compiled.pop("simulator") == "cxxrtl"
     assert compiled == amaranth
+
+
+@pytest.mark.slow
+def test_panda_disturbance_beyond_the_clamp_is_reported_not_a_mismatch():
+    """The 7-DOF Panda (example-robot-data, default drives): its loop chatters at the current
+    limit and the float reference's disturbance leaves the program's ±τ_clamp.  verify counts
+    those updates and compares within the bound plus the clamp's allowance (it exited 1 before)."""
+    from jointguard.sim.robot import example_robot_data_dir, robot_from_urdf
+    robot = robot_from_urdf(example_robot_data_dir() / "panda_description/urdf/panda.urdf")
+    report = verify(robot, updates=30, simulator="cxxrtl")
+    assert report["hdl_vs_model_mismatches"] == 0 and report["within_bound"]
+    assert report["disturbance_outside_clamp_updates"] > 0
+    beyond = [e > b for e, b in zip(report["max_abs_error_vs_float_nm"], report["error_bound_nm"])]
+    assert any(beyond) and all(a > 0 for a, out in zip(report["max_clamp_allowance_nm"], beyond) if out)
