@@ -52,6 +52,8 @@ def cmd_daemon(args) -> int:
             daemon.events.write("start_failed", error=str(exc))
             print(f"jointguard daemon: {exc}", file=sys.stderr)
             return 1
+        import gc
+        gc.freeze()             # bring-up's objects out of the collector's sight: no long pauses in a reaction
         daemon.run()
     finally:
         daemon.close()
