@@ -17,19 +17,30 @@ bus log (python-can's ``SizedRotatingLogger``: rotates by size, format by suffix
 - ``events.jsonl``: one JSON object a line (``time`` Unix s, ``kind``, ...): configuration,
   state changes, collisions, faults; flushed at every line.
 
+The bus log and the signals are written by one background thread (:class:`BackgroundWriter`):
+python-can's notifier thread, which also delivers the collision event to the daemon, only
+queues them, so it never waits for a file or for a BLF block's or an MCAP chunk's compression
+(those took milliseconds, the tail of the reaction latency).  ``close()`` writes what is queued
+first; a SIGKILL also loses what was queued (a few ms of frames).  ``events.jsonl`` is written
+at once (rare, and flushed line by line).
+
 It must not decode a frame (``daemon.telemetry`` does).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import pathlib
+import queue
 import threading
 import time
 
 import can
 
-__all__ = ["RunLogs", "EventLog", "SignalLog", "JOINTS_SCHEMA", "EVENT_SCHEMA"]
+__all__ = ["RunLogs", "EventLog", "SignalLog", "BackgroundWriter", "JOINTS_SCHEMA", "EVENT_SCHEMA"]
+
+log = logging.getLogger("jointguard.daemon")
 
 _NUMBERS = {"type": "array", "items": {"type": "number"}}
 #: JSON schema of the ``/joints`` channel.
@@ -45,6 +56,52 @@ JOINTS_SCHEMA = {
 #: JSON schema of the ``/events`` channel (and of an events.jsonl line).
 EVENT_SCHEMA = {"type": "object", "title": "jointguard.Event",
                 "properties": {"time": {"type": "number"}, "kind": {"type": "string"}}}
+
+
+class BackgroundWriter:
+    """One thread that runs the writes handed to :meth:`put`, in order (module docstring).
+    :meth:`close` runs what is queued, then stops the thread."""
+
+    def __init__(self):
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="jointguard-logs", daemon=True)
+        self._thread.start()
+
+    def put(self, write, *args) -> None:
+        if not self._closed:
+            self._queue.put((write, args))
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            write, args = item
+            try:
+                write(*args)
+            except Exception as exc:                # a full disk must not stop the daemon: logged
+                log.error("log write failed: %s", exc)
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._queue.put(None)
+        self._thread.join(timeout_s)
+
+
+class _QueuedListener(can.Listener):
+    """A ``can.Listener`` whose frames are written by the background thread."""
+
+    def __init__(self, writer: can.Listener, background: BackgroundWriter):
+        self.writer, self.background = writer, background
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.background.put(self.writer.on_message_received, msg)
+
+    def stop(self) -> None:
+        self.writer.stop()
 
 
 class EventLog:
@@ -73,9 +130,11 @@ class EventLog:
 
 
 class SignalLog:
-    """``signals.mcap`` (module docstring).  Thread-safe; ``close()`` writes the summary."""
+    """``signals.mcap`` (module docstring).  Thread-safe; ``close()`` writes the summary.  With a
+    ``background`` writer, :meth:`write` only queues the message."""
 
-    def __init__(self, path):
+    def __init__(self, path, background: BackgroundWriter | None = None):
+        self.background = background
         from mcap.writer import Writer
         self.path = pathlib.Path(path)
         self._stream = open(self.path, "wb")
@@ -93,6 +152,12 @@ class SignalLog:
 
     def write(self, topic: str, record: dict, time_s: float | None = None) -> None:
         stamp = int((time.time() if time_s is None else time_s) * 1e9)
+        if self.background is not None:
+            self.background.put(self._write, topic, record, stamp)
+        else:
+            self._write(topic, record, stamp)
+
+    def _write(self, topic: str, record: dict, stamp: int) -> None:
         data = json.dumps(record, default=str).encode()
         with self._lock:
             if self._closed:
@@ -122,9 +187,11 @@ class RunLogs:
         self.directory = pathlib.Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.bus_path = self.directory / f"bus.{bus_format}"
-        self.bus_listener = can.SizedRotatingLogger(base_filename=str(self.bus_path), max_bytes=bus_max_bytes)
+        self.background = BackgroundWriter()
+        self.bus_listener = _QueuedListener(
+            can.SizedRotatingLogger(base_filename=str(self.bus_path), max_bytes=bus_max_bytes), self.background)
         self.events = EventLog(self.directory / "events.jsonl")
-        self.signals = SignalLog(self.directory / "signals.mcap") if mcap else None
+        self.signals = SignalLog(self.directory / "signals.mcap", self.background) if mcap else None
         self.events.listeners.append(self._event_to_mcap)
         self._closed = False
 
@@ -136,6 +203,7 @@ class RunLogs:
         if self._closed:
             return
         self._closed = True
+        self.background.close()                     # what is queued is written first
         self.bus_listener.stop()
         if self.signals is not None:
             self.signals.close()
