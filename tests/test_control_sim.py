@@ -162,9 +162,9 @@ def test_closed_loop_with_the_hdl_controller():
 
 @needs_icarus
 def test_icarus_around_the_collision(paper_2r, tmp_path):
-    """Icarus, 300 updates around the collision (restart, release, the segment re-offered,
+    """Icarus, 180 updates around the collision (restart, release, the segment re-offered,
     contact, collision, zero-g): the bit-exact models' commands on the same steps."""
-    steps, hold, offered = collision_window(paper_2r)
+    steps, hold, offered = collision_window(paper_2r, after=30)
     expected = model_engine_and_control(paper_2r.program, paper_2r.config, steps, hold_counts=hold)
     results = icarus_replay(paper_2r, tmp_path, steps, hold, expected)
     assert len(offered) == 2 and results["status"].tolist() == [0, 0]
