@@ -281,8 +281,9 @@ class JointGuardDaemon:
                 "sensor_flags": sample.sensor_flags, "statusword": sample.statusword,
                 "contact_mask": sample.contact_mask, "collision_mask": sample.collision_mask,
                 "reaction": sample.reaction_name, "reaction_level": sample.reaction_level_name}, sample.time)
-        if self.state == "admittance" and self._admittance_target is not None:
-            self._admittance_step(sample)
+        target = self._admittance_target              # once: ctl reset may clear it meanwhile
+        if self.state == "admittance" and target is not None:
+            self._admittance_step(sample, target)
 
     def _on_event(self, event: CollisionEvent) -> None:
         with self._worker_lock:
@@ -418,13 +419,15 @@ class JointGuardDaemon:
         self._admittance_target = list(sample.position_counts) if sample else [0] * self.config.n_joints
         self._set_state("admittance", "q̇_d = K_A·r̂ in CSP (ctl reset to leave)")
 
-    def _admittance_step(self, sample: JointSample) -> None:
+    def _admittance_step(self, sample: JointSample, target: list) -> None:
         c = self.config
         period = c.sync_period_s * c.telemetry_divider
         targets = []
-        for j, (q, r) in enumerate(zip(self._admittance_target, sample.residual_nm)):
+        for j, (q, r) in enumerate(zip(target, sample.residual_nm)):
             speed = max(-c.admittance_speed_limit_rad_s, min(c.admittance_speed_limit_rad_s, c.admittance_gain[j] * r))
             targets.append(q + round(speed * period * c.counts_per_rad[j]))
+        if self._admittance_target is None or self.state != "admittance":
+            return                                     # left by ctl reset meanwhile: nothing more to send
         self._admittance_target = targets
         try:
             self._send_csp(targets)
@@ -563,7 +566,15 @@ class JointGuardDaemon:
 
     def reset(self) -> dict:
         """``ctl reset``: clear the latched flags, leave the FPGA's reaction and any fault,
-        back to segments and operation enabled; the daemon is ready again."""
+        back to segments and operation enabled; the daemon is ready again.  In lockstep all of
+        it within one SYNC period (the node's CiA 402 transitions need no update)."""
+        self.gate.hold()
+        try:
+            return self._reset()
+        finally:
+            self.gate.release()
+
+    def _reset(self) -> dict:
         self._motion_abort.set()
         self._admittance_target = None
         if self.heartbeat.lost:

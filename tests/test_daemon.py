@@ -567,6 +567,9 @@ def test_admittance_streams_csp_setpoints_along_the_residual(tmp_path, eds_file)
             assert harness.node.store["mode"] == 8
             csp = harness.profile.csp_rpdos[0].cob_id
             wait_until(lambda: sum(m.arbitration_id == csp for m in recorder.frames) >= 5, 5.0, "CSP setpoints")
+            # the setpoints of this admittance only: after the reset the push (still there) may be
+            # detected again and start a new admittance from where the arm is then
+            frames = list(recorder.frames)
             answer = request(config.socket_path, {"command": "reset"})
             assert answer["ok"], answer
             assert harness.node.store["mode"] == 7
@@ -574,7 +577,7 @@ def test_admittance_streams_csp_setpoints_along_the_residual(tmp_path, eds_file)
             daemon.request_stop()
             daemon.close()
             recorder.close()
-    targets = [int.from_bytes(m.data[:4], "little", signed=True) for m in recorder.frames if m.arbitration_id == csp]
+    targets = [int.from_bytes(m.data[:4], "little", signed=True) for m in frames if m.arbitration_id == csp]
     steps = [b - a for a, b in zip(targets, targets[1:])]
     # r̂ < 0 on joint 1 (a push against +current): the setpoint walks the negative way, at most
     # 0.5 rad/s · T per SYNC (T = 20 updates / 1 kHz), and at least one step moves
