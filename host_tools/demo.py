@@ -190,13 +190,15 @@ class _Processes:
     def stop(self, name: str) -> int | None:
         for entry in list(self.children):
             if entry[0] == name:
-                self.children.remove(entry)
-                return _stop(entry[1])
+                code = _stop(entry[1])            # forgotten only once reaped: an interrupt meanwhile
+                self.children.remove(entry)       # leaves it to stop_all
+                return code
         return None
 
     def stop_all(self) -> None:
         while self.children:
-            _stop(self.children.pop()[1])
+            _stop(self.children[-1][1])
+            self.children.pop()
 
 
 def _stop(process: subprocess.Popen) -> int:
