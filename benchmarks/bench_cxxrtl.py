@@ -11,7 +11,8 @@ Designs, each fed from the recorded runs the tests use (``tests/cocotb_support.p
   testbench and by the closed loop's port sequences (``host_tools.hdl_loop.SequencedUpdatePath``);
 * the whole paper-2r FPGA top (``host_tools.top_sim.replay_top``: front end, engine, joint
   control and register bus at 2 MHz) with the AD7476 and encoder device models as Python
-  processes, against the bit-exact top.
+  processes, and on CXXRTL also compiled into the model (``devices="compiled"``, what
+  ``verify`` runs), against the bit-exact top.
 
 For each: compile time of the CXXRTL model cold (an empty cache: RTLIL, Yosys ``write_cxxrtl``,
 ``g++ -O2``) and cached (RTLIL, cache look-up, loading the library), and simulated clock cycles
@@ -39,7 +40,7 @@ import numpy as np  # noqa: E402
 from cocotb_support import (SIM_CLOCK_HZ, count_mismatches, engine_steps, engine_stimulus,  # noqa: E402
                             flag_plan, model_outputs, observer_program, outputs_as_results, record_run)
 from jointguard.hdl.observer_engine import ObserverEngine  # noqa: E402
-from jointguard.host_tools import cxxrtl  # noqa: E402
+from jointguard.host_tools import cxxrtl, top_sim  # noqa: E402
 from jointguard.host_tools.control_sim import (EngineWithControl, model_engine_and_control,  # noqa: E402
                                                simulate_engine_and_control)
 from jointguard.host_tools.recording import record_closed_loop  # noqa: E402
@@ -54,14 +55,14 @@ RUN_TICKS = 3000
 ENGINE_START = 1900          # around the collision of the 3 s random-hit run (2.0 s)
 
 
-def _compile_times(component_factory, label: str) -> None:
+def _compile_times(component_factory, label: str, harness: str = "") -> None:
     """Cold: the first build in the benchmark's (empty) cache; cached: a simulator of the same
     design made again (RTLIL, look-up, loading).  Leaves the model in the cache for the runs."""
     start = time.perf_counter()
-    cold = cxxrtl.build_model(component_factory())
+    cold = cxxrtl.build_model(component_factory(), harness=harness)
     cold_s = time.perf_counter() - start
     start = time.perf_counter()
-    sim = cxxrtl.CxxrtlSimulator(component_factory())
+    sim = cxxrtl.CxxrtlSimulator(component_factory(), harness=harness)
     cached_s = time.perf_counter() - start
     sim.close()
     state = "compile cold" if not cold.cached else "(already cached)"
@@ -147,25 +148,31 @@ def _control(amaranth_updates: int, cxxrtl_updates: int) -> None:
     print(f"  sequences / CXXRTL testbench: {rate / rates['cxxrtl']:.1f}x")
 
 
-def _top(amaranth_updates: int, cxxrtl_updates: int, recording) -> None:
+def _top(amaranth_updates: int, cxxrtl_updates: int, compiled_updates: int, recording) -> None:
     robot = recording.robot
     program = observer_program(robot)
     clock = SIM_CLOCK_HZ[robot.name]
-    print(f"whole top, {robot.name} at {clock / 1e6:g} MHz with device models (Python processes)")
+    print(f"whole top, {robot.name} at {clock / 1e6:g} MHz with device models (Python processes; on CXXRTL "
+          "also compiled into the model)")
     design = build_fpga(robot, clock_hz=clock, program=program)
-    _compile_times(design.top, "CXXRTL model")
+    _compile_times(design.top, "CXXRTL model with the compiled devices", harness=top_sim._DEVICES_CXX)
     start, clear_at = 1770, min(15, max(amaranth_updates, cxxrtl_updates) // 2)
     rmap = design.register_map
     requests = {clear_at: [(rmap["clear_flags"].address, 1), (rmap["reaction_reset"].address, 1)]}
     rates = {}
-    for simulator, count in (("amaranth", amaranth_updates), ("cxxrtl", cxxrtl_updates)):
+    runs = (("amaranth", "python", amaranth_updates), ("cxxrtl", "python", cxxrtl_updates),
+            ("cxxrtl", "compiled", compiled_updates))
+    for simulator, devices, count in runs:
         top = design.top()
         began = time.perf_counter()
-        replay = replay_top(top, robot, recording, start=start, updates=count, requests=requests, simulator=simulator)
+        replay = replay_top(top, robot, recording, start=start, updates=count, requests=requests, simulator=simulator,
+                            devices=devices)
         wall = time.perf_counter() - began
-        rates[simulator] = _line(simulator, replay.cycles, wall, f"({count} updates, {replay.mismatches} "
-                                                                 "mismatches against the bit-exact top)")
-    print(f"  CXXRTL / Amaranth: {rates['cxxrtl'] / rates['amaranth']:.0f}x")
+        label = simulator if simulator == "amaranth" else f"{simulator}/{devices[:4]}"
+        rates[label] = _line(label, replay.cycles, wall, f"({count} updates, {replay.mismatches} "
+                                                         "mismatches against the bit-exact top)")
+    print(f"  CXXRTL / Amaranth: {rates['cxxrtl/pyth'] / rates['amaranth']:.0f}x (Python devices), "
+          f"{rates['cxxrtl/comp'] / rates['amaranth']:.0f}x (compiled devices)")
 
 
 def _long(robot_name: str, updates: int) -> None:
@@ -214,7 +221,7 @@ def _run(args) -> None:
     _engine("paper-2r", int(50 * scale) or 2, int(1000 * scale), paper)
     _engine("ur5", 4, int(200 * scale))
     _control(int(30 * scale) or 2, int(1000 * scale))
-    _top(4, max(20, int(40 * scale)), paper)
+    _top(4, max(20, int(40 * scale)), max(100, int(1000 * scale)), paper)
     if args.long:
         _long("paper-2r", 100_000)
         _long("ur5", 10_000)

@@ -7,7 +7,8 @@ plant step.  They drive device models (one AD7476 per joint, one quadrature enco
 attached to the sensor pins of the FPGA top (``hdl.top.JointGuardTop``, built by
 ``host_tools.fpga.build_fpga``: front end → observer engine → joint control behind the register
 bus), replayed by ``host_tools.top_sim.replay_top`` at a reduced clock that still follows the
-encoders and fits the update path, in the CXXRTL or the Amaranth simulator.  The host homes the
+encoders and fits the update path, in the CXXRTL simulator (the device models compiled into
+the model) or the Amaranth simulator (the Python device models).  The host homes the
 encoders over the register bus before the first update.  At every update the top's outputs
 (residuals, current commands, flags, reaction, drive enable) are compared with the bit-exact
 top (``host_tools.bitexact_top.BitExactTop``) fed with the sample the front end produced, and
@@ -22,6 +23,8 @@ of the three models.
 from __future__ import annotations
 
 import math
+import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -36,7 +39,7 @@ from .fpga import build_fpga, control_config_for
 from .runs import fixed_point_observer
 from .top_sim import AnalogRecording, replay_top
 
-__all__ = ["verify", "simulation_clock_hz", "TARGET_CLOCK_HZ"]
+__all__ = ["verify", "prepare", "VerifyRun", "simulation_clock_hz", "TARGET_CLOCK_HZ"]
 
 #: The FPGA's system clock: update rates are reported for it.
 TARGET_CLOCK_HZ = FPGA_CLOCK_HZ
@@ -56,13 +59,25 @@ def simulation_clock_hz(robot, path_cycles: int, update_hz: float, peak_counts_s
     return int(math.ceil(need / 100e3) * 100e3)
 
 
-def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None = None,
-           observer_config: ObserverConfig | None = None, simulator: str = "amaranth") -> dict:
-    """Run the comparison over ``updates`` observer updates; return the report.  The observer is
-    ``observer_config`` (default: the robot file's, ``ObserverConfig.for_robot``): the same
-    program that ``simulate`` and ``hdl export`` build from it.  ``clock_hz``: the simulation
-    clock (default :func:`simulation_clock_hz`).  ``simulator``: the gateware's simulator,
-    ``"amaranth"`` or ``"cxxrtl"`` (``host_tools.cxxrtl``, compiled; same results)."""
+@dataclass
+class VerifyRun:
+    """What :func:`prepare` makes for a comparison: the observer ``config``, the recorded closed
+    loop (``loop``, its ``run`` result, ``recording``), its ``program``, the simulation clock and
+    the FPGA ``top`` built for it."""
+
+    config: ObserverConfig
+    loop: ClosedLoop
+    run: object
+    program: object
+    recording: AnalogRecording
+    simulation_clock_hz: int
+    top: object
+
+
+def prepare(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None = None,
+            observer_config: ObserverConfig | None = None) -> VerifyRun:
+    """Steps 1 and 2 of :func:`verify` before the replay: the closed loop recorded, the clock
+    chosen, the top built (same arguments)."""
     if updates < 20:
         raise ValueError(f"--updates {updates}; expected >= 20")
     config = observer_config if observer_config is not None else ObserverConfig.for_robot(robot)
@@ -78,7 +93,6 @@ def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None =
     recording = AnalogRecording.of_loop(loop)
     if len(recording.hall_v) < updates:
         raise RuntimeError(f"the closed loop recorded {len(recording.hall_v)} updates; expected {updates}")
-    n = robot.n_dof
 
     # 2. The whole top, fed by device models, and the bit-exact top on its samples.
     if clock_hz:
@@ -90,8 +104,27 @@ def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None =
         sim_clock = simulation_clock_hz(robot, program.cycles_per_update() + control.cycles_bound, 1 / period,
                                         peak_cps)
     design = build_fpga(robot, config, clock_hz=sim_clock, program=program, dynamics=loop.dynamics)
-    top = design.top()
-    replay = replay_top(top, robot, recording, start=0, updates=updates, simulator=simulator)
+    return VerifyRun(config, loop, run, program, recording, sim_clock, design.top())
+
+
+def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None = None,
+           observer_config: ObserverConfig | None = None, simulator: str = "amaranth",
+           timings: dict | None = None) -> dict:
+    """Run the comparison over ``updates`` observer updates; return the report.  The observer is
+    ``observer_config`` (default: the robot file's, ``ObserverConfig.for_robot``): the same
+    program that ``simulate`` and ``hdl export`` build from it.  ``clock_hz``: the simulation
+    clock (default :func:`simulation_clock_hz`).  ``simulator``: the gateware's simulator,
+    ``"amaranth"`` or ``"cxxrtl"`` (``host_tools.cxxrtl``, compiled, with the device models
+    compiled in; same results).  ``timings``: a dict that receives the wall seconds of each
+    step (``record_and_build_s``, ``replay_s``, ``reference_s``) for benchmarks."""
+    clock = time.perf_counter()
+    prepared = prepare(robot, updates=updates, seed=seed, clock_hz=clock_hz, observer_config=observer_config)
+    loop, run, program, sim_clock = prepared.loop, prepared.run, prepared.program, prepared.simulation_clock_hz
+    config = prepared.config
+    n = robot.n_dof
+    stamps = [time.perf_counter()]
+    replay = replay_top(prepared.top, robot, prepared.recording, start=0, updates=updates, simulator=simulator)
+    stamps.append(time.perf_counter())
 
     # 3. The float reference on the same samples.
     reference = MomentumObserver.from_config(robot, loop.dynamics, config)
@@ -120,7 +153,7 @@ def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None =
     agree = (first_detection["hdl"] is not None and first_detection["hdl"] == first_detection["model"]
              and first_detection["float"] is not None and abs(first_detection["float"] - first_detection["hdl"]) <= 1)
     cycles = program.cycles_per_update()
-    return {
+    report = {
         "robot": robot.name,
         "updates": len(replay.hdl),
         "seed": seed,
@@ -143,4 +176,9 @@ def verify(robot, *, updates: int = 300, seed: int = 0, clock_hz: float | None =
         "first_detection_update": first_detection,
         "detection_agreement": bool(agree),
         "adc_timing_violations": replay.adc_violations,
+        "simulated_cycles": replay.cycles,
     }
+    if timings is not None:
+        timings.update(record_and_build_s=stamps[0] - clock, replay_s=stamps[1] - stamps[0],
+                       reference_s=time.perf_counter() - stamps[1])
+    return report

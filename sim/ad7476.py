@@ -171,7 +171,7 @@ class Ad7476Model:
             async for _, _, cs, sclk in ctx.tick().sample(self.cs_n, self.sclk):
                 # Sampled values are those held during the previous cycle: a change seen now was
                 # made by the previous clock edge, edge number `edge - 1`.
-                self._observe(ctx, (edge - 1) * period, cs, sclk)
+                self.observe(ctx, (edge - 1) * period, cs, sclk)
                 edge += 1
         else:
             # Asleep while CS is high; woken by CS falling, then clock by clock until CS rises.
@@ -184,13 +184,16 @@ class Ad7476Model:
                 edge = self.timebase.edges - 1        # the edge that made CS fall
                 while True:
                     _, _, cs, sclk = await ctx.tick().sample(self.cs_n, self.sclk)
-                    self._observe(ctx, edge * period, cs, sclk)
+                    self.observe(ctx, edge * period, cs, sclk)
                     edge += 1
                     if cs:
                         break
 
-    def _observe(self, ctx, t: float, cs: int, sclk: int) -> None:
-        """Pins ``cs``, ``sclk`` as changed by the clock edge at time ``t`` (s)."""
+    def observe(self, ctx, t: float, cs: int, sclk: int) -> None:
+        """Pins ``cs``, ``sclk`` as changed by the clock edge at time ``t`` (s): what
+        :meth:`process` does at every clock edge (``ctx.set`` drives SDATA).  Public for a driver
+        that runs the pins elsewhere and replays their changes through the model
+        (``host_tools.top_sim``'s compiled devices); calls with unchanged pins do nothing."""
         lim = self.limits
         st = self._state
         eps = 1e-3 / self.clock_hz          # tolerance for float comparisons of whole periods
