@@ -45,7 +45,7 @@ def main() -> int:
                                on_compile=lambda key: print(f"compiling model {key[:12]} (a cache miss)", flush=True))
     state = "cached" if model.cached else f"compiled cold in {model.build_s:.1f} s"
     print(f"warm-up: {robot.name}, {robot.n_dof} joints, clock {run.simulation_clock_hz / 1e6:g} MHz; model {state}; "
-          f"warm-up {time.perf_counter() - start:.1f} s")
+          f"RTLIL (the cache key, in every run) {model.rtlil_s:.1f} s; warm-up {time.perf_counter() - start:.1f} s")
     del run
 
     load_before = os.getloadavg()

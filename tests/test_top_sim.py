@@ -63,6 +63,24 @@ def test_compiled_devices_are_the_python_devices(paper_2r):
 
 
 @needs_compiler
+def test_compiled_devices_on_the_two_step_edge(paper_2r, monkeypatch):
+    """The devices' other edge (two evaluations per edge: VCD windows, designs that need more
+    than one pass) reads CS and SCLK settled before the edge: the same replay as the fast edge."""
+    fast = _replay(paper_2r)
+    made = top_sim.make_simulator
+
+    def two_step(*args, **kwargs):
+        sim = made(*args, **kwargs)
+        sim._glue.fast = 0
+        return sim
+
+    monkeypatch.setattr(top_sim, "make_simulator", two_step)
+    slow = _replay(paper_2r)
+    assert slow.samples == fast.samples and slow.hdl == fast.hdl and slow.residuals == fast.residuals
+    assert slow.cycles == fast.cycles and slow.adc_pin_changes == fast.adc_pin_changes
+
+
+@needs_compiler
 def test_a_compiled_adc_that_differs_is_caught(paper_2r, monkeypatch):
     """The compiled ADCs' answers are checked against the Python models at every pin change: a
     table of codes off by one LSB (what the compiled model is given) fails at the first frame."""
