@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import copy
+import os
+import resource
 import sys
 import time
 from pathlib import Path
@@ -98,9 +100,19 @@ def main(argv=None) -> int:
         from jointguard.host_tools.campaign import CampaignSpec, run_campaign
         spec = CampaignSpec(robot=args.campaign, runs=args.runs, families=tuple(FAMILIES), seed=2026)
         out = Path(args.out or f"out/bench-campaign-{args.campaign}-{args.runs}")
+        load_before = os.getloadavg()
+        client_cpu, children = time.process_time(), resource.getrusage(resource.RUSAGE_CHILDREN)
         stats = run_campaign(spec, out, workers=args.workers, progress=sys.stderr.isatty())
+        client_cpu = time.process_time() - client_cpu
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        # the LocalCluster's processes are reaped when it closes, so their CPU time is in RUSAGE_CHILDREN
+        workers_cpu = (after.ru_utime + after.ru_stime) - (children.ru_utime + children.ru_stime)
+        done = max(1, stats["simulated_now"])
         print(f"campaign {args.campaign}: {stats['runs']} runs ({stats['simulated_now']} simulated now) in "
-              f"{stats['wall_s']:.1f} s wall on {stats['workers']} workers; report {out / 'report.md'}")
+              f"{stats['wall_s']:.1f} s wall on {stats['workers']} workers = {stats['simulated_now'] / stats['wall_s']:.1f} "
+              f"runs/s; CPU per run {1e3 * workers_cpu / done:.1f} ms in the workers + {1e3 * client_cpu / done:.1f} ms "
+              f"in the client; load average {load_before[0]:.1f} before, {os.getloadavg()[0]:.1f} after; "
+              f"report {out / 'report.md'}")
         print((out / "report.md").read_text())
         return 0
     for name in args.robots.split(","):

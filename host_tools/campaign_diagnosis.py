@@ -23,8 +23,30 @@ Monitors (each names its joint; the first to trip wins):
   drift (error proportional to the current) are told apart by which of the two fits the error
   over the following :data:`CURRENT_FIT_S` better.
 
-A torque loss leaves all of them quiet (the drive's current is right, its torque is not): the
-observer's ``diagnose`` then separates it from a collision by fitting the residual history.
+A torque loss leaves all of them quiet (the drive's current is right, its torque is not).  An
+alarm of the observer that no monitor explains is then a collision or an actuator fault, told
+apart by which model of the disturbance explains the residual history (:meth:`Diagnoser.explain`):
+
+* **torque loss** of joint j (De Luca & Mattone 2003): the drive delivers (1 − α)·τ_m,j, so the
+  disturbance is ``d = −α·τ_m,j·e_j`` — on joint j alone, proportional to that joint's motor
+  torque and following it over time (1 parameter, 0 < α <= 1);
+* **contact** at one of the robot's ``[contact_points]``: ``d = J_c(q)ᵀF`` on every joint up to
+  the link, through the contact Jacobian, with F constant (3 parameters) or changing linearly
+  over the window (6: a spring being compressed), whatever the motor torques do.
+
+Both are regressions of the residual after the onset (in the residual domain, through the
+observer's own lag, as ``MomentumObserver._hypothesis_fits``), weighted per joint by the contact
+level.  A joint at rest under the observer's stiction rule has its torques taken up by the
+friction model (``sim.friction``), so a hypothesis acts there only while the joint moves.  The
+models are compared by the Bayesian information criterion with the effective number of samples
+of a low-passed signal (one per observer time constant 1/K and joint), so a 3- or 6-parameter
+contact must explain the data clearly better than the 1-parameter torque loss to win, and an
+exact tie goes to the simpler model.  A torque loss is an exact model of the residual, so it is
+also required to explain it down to the level of the collision-free residual of the same run
+just before the onset; when it does not, no model explains the alarm and the reading is the
+safe one, a collision.  The window ends one time constant after the alarm: later, the
+reaction's transients (the arm braking through zero velocity, where the friction model is least
+accurate) dominate every joint.
 """
 
 from __future__ import annotations
@@ -33,15 +55,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from jointguard.sim.closed_loop import DIAGNOSIS_DELAY_S, DIAGNOSIS_SPAN_S
 from jointguard.sim.dynamics import Dynamics
 from jointguard.sim.observer import MomentumObserver
 from jointguard.sim.observer_config import ObserverConfig
 from jointguard.sim.robot import Robot
 from jointguard.sim.sensors import CurrentDecoder, EncoderQuantizer
 
-__all__ = ["RunDiagnosis", "Diagnoser", "STUCK_SAMPLES", "ENCODER_JUMP_COUNTS", "CURRENT_WINDOW", "CURRENT_SIGMAS",
-           "CURRENT_FIT_S"]
+__all__ = ["RunDiagnosis", "Hypothesis", "Explanation", "Diagnoser", "STUCK_SAMPLES", "ENCODER_JUMP_COUNTS",
+           "CURRENT_WINDOW", "CURRENT_SIGMAS", "EXPLAIN_AFTER_TIME_CONSTANTS", "EXPLAIN_HISTORY_S", "QUIET_FRACTION"]
 
 #: Identical ADC codes in a row that mean a stuck converter.
 STUCK_SAMPLES = 10
@@ -50,8 +71,18 @@ ENCODER_JUMP_COUNTS = 20.0
 #: Samples averaged by the current-consistency monitor, and its level in standard errors.
 CURRENT_WINDOW = 32
 CURRENT_SIGMAS = 6.0
-#: How long after the current monitor trips the offset/gain fit looks (s).
-CURRENT_FIT_S = 1.0
+#: The observer alarm's window ends this many observer time constants (1/K) after the alarm.
+EXPLAIN_AFTER_TIME_CONSTANTS = 1.0
+#: Longest history before the alarm that the window holds (s); the same length before the onset
+#: gives the run's collision-free residual level.
+EXPLAIN_HISTORY_S = 0.5
+#: The onset of the disturbance: the last sample with every residual below this share of its
+#: contact level.
+QUIET_FRACTION = 0.5
+#: Unexplained residual below 1 % of the contact level (rms) is noise (as ``MomentumObserver.diagnose``).
+_FLOOR = 0.01
+#: Candidate end samples of a contact that ended within the window (evenly spread).
+_END_CANDIDATES = 40
 
 
 @dataclass(frozen=True)
@@ -68,6 +99,51 @@ class RunDiagnosis:
     reason: str
 
 
+@dataclass(frozen=True)
+class Hypothesis:
+    """One model of the disturbance behind an observer alarm, fitted to the window.
+
+    ``kind``: ``"torque_loss"`` or ``"contact"``; ``joint``: 0-based joint of the loss, or link
+    index of the contact point ``point``; ``parameters``: α, or the force (N, base frame: F, or F
+    at the start and its change over the window); ``unexplained``: the weighted residual sum of
+    squares left (per joint in units of its contact level, squared); ``score``: the Bayesian
+    information criterion (lower is better)."""
+
+    kind: str
+    joint: int
+    point: str | None
+    parameters: tuple
+    unexplained: float
+    score: float
+
+
+@dataclass(frozen=True)
+class Explanation:
+    """:meth:`Diagnoser.explain`'s result: every hypothesis (best first), the window
+    ``[start, stop]`` (ticks), the weighted residual energy in it and the run's collision-free
+    residual level over the same samples (``noise``, same units)."""
+
+    hypotheses: tuple
+    start: int
+    stop: int
+    energy: float
+    noise: float
+
+    @property
+    def best(self) -> Hypothesis:
+        return self.hypotheses[0]
+
+    def torque_loss(self) -> Hypothesis | None:
+        """The torque loss, when it is the best model and explains the residual down to the
+        collision-free level; else None (then a contact is the reading)."""
+        best = self.best
+        return best if best.kind == "torque_loss" and best.unexplained <= self.noise else None
+
+    def contact(self) -> Hypothesis | None:
+        """The best contact hypothesis, None without contact points."""
+        return next((h for h in self.hypotheses if h.kind == "contact"), None)
+
+
 def _first_run(mask: np.ndarray, length: int) -> int | None:
     """First index at which ``mask`` has been True for ``length`` samples in a row (1-D)."""
     if length <= 1:
@@ -81,10 +157,8 @@ def _first_run(mask: np.ndarray, length: int) -> int | None:
 class Diagnoser:
     """The monitors and the observer's diagnosis for one robot and observer configuration."""
 
-    def __init__(self, robot: Robot, config: ObserverConfig, dynamics: Dynamics | None = None, **diagnose_options):
+    def __init__(self, robot: Robot, config: ObserverConfig, dynamics: Dynamics | None = None):
         self.robot, self.config = robot, config
-        #: keyword arguments of ``MomentumObserver.diagnose`` (fit_r2, decisive_ratio, ...)
-        self.diagnose_options = {"window_s": 0.5, **diagnose_options}
         self.dynamics = dynamics or Dynamics(robot)
         self.n = robot.n_dof
         self.period = config.sample_period_s
@@ -97,7 +171,18 @@ class Diagnoser:
         noise_a = np.array([s.noise_v_rms / s.sensitivity_v_a for s in sensors])
         #: standard deviation of one current sample (A): the Hall noise and the ADC's quantization
         self.current_sigma_a = np.sqrt(noise_a ** 2 + self._apc ** 2 / 12.0)
-        self._observer = MomentumObserver.from_config(robot, self.dynamics, config)
+        observer = MomentumObserver.from_config(robot, self.dynamics, config)
+        #: the observer's discrete pole per joint: r_k = pole·r_{k−1} + (1 − pole)·d_k
+        self._pole = observer.discrete_pole
+        self._contact_nm = np.asarray(config.contact_threshold_nm, dtype=float)
+        friction = observer.friction
+        self._rest_band = (np.asarray(friction.zero_velocity_band_rad_s, dtype=float)
+                           if friction is not None and observer.rest_friction == "stiction" else None)
+        self._torque_per_amp = robot.torque_per_amp()
+        self._points = [(name, int(link), self.dynamics.point_kinematics(int(link), point, raw=True))
+                        for name, (link, point) in sorted(robot.contact_points.items())]
+        self._after = max(1, int(round(EXPLAIN_AFTER_TIME_CONSTANTS / (float(np.min(config.gain_per_s)) * self.period))))
+        self._history = max(2, int(round(EXPLAIN_HISTORY_S / self.period)))
 
     # ----------------------------------------------------------------- monitors
     def codes(self, current_meas_a: np.ndarray) -> np.ndarray:
@@ -137,11 +222,14 @@ class Diagnoser:
         return sorted(trips)
 
     def _current_kind(self, series: dict, tick: int, joint: int) -> str:
-        """Offset or gain: which explains the current error after the trip better."""
-        span = int(round(CURRENT_FIT_S / self.period))
+        """Offset or gain: which explains the current error from the trip to the end of the record
+        better.  The two differ only where the command changes (an offset is the same error at any
+        current, a gain error follows the current), so the fit takes every sample it has: a
+        shorter window (it was 1 s) named 4 % of the UR5's gain drifts offsets, on joints whose
+        command hardly changed in that second."""
         # from the trip on: every sample there is after the fault's onset (the window before may not be)
         start = max(1, tick)
-        stop = min(series["current_meas_a"].shape[0], tick + span)
+        stop = series["current_meas_a"].shape[0]
         if stop - start < 2:
             start = max(1, stop - CURRENT_WINDOW)
         error = series["current_meas_a"][start:stop, joint] - series["current_cmd_a"][start - 1:stop - 1, joint]
@@ -178,37 +266,123 @@ class Diagnoser:
                                     f"{kind} monitor of joint {joint + 1} tripped at {t[tick]:.3f} s")
         if stop_tick is None:
             return RunDiagnosis("none", None, None, monitor_s, "no alarm")
-        residual = series["residual_nm"]
-        decide = min(residual.shape[0] - 1, stop_tick + int(round(DIAGNOSIS_DELAY_S / self.period)))
-        flagged = np.flatnonzero(np.abs(residual[decide]) > self.config.contact_threshold_nm)
-        if flagged.size == 0:
-            decide = stop_tick
-            flagged = np.flatnonzero(np.abs(residual[decide]) > self.config.contact_threshold_nm)
+        explanation = self.explain(series, stop_tick)
         alarm_s = float(t[stop_tick])
-        if flagged.size >= 2:
-            link = int(flagged[-1]) + 1
-            return RunDiagnosis("collision", link, alarm_s, monitor_s,
-                                f"residuals on joints {(flagged + 1).tolist()}: a contact on link {link}")
-        observer = self._observer
-        torque = series["current_meas_a"] * self.robot.torque_per_amp()
-        # as the loop does (sim.closed_loop): every 10 ms from DIAGNOSIS_DELAY_S after the alarm, for
-        # at most DIAGNOSIS_SPAN_S; here it also waits out ambiguous verdicts (more history decides)
-        last = min(residual.shape[0] - 1, stop_tick + int(round(DIAGNOSIS_SPAN_S / self.period)))
-        step = max(1, int(round(0.01 / self.period)))
-        verdict = None
-        for at in range(decide, last + 1, step):
-            observer.load_history(residual[: at + 1], torque[: at + 1], series["q_meas_rad"][: at + 1])
-            attempt = observer.diagnose(contact_points=self.robot.contact_points, **self.diagnose_options)
-            if attempt.kind == "none":
-                continue
-            verdict = attempt
-            if not attempt.ambiguous:
-                break
-        if verdict is None:
-            verdict = attempt
-        if verdict.kind == "actuator_fault":
-            return RunDiagnosis("actuator_fault", int(verdict.actuator) + 1, alarm_s, monitor_s, verdict.reason)
-        if verdict.kind == "collision":
-            return RunDiagnosis("collision", int(verdict.link) + 1, alarm_s, monitor_s, verdict.reason)
-        return RunDiagnosis("collision", int(flagged[-1]) + 1 if flagged.size else None, alarm_s, monitor_s,
-                            "alarm without a residual above the contact level at the decision: " + verdict.reason)
+        loss = explanation.torque_loss()
+        if loss is not None:
+            return RunDiagnosis("actuator_fault", loss.joint + 1, alarm_s, monitor_s,
+                                f"joint {loss.joint + 1}'s residual follows its motor torque: a torque loss "
+                                f"alpha = {loss.parameters[0]:.2f} explains it best (unexplained "
+                                f"{loss.unexplained:.3g} <= collision-free {explanation.noise:.3g})")
+        contact = explanation.contact()
+        if contact is not None:
+            why = ("a contact explains it best" if explanation.best.kind == "contact" else
+                   f"no torque loss explains it down to the collision-free level ({explanation.best.unexplained:.3g} > "
+                   f"{explanation.noise:.3g})")
+            return RunDiagnosis("collision", contact.joint + 1, alarm_s, monitor_s,
+                                f"{why}: a contact at '{contact.point}' on link {contact.joint + 1}")
+        residual = series["residual_nm"][explanation.start:explanation.stop + 1]
+        flagged = np.flatnonzero((np.abs(residual) > self._contact_nm).any(axis=0))
+        link = int(flagged[-1]) + 1 if flagged.size else None
+        return RunDiagnosis("collision", link, alarm_s, monitor_s,
+                            "no torque loss explains the residual and the robot has no contact points: a collision"
+                            + (f" on link {link} (the last joint above its contact level)" if link else ""))
+
+    # ----------------------------------------------------------------- collision or actuator fault
+    def _lag(self, inputs: np.ndarray) -> np.ndarray:
+        """The observer's lag of ``inputs`` (m, n, ...) from a zero state: the residual a
+        disturbance ``inputs`` alone would leave."""
+        pole = self._pole.reshape((-1,) + (1,) * (inputs.ndim - 2))
+        out = np.empty_like(inputs)
+        state = np.zeros(inputs.shape[1:])
+        for k in range(inputs.shape[0]):
+            state = pole * state + (1.0 - pole) * inputs[k]
+            out[k] = state
+        return out
+
+    def explain(self, series: dict, alarm_tick: int) -> Explanation:
+        """Fit the torque-loss and contact models (module docstring) to the residual around the
+        observer alarm at ``alarm_tick``: from the onset (the last sample before it with every
+        residual below :data:`QUIET_FRACTION` of its contact level, at most
+        :data:`EXPLAIN_HISTORY_S` back) to :data:`EXPLAIN_AFTER_TIME_CONSTANTS` time constants
+        after it.  ``series`` needs ``residual_nm``, ``current_meas_a``, ``q_meas_rad`` and
+        ``qd_est_rad_s``."""
+        residual = np.asarray(series["residual_nm"], dtype=float)
+        ticks, n = residual.shape
+        if not 0 <= alarm_tick < ticks:
+            raise ValueError(f"alarm tick {alarm_tick}; expected 0..{ticks - 1}")
+        level = self._contact_nm
+        quiet = np.flatnonzero(np.all(np.abs(residual[:alarm_tick + 1]) < QUIET_FRACTION * level, axis=1))
+        start = min(max(int(quiet[-1]) if quiet.size else 0, alarm_tick - self._history), max(alarm_tick - 1, 0))
+        stop = min(ticks - 1, alarm_tick + self._after)
+        if stop <= start:
+            raise ValueError(f"alarm tick {alarm_tick} of {ticks}: no history to explain")
+        m = stop - start
+        rows = slice(start + 1, stop + 1)
+        steps = np.arange(1, m + 1)[:, None]
+        # the residual after the onset minus the free decay of its value at the onset
+        y = (residual[rows] - self._pole[None, :] ** steps * residual[start][None, :]) / level
+        energy = float(np.sum(y * y))
+        velocity = np.asarray(series["qd_est_rad_s"], dtype=float)
+        band = self._rest_band if self._rest_band is not None else np.zeros(n)
+        # the run's collision-free residual level: its mean square over the motion before the onset
+        before = residual[:start][(np.abs(velocity[:start]) > band).any(axis=1)] / level
+        variance = np.maximum(np.mean(before * before, axis=0) if before.size else 0.0, _FLOOR ** 2)
+        noise = m * float(np.sum(variance))
+        if self._rest_band is not None:
+            moving = np.abs(velocity[rows]) > self._rest_band
+        else:
+            moving = np.ones((m, n), dtype=bool)
+        torque = np.asarray(series["current_meas_a"], dtype=float)[rows] * self._torque_per_amp
+        q = np.asarray(series["q_meas_rad"], dtype=float)[rows]
+        ramp = (np.arange(1, m + 1) / m)[:, None, None]
+        columns = [(-torque * moving)[:, :, None]]
+        for _, _, kinematics in self._points:
+            jac_t = np.empty((m, n, 3))
+            for k in range(m):
+                jac_t[k] = np.asarray(kinematics(list(q[k]))[3:]).reshape(3, n).T
+            jac_t *= moving[:, :, None]
+            columns += [jac_t, jac_t * ramp]
+        lagged = self._lag(np.concatenate(columns, axis=2)) / level[None, :, None]
+        samples = m * n
+        effective = max(1.0, m * float(np.sum(1.0 - self._pole)))
+        floor = samples * _FLOOR ** 2
+
+        def score(unexplained, count):
+            return effective * float(np.log(max(unexplained, floor) / samples)) + count * float(np.log(effective))
+
+        hypotheses = []
+        loss = lagged[:, :, 0]
+        for j in range(n):
+            x, target = loss[:, j], y[:, j]
+            xx = float(x @ x)
+            # least squares under the constraint 0 <= alpha <= 1 (a drive cannot invert or amplify its torque)
+            alpha = min(max(float(x @ target) / xx, 0.0), 1.0) if xx > 0 else 0.0
+            left = target - alpha * x
+            unexplained = energy - float(target @ target) + float(left @ left)
+            hypotheses.append(Hypothesis("torque_loss", j, None, (alpha,), unexplained, score(unexplained, 1)))
+        flat = y.reshape(-1)
+        # the free decay after a sample: powers[i, j] = pole_j^(i + 1)
+        powers = self._pole[None, :] ** np.arange(1, m + 1)[:, None]
+        ends = range(1, m, max(1, m // _END_CANDIDATES))
+        for p, (name, link, _) in enumerate(self._points):
+            block = lagged[:, :, 1 + 6 * p: 7 + 6 * p]
+            fits = []
+            for count in (3, 6):
+                regressors = block[:, :, :count].reshape(samples, count)
+                force, *_ = np.linalg.lstsq(regressors, flat, rcond=None)
+                left = regressors @ force - flat
+                fits.append((float(left @ left), count, tuple(np.round(force, 6))))
+            # a contact that ended at sample e (the arm bounced off or the reaction backed it away):
+            # a constant force before, none after, so the residual then decays freely
+            constant = block[:, :, :3]
+            for end in ends:
+                regressors = np.concatenate([constant[:end], constant[end - 1][None] * powers[:m - end, :, None]])
+                regressors = regressors.reshape(samples, 3)
+                force, *_ = np.linalg.lstsq(regressors, flat, rcond=None)
+                left = regressors @ force - flat
+                fits.append((float(left @ left), 4, tuple(np.round(force, 6)) + (round((end - 1) * self.period, 6),)))
+            for unexplained, count, parameters in fits:
+                hypotheses.append(Hypothesis("contact", link, name, parameters, unexplained, score(unexplained, count)))
+        hypotheses.sort(key=lambda h: (h.score, h.kind != "torque_loss"))
+        return Explanation(tuple(hypotheses), start, stop, energy, noise)

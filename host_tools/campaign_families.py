@@ -106,6 +106,20 @@ def _motion(robot: Robot, rng: np.random.Generator):
     return home, Quintic(home, goal, move_s, _HOLD_S), move_s
 
 
+#: (id(dynamics), link, point) -> (dynamics, compiled point kinematics): tracing and compiling one
+#: costs ~16 ms, more than a UR5 run's monitors and diagnosis together; the dynamics object is
+#: kept in the value so that its id cannot be reused while the entry lives.
+_KINEMATICS: dict = {}
+
+
+def _point_kinematics(dynamics: Dynamics, link: int, point) -> callable:
+    key = (id(dynamics), int(link), tuple(float(x) for x in point))
+    entry = _KINEMATICS.get(key)
+    if entry is None or entry[0] is not dynamics:
+        entry = _KINEMATICS[key] = (dynamics, dynamics.point_kinematics(int(link), point))
+    return entry[1]
+
+
 def _tilted(direction: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """``direction`` (unit) tilted by up to 30° about a random axis perpendicular to it."""
     other = rng.normal(size=3)
@@ -161,7 +175,7 @@ def draw_run(robot: Robot, dynamics: Dynamics, seed: int, index: int, families) 
             raise ValueError(f"robot '{robot.name}' has no [contact_points]; collision families need at least one")
         name = names[int(rng.integers(len(names)))]
         link, point = robot.contact_points[name]
-        kinematics = dynamics.point_kinematics(int(link), point)
+        kinematics = _point_kinematics(dynamics, link, point)
         for _ in range(50):
             q_c, qd_c, _ = motion.sample(onset)
             position, jac = kinematics(list(q_c))
