@@ -102,7 +102,9 @@ def main(argv=None) -> int:
         out = Path(args.out or f"out/bench-campaign-{args.campaign}-{args.runs}")
         load_before = os.getloadavg()
         client_cpu, children = time.process_time(), resource.getrusage(resource.RUSAGE_CHILDREN)
+        elapsed = time.perf_counter()
         stats = run_campaign(spec, out, workers=args.workers, progress=sys.stderr.isatty())
+        elapsed = time.perf_counter() - elapsed
         client_cpu = time.process_time() - client_cpu
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
         # the LocalCluster's processes are reaped when it closes, so their CPU time is in RUSAGE_CHILDREN
@@ -112,7 +114,7 @@ def main(argv=None) -> int:
               f"{stats['wall_s']:.1f} s wall on {stats['workers']} workers = {stats['simulated_now'] / stats['wall_s']:.1f} "
               f"runs/s; CPU per run {1e3 * workers_cpu / done:.1f} ms in the workers + {1e3 * client_cpu / done:.1f} ms "
               f"in the client; load average {load_before[0]:.1f} before, {os.getloadavg()[0]:.1f} after; "
-              f"report {out / 'report.md'}")
+              f"{elapsed:.1f} s with the report; report {out / 'report.md'}")
         print((out / "report.md").read_text())
         return 0
     for name in args.robots.split(","):

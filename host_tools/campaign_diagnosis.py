@@ -3,9 +3,9 @@
 Owns the sensor-fault diagnosis of issue 16 and the verdict a campaign scores: from a run's
 recorded streams (the ``ClosedLoop`` columns, the same from ``sim.closed_loop.simulate`` and
 ``sim.batch``) it runs causal plausibility monitors on what the FPGA sees, then, for an alarm
-the monitors do not explain, the observer's own collision / actuator-fault diagnosis
-(``MomentumObserver.diagnose`` on the recorded history, ``load_history``).  It must not
-simulate.
+the monitors do not explain, a collision / actuator-fault diagnosis of the residual history
+(:meth:`Diagnoser.explain`; the in-loop ``MomentumObserver.diagnose`` is not used: it read the
+ties between a torque loss and a constant force as collisions).  It must not simulate.
 
 Monitors (each names its joint; the first to trip wins):
 
@@ -31,8 +31,14 @@ apart by which model of the disturbance explains the residual history (:meth:`Di
   disturbance is ``d = −α·τ_m,j·e_j`` — on joint j alone, proportional to that joint's motor
   torque and following it over time (1 parameter, 0 < α <= 1);
 * **contact** at one of the robot's ``[contact_points]``: ``d = J_c(q)ᵀF`` on every joint up to
-  the link, through the contact Jacobian, with F constant (3 parameters) or changing linearly
-  over the window (6: a spring being compressed), whatever the motor torques do.
+  the link, through the contact Jacobian, whatever the motor torques do, with F constant (3
+  parameters), changing linearly over the window (6: a spring being compressed), or constant
+  until the contact ended (4: the arm bounced off or the reaction backed it away — a hand's
+  impact is a pulse of a few ms, after which the residual only decays).  A passive object only
+  pushes back against the motion that runs into it, so a fitted force with a component along
+  the point's velocity at the onset (joints inside the rest band counted still) is no contact
+  at that point (a person pushing a moving arm from behind would be misread: the campaign's
+  contacts are all the arm running into something).
 
 Both are regressions of the residual after the onset (in the residual domain, through the
 observer's own lag, as ``MomentumObserver._hypothesis_fits``), weighted per joint by the contact
@@ -42,9 +48,11 @@ models are compared by the Bayesian information criterion with the effective num
 of a low-passed signal (one per observer time constant 1/K and joint), so a 3- or 6-parameter
 contact must explain the data clearly better than the 1-parameter torque loss to win, and an
 exact tie goes to the simpler model.  A torque loss is an exact model of the residual, so it is
-also required to explain it down to the level of the collision-free residual of the same run
-just before the onset; when it does not, no model explains the alarm and the reading is the
-safe one, a collision.  The window ends one time constant after the alarm: later, the
+also required to leave no more than the same run's collision-free residual (its mean square per
+joint over the motion before the onset); when it does not, no model explains the alarm and the
+reading is the safe one, a collision.  (That test is strict — on white noise alone it would
+reject half the true losses; it holds here because the residual's model error during the motion
+is larger than in the short window: on the UR5 a torque loss leaves 5–90 % of it.)  The window ends one time constant after the alarm: later, the
 reaction's transients (the arm braking through zero velocity, where the friction model is least
 accurate) dominate every joint.
 """
@@ -73,8 +81,7 @@ CURRENT_WINDOW = 32
 CURRENT_SIGMAS = 6.0
 #: The observer alarm's window ends this many observer time constants (1/K) after the alarm.
 EXPLAIN_AFTER_TIME_CONSTANTS = 1.0
-#: Longest history before the alarm that the window holds (s); the same length before the onset
-#: gives the run's collision-free residual level.
+#: Longest history before the alarm that the window holds (s).
 EXPLAIN_HISTORY_S = 0.5
 #: The onset of the disturbance: the last sample with every residual below this share of its
 #: contact level.
@@ -365,8 +372,11 @@ class Diagnoser:
         # the free decay after a sample: powers[i, j] = pole_j^(i + 1)
         powers = self._pole[None, :] ** np.arange(1, m + 1)[:, None]
         ends = range(1, m, max(1, m // _END_CANDIDATES))
-        for p, (name, link, _) in enumerate(self._points):
+        # the arm's motion at the onset: joints inside the rest band count as still
+        approach = np.where(moving[0], velocity[start + 1], 0.0)
+        for p, (name, link, kinematics) in enumerate(self._points):
             block = lagged[:, :, 1 + 6 * p: 7 + 6 * p]
+            point_velocity = np.asarray(kinematics(list(q[0]))[3:]).reshape(3, n) @ approach
             fits = []
             for count in (3, 6):
                 regressors = block[:, :, :count].reshape(samples, count)
@@ -383,6 +393,11 @@ class Diagnoser:
                 left = regressors @ force - flat
                 fits.append((float(left @ left), 4, tuple(np.round(force, 6)) + (round((end - 1) * self.period, 6),)))
             for unexplained, count, parameters in fits:
+                mean_force = np.asarray(parameters[:3]) + (np.asarray(parameters[3:6]) / 2 if count == 6 else 0.0)
+                if float(mean_force @ point_velocity) > 0.0:
+                    # a passive object only pushes back against the motion that runs into it: a force
+                    # along the point's own motion at the onset is no contact at that point
+                    continue
                 hypotheses.append(Hypothesis("contact", link, name, parameters, unexplained, score(unexplained, count)))
         hypotheses.sort(key=lambda h: (h.score, h.kind != "torque_loss"))
         return Explanation(tuple(hypotheses), start, stop, energy, noise)

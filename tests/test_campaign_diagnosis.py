@@ -95,8 +95,8 @@ def _synthetic_run(robot_name, disturbance, *, ticks=1400, onset=800, seed=0):
         residual[k] = state + rng.normal(0.0, 0.05 if k < onset else 0.02, n) * level
     current = tau_m / robot.torque_per_amp()
     series = {"t_s": t, "residual_nm": residual, "current_meas_a": current, "q_meas_rad": q, "qd_est_rad_s": qd}
-    alarm = onset + int(np.flatnonzero((np.abs(residual[onset:]) > np.asarray(config.collision_threshold_nm)).any(axis=1))[0])
-    return robot, diagnoser, series, alarm
+    crossings = np.flatnonzero((np.abs(residual[onset:]) > np.asarray(config.collision_threshold_nm)).any(axis=1))
+    return robot, diagnoser, series, onset + int(crossings[0]) if crossings.size else None
 
 
 def test_a_torque_loss_is_the_residual_following_its_motor_torque():
@@ -118,8 +118,13 @@ def test_a_contact_force_is_a_collision_on_its_link():
     """r = lag(J_c(q)ᵀF) of a constant force at a contact point: that point, that link, that force."""
     robot = load_robot("ur5")
     dynamics = Dynamics(robot)
-    for name, force in (("forearm", np.array([30.0, -20.0, 40.0])), ("upper_arm", np.array([0.0, 25.0, -35.0]))):
+    onset_q = _synthetic_run("ur5", lambda t, q, tau_m: np.zeros(robot.n_dof))
+    for name, side in (("forearm", np.array([10.0, -20.0, 5.0])), ("upper_arm", np.array([0.0, 15.0, -25.0]))):
         link, point = robot.contact_points[name]
+        # the obstacle pushes back against the point's motion at the onset (and somewhat sideways)
+        series0 = onset_q[2]
+        velocity = dynamics.jacobian(series0["q_meas_rad"][801], int(link), point)[:3] @ series0["qd_est_rad_s"][801]
+        force = -40.0 * velocity / np.linalg.norm(velocity) + side - (side @ velocity) * velocity / (velocity @ velocity)
 
         def contact(t, q, tau_m):
             return dynamics.jacobian(q, int(link), point)[:3].T @ force
