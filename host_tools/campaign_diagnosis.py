@@ -111,8 +111,9 @@ class Hypothesis:
     """One model of the disturbance behind an observer alarm, fitted to the window.
 
     ``kind``: ``"torque_loss"`` or ``"contact"``; ``joint``: 0-based joint of the loss, or link
-    index of the contact point ``point``; ``parameters``: α, or the force (N, base frame: F, or F
-    at the start and its change over the window); ``unexplained``: the weighted residual sum of
+    index of the contact point ``point``; ``parameters``: α, or the force (N, base frame): F, F at
+    the start and its change over the window, or F and when the contact ended (s after the
+    window's start); ``unexplained``: the weighted residual sum of
     squares left (per joint in units of its contact level, squared); ``score``: the Bayesian
     information criterion (lower is better)."""
 
