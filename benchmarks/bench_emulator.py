@@ -1,8 +1,9 @@
 """The emulator in real time: real-time factor and lateness at the default SYNC rate.
 
-Run: ``python benchmarks/bench_emulator.py [--duration S] [--robots paper-2r ur5] [--lockstep]`` (default 60 s each).
+Run: ``python benchmarks/bench_emulator.py [--duration S] [--robots paper-2r ur5] [--lockstep] [--rt-priority N]
+[--protocol socketcand remote]`` (default 60 s each, the default protocol).
 
-Per robot: the loopback bus server, ``jointguard emulate --realtime --duration S`` in its own
+Per robot: the loopback bus server (``--protocol``), ``jointguard emulate --realtime --duration S`` in its own
 process, and this process as the master: it waits for the boot-up, starts the node (NMT) and
 sends SYNC at the default SYNC period (object 0x3000 of the generated profile) with python-can's
 ``send_periodic``, so that every SYNC's TPDOs go out.  Prints what the emulator reports: the
@@ -18,26 +19,30 @@ last TPDO of the previous one arrived (as fast as the emulator and the bus allow
 
 import argparse
 import json
+import os
 import subprocess
 import sys
+import tempfile
 import time
 
 import can
 
-from jointguard.host_tools.bus_server import BusServer
+from jointguard.can_bus import bus_arguments
+from jointguard.host_tools.bus_server import PROTOCOLS, BusServer
 from jointguard.host_tools.protocol_export import robot_device
 from jointguard.protocol.messages import HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID, NmtCommand
 
 
-def run(robot: str, duration_s: float) -> dict:
+def run(robot: str, duration_s: float, protocol: str, priority: list) -> dict:
     profile = robot_device(robot).profile
     sync_s = profile.sync_period_updates / profile.update_hz
-    with BusServer(0) as server:
+    # the emulator's log to a file: a pipe read only at the end fills (64 KiB: some 400 "behind"
+    # lines) and then blocks the emulator's writes, which made it fall ever further behind
+    with BusServer(0, protocol=protocol) as server, tempfile.TemporaryFile() as log:
         master = can.Bus(**server.config)
         emulator = subprocess.Popen([sys.executable, "-m", "jointguard", "emulate", "--robot", robot, "--realtime",
-                                     "--duration", str(duration_s), "--interface", "remote", "--channel",
-                                     server.config["channel"], "--json"], stdout=subprocess.PIPE,
-                                    stderr=subprocess.PIPE)
+                                     "--duration", str(duration_s), *bus_arguments(server.config), *priority,
+                                     "--json"], stdout=subprocess.PIPE, stderr=log)
         while (msg := master.recv(60.0)) is not None and msg.arbitration_id != HEARTBEAT_BASE + profile.node_id:
             pass
         master.send(can.Message(arbitration_id=NMT_COB_ID, data=[NmtCommand.START, 0], is_extended_id=False))
@@ -48,8 +53,10 @@ def run(robot: str, duration_s: float) -> dict:
             if master.recv(0.5) is not None:
                 received += 1
         task.stop()
-        out, err = emulator.communicate(timeout=60)
+        out, _ = emulator.communicate(timeout=60)
         master.shutdown()
+        log.seek(0)
+        err = log.read()
     if emulator.returncode != 0:
         raise SystemExit(f"emulator failed: {err.decode()[-2000:]}")
     summary = json.loads(out)
@@ -58,15 +65,15 @@ def run(robot: str, duration_s: float) -> dict:
     return summary
 
 
-def run_lockstep(robot: str, duration_s: float) -> dict:
+def run_lockstep(robot: str, duration_s: float, protocol: str) -> dict:
     profile = robot_device(robot).profile
     last = [t for t in profile.tpdos if t.synchronous][-1].cob_id
     syncs = round(duration_s * profile.update_hz / profile.sync_period_updates)
-    with BusServer(0) as server:
+    with BusServer(0, protocol=protocol) as server:
         master = can.Bus(**server.config)
         emulator = subprocess.Popen([sys.executable, "-m", "jointguard", "emulate", "--robot", robot, "--lockstep",
-                                     "--interface", "remote", "--channel", server.config["channel"], "--json"],
-                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                                     *bus_arguments(server.config), "--json"],
+                                    stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
         while (msg := master.recv(60.0)) is not None and msg.arbitration_id != HEARTBEAT_BASE + profile.node_id:
             pass
         master.send(can.Message(arbitration_id=NMT_COB_ID, data=[NmtCommand.START, 0], is_extended_id=False))
@@ -90,18 +97,23 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=60.0, help="simulated (= wall) seconds per robot")
     parser.add_argument("--robots", nargs="+", default=["paper-2r", "ur5"])
     parser.add_argument("--lockstep", action="store_true", help="lockstep throughput instead of real time")
+    parser.add_argument("--protocol", nargs="+", default=[PROTOCOLS[0]], choices=PROTOCOLS, help="bus server(s)")
+    parser.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                        help="the emulator with SCHED_FIFO priority N (emulate --rt-priority)")
     args = parser.parse_args()
-    for robot in args.robots:
+    priority = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
+    for robot, protocol in [(r, p) for r in args.robots for p in args.protocol]:
+        load = os.getloadavg()[0]
         if args.lockstep:
-            s = run_lockstep(robot, args.duration)
-            print(f"{robot} lockstep: {s['syncs']} SYNCs, {s['duration_s']:.1f} simulated s at "
+            s = run_lockstep(robot, args.duration, protocol)
+            print(f"{robot} lockstep ({protocol}, load average {load:.2f} at start, {os.getloadavg()[0]:.2f} at end): {s['syncs']} SYNCs, {s['duration_s']:.1f} simulated s at "
                   f"{s['lockstep_real_time_factor']:.2f}x real time with the bus in the loop (computing "
                   f"{s['compute_real_time_factor']}x wall / {s['cpu_real_time_factor']}x CPU of the updates / "
                   f"{s['process_cpu_real_time_factor']}x CPU of the process)", flush=True)
             continue
-        s = run(robot, args.duration)
+        s = run(robot, args.duration, protocol, priority)
         late = s.get("lateness_ms", {})
-        print(f"{robot}: {s['duration_s']:.0f} s at SYNC {s['sync_hz']:.0f} Hz ({s['syncs']} SYNCs, {s['frames_out']} "
+        print(f"{robot} ({protocol}, {' '.join(priority) or 'normal priority'}, load average {load:.2f} at start, {os.getloadavg()[0]:.2f} at end): {s['duration_s']:.0f} s at SYNC {s['sync_hz']:.0f} Hz ({s['syncs']} SYNCs, {s['frames_out']} "
               f"frames out): real-time factor {s.get('real_time_factor')}, computing {s['compute_real_time_factor']}x "
               f"(wall) / {s['cpu_real_time_factor']}x (CPU of the updates) / {s['process_cpu_real_time_factor']}x "
               f"(CPU of the process); lateness p50 {late.get('p50')} ms, p99 {late.get('p99')} "

@@ -30,8 +30,10 @@ def cmd_daemon(args) -> int:
         from .motion import read_waypoints
         waypoints = read_waypoints(args.waypoints, config.n_joints)     # MotionError (ValueError): exit 2
     faulthandler.register(signal.SIGUSR1)           # kill -USR1 PID: every thread's stack on stderr
-    from jointguard.can_bus import respond_quickly
+    from jointguard.can_bus import respond_quickly, set_realtime_priority
     respond_quickly()                               # the reaction worker wakes without waiting 5 ms
+    if getattr(args, "rt_priority", None) is not None:          # before any thread starts: they inherit it
+        print(f"jointguard daemon: {set_realtime_priority(args.rt_priority)}", file=sys.stderr, flush=True)
     daemon = JointGuardDaemon(config)
 
     def stop(signum, frame):
@@ -182,6 +184,9 @@ def add_daemon_parser(sub) -> None:
     """``daemon`` under the top-level subparsers ``sub``."""
     daemon = sub.add_parser("daemon", help="the CANopen master of the FPGA node: bring-up, motion, reactions, logs")
     daemon.add_argument("--config", required=True, help="TOML file (see daemon/example.toml)")
+    daemon.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                        help="run with SCHED_FIFO priority N (1 .. 99; needs CAP_SYS_NICE): the reaction latency "
+                             "on a loaded machine (default: normal priority)")
     daemon.add_argument("--waypoints", default=None,
                         help="file: one line of joint positions (rad) per waypoint, moved to once the node is up "
                              "(as ctl move --waypoints; in lockstep before the first SYNC)")

@@ -255,10 +255,11 @@ def _bus(table: dict, base: pathlib.Path) -> dict:
     if not isinstance(interface, str):
         raise ConfigError(f"config: bus.interface = {interface!r}; expected a python-can interface name")
     try:
-        checked = bus_config(interface=interface, channel=config.get("channel"))
+        checked = bus_config(interface=interface, channel=config.get("channel"),
+                             port=config.get("port") if interface == "socketcand" else None)
     except ValueError as exc:
         raise ConfigError(f"config: bus: {exc}") from None
-    config.update(checked)
+    config = {**checked, **config}         # socketcand: host, port and tcp_tune default to the bus server's
     if "bitrate" in config:
         _int_in(config, "bus", "bitrate", 10_000, 1_000_000, unit="bit/s")
     return config

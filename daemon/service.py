@@ -71,6 +71,15 @@ _PATH_POINTS = 20_000
 _LOCKSTEP_SDO_TIMEOUT_S = 3.0       # lockstep: how long an SDO answer may take (the node runs its period first)
 
 
+def _summary(values_s) -> dict:
+    values = sorted(values_s)
+    if not values:
+        return {"count": 0}
+    p99 = values[min(len(values) - 1, math.ceil(0.99 * len(values)) - 1)]
+    return {"count": len(values), "median_ms": statistics.median(values) * 1e3, "p99_ms": p99 * 1e3,
+            "max_ms": values[-1] * 1e3}
+
+
 class DaemonError(RuntimeError):
     """A request the daemon refuses now (one line)."""
 
@@ -118,7 +127,8 @@ class JointGuardDaemon:
         self.state = "starting"
         self.state_detail = ""
         self.last_event: dict | None = None
-        self.latencies_s: list = []
+        self.latencies_s: list = []            # s, event frame's bus timestamp -> first reaction frame sent
+        self.internal_latencies_s: list = []   # s, event frame handed to the daemon -> first reaction frame sent
         self.thresholds: dict = {}
         self.bringup = None
         self._lock = threading.RLock()
@@ -182,6 +192,7 @@ class JointGuardDaemon:
         if event is not None and threading.current_thread() is self._reaction_thread:
             self._pending_event = None
             self.latencies_s.append(msg.timestamp - event.frame_time)
+            self.internal_latencies_s.append(time.monotonic() - event.received_monotonic)
 
     def _barrier(self) -> None:
         """Lockstep: returns when the node has handled every frame sent before (an SDO upload
@@ -613,12 +624,13 @@ class JointGuardDaemon:
 
     # ------------------------------------------------------------------ status
     def latency_summary(self) -> dict:
-        values = sorted(self.latencies_s)
-        if not values:
-            return {"count": 0}
-        p99 = values[min(len(values) - 1, math.ceil(0.99 * len(values)) - 1)]
-        return {"count": len(values), "median_ms": statistics.median(values) * 1e3, "p99_ms": p99 * 1e3,
-                "max_ms": values[-1] * 1e3}
+        """The reaction latencies: from the event frame's timestamp (the bus's clock: for the bus
+        server, when the server received it), and ``internal``: from python-can handing the frame
+        to the daemon (its notifier thread) — the difference is the bus's transit to the daemon."""
+        summary = _summary(self.latencies_s)
+        if summary["count"]:
+            summary["internal"] = _summary(self.internal_latencies_s)
+        return summary
 
     def status(self) -> dict:
         sample = self.telemetry.latest

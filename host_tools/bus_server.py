@@ -1,15 +1,25 @@
-"""A CAN bus shared by processes on 127.0.0.1: python-can-remote's server, started and stopped by PID.
+"""A CAN bus shared by processes on 127.0.0.1: a bus server child process, started and stopped by PID.
 
-Owns :class:`BusServer` (``jointguard bus serve`` and the multi-process tests): ``python -m
-can_remote -i virtual -c jointguard -H 127.0.0.1 -p P`` in a child process — never bound to
-0.0.0.0 — whose clients attach with the python-can configuration ``interface = "remote"``,
-``channel = "ws://127.0.0.1:P/"`` (``jointguard.can_bus.remote_config``), as they would to
-``vcan0``.  Behind the server every client has its own ``virtual`` bus on one channel: frames
-are delivered in the order the server receives them, to every other client, through unbounded
-queues (ordered, lossless; a client does not receive its own frames unless it asks with
-``receive_own_messages=True``).  Known defect of python-can-remote 0.3.0: a periodic task's
-``modify_data`` fails on the server (design notes §8); send changing periodic frames from a
-timer of your own.  It must not interpret frames.
+Owns :class:`BusServer` (``jointguard bus serve`` and the multi-process tests) and
+:data:`PROTOCOLS`.  The server listens on 127.0.0.1 only, never 0.0.0.0; its clients attach
+with a python-can configuration, as they would to ``vcan0``:
+
+- ``socketcand`` (the default): ``python -m jointguard.host_tools.socketcand_server --port P``,
+  our single-threaded relay in socketcand's ASCII protocol; clients use python-can's built-in
+  ``socketcand`` interface (``interface = "socketcand"``, ``channel = "jointguard"``, ``host =
+  "127.0.0.1"``, ``port = P``, ``tcp_tune = True``: ``jointguard.can_bus.socketcand_config``).
+  Ordered, lossless, no echo to the sender (``host_tools.socketcand_server``).  About 2-3 times
+  the frame rate of ``remote`` (README, ``benchmarks/bench_bus_server.py``).
+- ``remote``: python-can-remote's server, ``python -m can_remote -i virtual -c jointguard -H
+  127.0.0.1 -p P``; clients ``interface = "remote"``, ``channel = "ws://127.0.0.1:P/"``
+  (``jointguard.can_bus.remote_config``).  Behind it every client has its own ``virtual`` bus
+  on one channel: frames in the order the server receives them, to every other client,
+  through unbounded queues (a client receives its own frames only with
+  ``receive_own_messages=True``).  Known defect of python-can-remote 0.3.0: a periodic task's
+  ``modify_data`` fails on the server (design notes §8); send changing periodic frames from a
+  timer of your own.
+
+Neither interprets frames.
 """
 
 from __future__ import annotations
@@ -21,12 +31,14 @@ import subprocess
 import sys
 import time
 
-from jointguard.can_bus import DEFAULT_PORT, LOOPBACK, remote_config
+from jointguard.can_bus import BUS_CHANNEL, DEFAULT_PORT, LOOPBACK, remote_config, socketcand_config
 
-__all__ = ["BusServer", "free_port", "CHANNEL"]
+__all__ = ["BusServer", "free_port", "CHANNEL", "PROTOCOLS"]
 
-#: The virtual channel behind the server (one per server; all its clients share it).
-CHANNEL = "jointguard"
+#: The channel behind the server (one per server; all its clients share it).
+CHANNEL = BUS_CHANNEL
+#: ``jointguard bus serve --protocol``: the first is the default.
+PROTOCOLS = ("socketcand", "remote")
 
 
 def free_port() -> int:
@@ -42,6 +54,9 @@ class BusServer:
     Parameters
     ----------
     port : TCP port on 127.0.0.1 (0: a free one; default python-can-remote's 54701).
+    protocol : one of :data:`PROTOCOLS` (default socketcand).
+    rt_priority : socketcand only: the server runs with SCHED_FIFO at this priority (None: normal;
+        ``jointguard.can_bus.set_realtime_priority``).
     log_path : file for the server's own log (default: discarded).
     start_timeout_s : how long :meth:`start` waits for the port to accept connections.
 
@@ -51,9 +66,16 @@ class BusServer:
     config : the clients' python-can configuration.
     """
 
-    def __init__(self, port: int = DEFAULT_PORT, *, log_path=None, start_timeout_s: float = 15.0):
+    def __init__(self, port: int = DEFAULT_PORT, *, protocol: str = PROTOCOLS[0], log_path=None,
+                 start_timeout_s: float = 15.0, rt_priority: int | None = None):
         if not (isinstance(port, int) and 0 <= port <= 65535):
             raise ValueError(f"--port {port!r}; expected an integer 0 .. 65535 (0: any free port)")
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"--protocol {protocol!r}; expected one of {', '.join(PROTOCOLS)}")
+        if rt_priority is not None and protocol != "socketcand":
+            raise ValueError(f"--rt-priority with --protocol {protocol}; expected it with socketcand only")
+        self.protocol = protocol
+        self.rt_priority = rt_priority
         self.port = port or free_port()
         self.log_path = log_path
         self.start_timeout_s = start_timeout_s
@@ -62,7 +84,7 @@ class BusServer:
 
     @property
     def config(self) -> dict:
-        return remote_config(self.port)
+        return socketcand_config(self.port) if self.protocol == "socketcand" else remote_config(self.port)
 
     @property
     def pid(self) -> int | None:
@@ -70,6 +92,9 @@ class BusServer:
 
     @property
     def command(self) -> list[str]:
+        if self.protocol == "socketcand":
+            priority = [] if self.rt_priority is None else ["--rt-priority", str(self.rt_priority)]
+            return [sys.executable, "-m", "jointguard.host_tools.socketcand_server", "--port", str(self.port), *priority]
         return [sys.executable, "-m", "can_remote", "-i", "virtual", "-c", CHANNEL, "-H", LOOPBACK,
                 "-p", str(self.port)]
 

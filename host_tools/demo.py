@@ -6,8 +6,8 @@ configuration the demo and the multi-process tests generate) and :class:`DemoErr
 What runs
 ---------
 1. ``jointguard protocol export``'s files of the robot (EDS, DBC) into ``OUT/device/``.
-2. Two runs at once, each with its own bus server (python-can-remote on 127.0.0.1, a free
-   port), emulator and daemon — fresh processes, fresh state, nothing shared:
+2. Two runs at once, each with its own bus server (``host_tools.bus_server``, socketcand
+   protocol on 127.0.0.1, a free port), emulator and daemon — fresh processes, fresh state, nothing shared:
 
    - ``with_detection``: ``jointguard emulate --lockstep --scenario paper-sheet`` (the sheet in
      the path of link 2, or the robot's ``sheet`` contact point; for an arm without one the
@@ -66,6 +66,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from jointguard.board import FPGA_CLOCK_HZ
+from jointguard.can_bus import bus_arguments
 from jointguard.protocol.busload import CLASSICAL_BIT_RATE, classical_frame_bits
 from jointguard.protocol.device_files import dbc_text, eds_text
 from jointguard.sim.dynamics import Dynamics
@@ -286,7 +287,7 @@ class _Run:
         self.emulator = processes.start(self.key("emulator"), [
             sys.executable, "-m", "jointguard", "emulate", "--robot", demo.robot_arg, "--scenario", "paper-sheet",
             "--lockstep", "--duration", repr(demo.duration_s), "--fpga", demo.settings.fpga, "--seed",
-            str(demo.settings.seed), "--interface", bus["interface"], "--channel", bus["channel"],
+            str(demo.settings.seed), *bus_arguments(bus),
             "--out", str(self.fpga_dir), "--json"], self.dir, "emulator")
         self.daemon = processes.start(self.key("daemon"), [
             sys.executable, "-m", "jointguard", "daemon", "--config", str(config), "--waypoints", str(waypoints)],

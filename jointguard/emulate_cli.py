@@ -20,15 +20,22 @@ def cmd_bus_serve(args) -> int:
     """``jointguard bus serve``: the loopback bus server until SIGINT/SIGTERM."""
     from jointguard.can_bus import describe
     from jointguard.host_tools.bus_server import BusServer
-    server = BusServer(args.port)
+    server = BusServer(args.port, protocol=args.protocol, rt_priority=args.rt_priority)
     stopping = []
     server.start()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stopping.append(True))
     config = server.config
-    print(f"bus server on 127.0.0.1:{server.port} (pid {server.pid}); python-can configuration: {describe(config)}")
-    print(f"  e.g. can_logger -i remote -c {config['channel']} -f run.blf")
-    print(f"       jointguard emulate --robot paper-2r --interface remote --channel {config['channel']}")
+    print(f"bus server ({server.protocol}) on 127.0.0.1:{server.port} (pid {server.pid}); python-can configuration: "
+          f"{describe(config)}")
+    if server.protocol == "socketcand":
+        print(f"  e.g. can_logger -i socketcand -c {config['channel']} --bus-kwargs host=127.0.0.1 port={server.port} "
+              "tcp_tune=True -f run.blf")
+        print(f"       jointguard emulate --robot paper-2r --interface socketcand --channel {config['channel']} "
+              f"--port {server.port}")
+    else:
+        print(f"  e.g. can_logger -i remote -c {config['channel']} -f run.blf")
+        print(f"       jointguard emulate --robot paper-2r --interface remote --channel {config['channel']}")
     sys.stdout.flush()
     while not stopping and server.running:
         time.sleep(0.1)
@@ -48,10 +55,13 @@ def cmd_emulate(args) -> int:
     from jointguard.cli import _load_robot, _print_report
     from jointguard.host_tools.emulator import Emulator, EmulatorSettings
     logging.basicConfig(format="jointguard emulate: %(message)s", level=logging.INFO, stream=sys.stderr)
-    from jointguard.can_bus import respond_quickly
+    from jointguard.can_bus import respond_quickly, set_realtime_priority
     respond_quickly()                               # frames act when received, not 5 ms later
+    priority = set_realtime_priority(args.rt_priority)      # before the bus's notifier thread starts
+    if args.rt_priority is not None:
+        logging.getLogger("jointguard.emulator").info("%s", priority)
     robot = _load_robot(args.robot)
-    config = bus_config(args.interface, args.channel, args.bus_config)
+    config = bus_config(args.interface, args.channel, args.bus_config, port=args.port)
     settings = EmulatorSettings(robot, scenario=args.scenario, fpga=args.fpga,
                                 timing="lockstep" if args.lockstep else "realtime", duration_s=args.duration,
                                 seed=args.seed, node_id=args.node_id)
@@ -84,9 +94,14 @@ def cmd_emulate(args) -> int:
 
 
 def _add_bus_options(parser) -> None:
-    parser.add_argument("--interface", default=None, help="python-can interface (remote, socketcan, virtual, ...); "
-                                                           "default: the bus server, remote on ws://127.0.0.1:54701/")
-    parser.add_argument("--channel", default=None, help="python-can channel (ws://127.0.0.1:P/, vcan0, can0, ...)")
+    from jointguard.can_bus import BUS_CHANNEL, DEFAULT_PORT
+    parser.add_argument("--interface", default=None,
+                        help="python-can interface (socketcand, remote, socketcan, virtual, ...); default: the bus "
+                             f"server, socketcand channel {BUS_CHANNEL} on 127.0.0.1:{DEFAULT_PORT}")
+    parser.add_argument("--channel", default=None,
+                        help=f"python-can channel ({BUS_CHANNEL} for socketcand, ws://127.0.0.1:P/ for remote, vcan0, ...)")
+    parser.add_argument("--port", type=int, default=None,
+                        help=f"socketcand: the bus server's TCP port on 127.0.0.1 (default {DEFAULT_PORT})")
     parser.add_argument("--bus-config", default=None, metavar="FILE",
                         help="python-can configuration file ([default] interface = ..., channel = ...)")
 
@@ -94,8 +109,15 @@ def _add_bus_options(parser) -> None:
 def add_bus_serve_parser(bus_sub) -> None:
     """``bus serve`` under the ``bus`` command's subparsers."""
     from jointguard.can_bus import DEFAULT_PORT
-    serve = bus_sub.add_parser("serve", help="a CAN bus shared by processes on 127.0.0.1 (python-can-remote)")
+    from jointguard.host_tools.bus_server import PROTOCOLS
+    serve = bus_sub.add_parser("serve", help="a CAN bus shared by processes on 127.0.0.1 (socketcand protocol, "
+                                             "or python-can-remote)")
     serve.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"TCP port on 127.0.0.1 (default {DEFAULT_PORT})")
+    serve.add_argument("--protocol", default=PROTOCOLS[0], choices=PROTOCOLS,
+                       help="socketcand: our relay, clients use python-can's socketcand interface (default); "
+                            "remote: python-can-remote's server (interface remote, ws://127.0.0.1:P/)")
+    serve.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                       help="socketcand: the server with SCHED_FIFO priority N (1 .. 99; needs CAP_SYS_NICE)")
     serve.set_defaults(func=cmd_bus_serve)
 
 
@@ -115,6 +137,9 @@ def add_emulate_parser(sub) -> None:
     timing.add_argument("--lockstep", action="store_true", help="one SYNC period of simulated time per SYNC frame")
     _add_bus_options(emulate)
     emulate.add_argument("--node-id", type=int, default=1, help="the node's CANopen node-ID (default 1)")
+    emulate.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                         help="run with SCHED_FIFO priority N (1 .. 99; needs CAP_SYS_NICE): --realtime keeps up "
+                              "on a loaded machine (default: normal priority)")
     emulate.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     emulate.add_argument("--seed", type=int, default=0)
     emulate.add_argument("--out", default=None, help="directory for summary.json, timeseries.csv, plots, frames.log")

@@ -15,6 +15,7 @@ import time
 import can
 import canopen
 
+from jointguard.can_bus import bus_arguments
 from jointguard.host_tools.loop_controllers import FpgaJointController
 from jointguard.protocol.messages import HEARTBEAT_BASE, NmtCommand
 from jointguard.protocol.registers import object_of
@@ -63,10 +64,29 @@ def alive(pid: int) -> bool:
         return False
 
 
+def listen_addresses(port: int) -> set[str]:
+    """Local addresses of the sockets listening on ``port`` (/proc/net/tcp, hex little-endian:
+    ``0100007F`` is 127.0.0.1)."""
+    found = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = open(table).read().splitlines()[1:]
+        except FileNotFoundError:
+            continue
+        for line in lines:
+            local, state = line.split()[1], line.split()[3]
+            address, hex_port = local.split(":")
+            if int(hex_port, 16) == port and state == "0A":
+                found.add(address)
+    return found
+
+
 def can_logger(config: dict, path) -> subprocess.Popen:
-    """python-can's ``can_logger`` recording the bus into ``path`` (format by suffix), once connected."""
+    """python-can's ``can_logger`` recording the bus into ``path`` (format by suffix), once connected
+    (the settings beyond interface and channel — socketcand's host, port — as ``--bus-kwargs``)."""
+    extra = [f"{key}={value}" for key, value in config.items() if key not in ("interface", "channel")]
     process = start([sys.executable, "-m", "can.logger", "-i", config["interface"], "-c", config["channel"],
-                     "-f", str(path)])
+                     *(["--bus-kwargs", *extra] if extra else []), "-f", str(path)])
     wait_for_line(process, "Connected to")
     return process
 
@@ -74,8 +94,8 @@ def can_logger(config: dict, path) -> subprocess.Popen:
 def emulator(config: dict, out_dir, robot: str = "paper-2r", *extra) -> subprocess.Popen:
     """``jointguard emulate`` on the bus (lockstep unless ``extra`` says otherwise)."""
     timing = [] if "--realtime" in extra else ["--lockstep"]
-    return start([sys.executable, "-m", "jointguard", "emulate", "--robot", robot, *timing, "--interface",
-                  config["interface"], "--channel", config["channel"], "--out", str(out_dir), "--json", *extra],
+    return start([sys.executable, "-m", "jointguard", "emulate", "--robot", robot, *timing, *bus_arguments(config),
+                  "--out", str(out_dir), "--json", *extra],
                  stderr=subprocess.PIPE)
 
 

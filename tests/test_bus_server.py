@@ -1,10 +1,12 @@
-"""Tests of host_tools/bus_server.py: python-can-remote's server on 127.0.0.1, by PID.
+"""Tests of host_tools/bus_server.py: the bus server (socketcand: ours; remote: python-can-remote) on 127.0.0.1, by PID.
 
-Frames between processes arrive in order and all of them, at every other client; the server
-listens on 127.0.0.1 only; ``jointguard bus serve`` runs it until SIGTERM; nothing is left."""
+With either protocol: frames between processes arrive in order and all of them, at every other
+client; the server listens on 127.0.0.1 only; ``jointguard bus serve`` runs it until SIGTERM;
+nothing is left."""
 
 from __future__ import annotations
 
+import json
 import re
 import signal
 import sys
@@ -12,42 +14,28 @@ import sys
 import can
 import pytest
 
-from emulator_support import alive, start, stop, wait_for_line
+from emulator_support import alive, listen_addresses, start, stop, wait_for_line
 
-from jointguard.host_tools.bus_server import BusServer, free_port
+from jointguard.can_bus import bus_config
+from jointguard.host_tools.bus_server import PROTOCOLS, BusServer, free_port
 
 N_FRAMES = 3000
 _SENDER = """
-import sys, can
-bus = can.Bus(interface="remote", channel=sys.argv[1])
+import json, sys, can
+bus = can.Bus(**json.loads(sys.argv[1]))
 for i in range(int(sys.argv[2])):
     bus.send(can.Message(arbitration_id=0x100 + i % 0x600, data=i.to_bytes(4, "little"), is_extended_id=False))
 bus.shutdown()
 """
 
 
-def _listen_addresses(port: int) -> set[str]:
-    """Local addresses of the sockets listening on ``port`` (/proc/net/tcp, hex little-endian)."""
-    found = set()
-    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
-        try:
-            lines = open(table).read().splitlines()[1:]
-        except FileNotFoundError:
-            continue
-        for line in lines:
-            local, state = line.split()[1], line.split()[3]
-            address, hex_port = local.split(":")
-            if int(hex_port, 16) == port and state == "0A":
-                found.add(address)
-    return found
-
-
-def test_frames_between_processes_ordered_and_lossless():
-    with BusServer(0) as server:
+@pytest.mark.parametrize("protocol", PROTOCOLS)
+def test_frames_between_processes_ordered_and_lossless(protocol):
+    with BusServer(0, protocol=protocol) as server:
         pid = server.pid
-        assert _listen_addresses(server.port) == {"0100007F"}          # 127.0.0.1, not 0.0.0.0
+        assert listen_addresses(server.port) == {"0100007F"}          # 127.0.0.1, not 0.0.0.0
         receivers = [can.Bus(**server.config) for _ in range(2)]
-        sender = start([sys.executable, "-c", _SENDER, server.config["channel"], str(N_FRAMES)])
+        sender = start([sys.executable, "-c", _SENDER, json.dumps(server.config), str(N_FRAMES)])
         got = [[], []]
         for bus, frames in zip(receivers, got):
             while len(frames) < N_FRAMES and (msg := bus.recv(10.0)) is not None:
@@ -66,15 +54,21 @@ def test_a_busy_port_is_refused():
             BusServer(server.port).start()
     with pytest.raises(ValueError, match="--port"):
         BusServer(-1)
+    with pytest.raises(ValueError, match="--protocol 'udp'"):
+        BusServer(0, protocol="udp")
 
 
-def test_bus_serve_command_until_sigterm():
+@pytest.mark.parametrize("protocol, interface, channel", [("socketcand", "socketcand", "jointguard"),
+                                                          ("remote", "remote", "ws://127.0.0.1:{port}/")])
+def test_bus_serve_command_until_sigterm(protocol, interface, channel):
     port = free_port()
-    serve = start([sys.executable, "-m", "jointguard", "bus", "serve", "--port", str(port)])
-    line = wait_for_line(serve, "bus server on")
+    channel = channel.format(port=port)
+    serve = start([sys.executable, "-m", "jointguard", "bus", "serve", "--port", str(port), "--protocol", protocol])
+    line = wait_for_line(serve, "bus server")
     child = int(re.search(r"pid (\d+)", line).group(1))
-    assert f"channel=ws://127.0.0.1:{port}/" in line
-    a, b = (can.Bus(interface="remote", channel=f"ws://127.0.0.1:{port}/") for _ in range(2))
+    assert f"interface={interface} channel={channel}" in line
+    config = bus_config(interface, channel, port=port if interface == "socketcand" else None)
+    a, b = (can.Bus(**config) for _ in range(2))
     a.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
     assert b.recv(5.0).arbitration_id == 0x80
     a.shutdown()

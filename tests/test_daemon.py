@@ -20,6 +20,7 @@ import pytest
 
 from protocol_support import device, make_top
 
+from jointguard.can_bus import socketcand_config
 from jointguard.daemon.config import ConfigError, load_config
 from jointguard.daemon.control import NoDaemon, request
 from jointguard.daemon.master import BringUpError, state_of_statusword
@@ -189,6 +190,7 @@ def test_example_config_is_valid_against_the_exported_eds(tmp_path, eds_file):
     config = load_config(path)
     assert config.n_joints == 2 and config.update_hz == pytest.approx(1000.0)
     assert config.reactions["collision"].daemon == "backoff" and config.csp_supported
+    assert config.bus == socketcand_config()                # the default bus server, as bus serve prints it
     gains = [v for v in config.node_values if v.name.startswith("gain_per_s")]
     assert [v.raw for v in gains] == [round(60.0 / config.od[0x2010][1].factor)] * 2
     codes = {v.key: v.raw for v in config.node_values}
@@ -448,6 +450,10 @@ def test_collision_then_backoff_and_logs(tmp_path, eds_file):
     assert backoff and backoff[0]["target_rad"][0] == pytest.approx(0.1 - 0.05, abs=1e-3)
     # latency: event frame → the first reaction frame (an SDO download of reaction_reset)
     assert len(daemon.latencies_s) >= 1 and 0 <= daemon.latencies_s[0] < 1.0
+    # ... of which inside the daemon (python-can handed it the frame → the reaction frame sent): no more
+    assert len(daemon.internal_latencies_s) == len(daemon.latencies_s)
+    assert 0 <= daemon.internal_latencies_s[0] <= daemon.latencies_s[0] + 1e-3
+    assert daemon.latency_summary()["internal"]["count"] == len(daemon.latencies_s)
     # the bus log (ASC) holds the event frame, the reaction_reset request and the back-off RPDO
     frames = list(can.LogReader(str(config.log_dir / "bus.asc")))
     profile = harness.profile

@@ -20,12 +20,18 @@ import pytest
 from emulator_support import alive, pd_gain_codes, start, stop
 from protocol_support import device
 
+from jointguard.can_bus import bus_arguments
 from jointguard.host_tools.bus_server import BusServer
 from jointguard.protocol.device_files import dbc_text, eds_text
 from jointguard.protocol.registers import object_of
 
 ROBOT = "paper-2r"
 pytestmark = pytest.mark.slow
+
+
+def _bus_lines(bus: dict) -> str:
+    """The ``[bus]`` table's lines of a python-can configuration (strings quoted, booleans lower-case)."""
+    return "\n".join(f"{k} = {json.dumps(v)}" for k, v in bus.items())
 
 
 def _config(tmp_path, bus: dict, gains: dict, fmt: str = "blf", collision: str = "backoff") -> pathlib.Path:
@@ -39,8 +45,7 @@ def _config(tmp_path, bus: dict, gains: dict, fmt: str = "blf", collision: str =
     cpr = [float(c) for c in dev.robot.counts_per_rad()]
     text = f"""
 [bus]
-interface = "{bus['interface']}"
-channel = "{bus['channel']}"
+{_bus_lines(bus)}
 [node]
 id = 1
 eds = "paper_2r.eds"
@@ -80,14 +85,14 @@ socket = "{tmp_path / 'ctl.sock'}"
 def _emulator(bus: dict, out_dir: pathlib.Path, *extra) -> subprocess.Popen:
     """``jointguard emulate --realtime`` (its log lines to a file: a pipe nobody reads would fill up)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    return start([sys.executable, "-m", "jointguard", "emulate", "--robot", ROBOT, "--realtime", "--interface",
-                  bus["interface"], "--channel", bus["channel"], "--out", str(out_dir), "--json", *extra],
+    return start([sys.executable, "-m", "jointguard", "emulate", "--robot", ROBOT, "--realtime", *bus_arguments(bus),
+                  "--out", str(out_dir), "--json", *extra],
                  stdout=open(out_dir / "stdout.txt", "wb"), stderr=open(out_dir / "stderr.txt", "wb"))
 
 
-def _daemon(config_path, tag: str = "daemon") -> subprocess.Popen:
+def _daemon(config_path, tag: str = "daemon", *extra) -> subprocess.Popen:
     log = config_path.parent / f"{tag}.stderr"
-    process = start([sys.executable, "-m", "jointguard", "daemon", "--config", str(config_path)],
+    process = start([sys.executable, "-m", "jointguard", "daemon", "--config", str(config_path), *extra],
                     stdout=subprocess.DEVNULL, stderr=open(log, "wb"))
     process.log = log
     return process
