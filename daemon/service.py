@@ -9,7 +9,8 @@ Reactions (per level, ``[reactions]`` of the config)
 ----------------------------------------------------
 The FPGA performs its reaction (``stop``, ``zero-g``, ``reflex``, ``cut-torque``) at once, in
 hardware; the event TPDO reaches the daemon, which stops streaming motion and then runs its
-own part, in a worker thread (the notifier thread only queues the event):
+own part, in a worker thread (the notifier thread queues the event and, if the worker was idle,
+yields to it until its first reaction frame is out, at most 5 ms):
 
 - ``none``: the event is reported (event log, MCAP, status), nothing is sent.
 - ``hold``: the FPGA's reaction stays; moves are refused until ``ctl reset``.
@@ -48,7 +49,7 @@ import time
 import can
 import canopen
 
-from jointguard.can_bus import describe
+from jointguard.can_bus import check_server, describe
 from jointguard.protocol.messages import MODE_CSP, MODE_SEGMENTS, Cia402Command, Cia402State, EmcyCode
 from jointguard.protocol.registers import REACTION_NAMES
 
@@ -68,6 +69,7 @@ log = logging.getLogger("jointguard.daemon")
 #: The daemon's states.
 STATES = ("starting", "ready", "moving", "reacting", "holding", "admittance", "fault", "disconnected", "stopping")
 _PATH_POINTS = 20_000
+_HANDOFF_S = 0.005                  # the longest the notifier thread yields to the reaction worker (_on_event)
 _LOCKSTEP_SDO_TIMEOUT_S = 3.0       # lockstep: how long an SDO answer may take (the node runs its period first)
 
 
@@ -137,6 +139,7 @@ class JointGuardDaemon:
         self._events: queue.Queue = queue.Queue()
         self._worker_lock = threading.Lock()
         self._worker_active = False            # the reaction worker holds the lockstep gate
+        self._first_frame_out = threading.Event()     # the worker sent its first reaction frame (or none is due)
         self._pending_event: CollisionEvent | None = None
         self._reaction_thread: threading.Thread | None = None
         self._motion_thread: threading.Thread | None = None
@@ -150,7 +153,7 @@ class JointGuardDaemon:
         self.events = self.logs.events
         self._bus_log = _LockedListener(self.logs.bus_listener)
         self.network = _LoggedNetwork(self)
-        self.network.listeners.append(self._bus_log)
+        self.network.listeners.insert(0, self._bus_log)     # logged before dispatch: before any reaction to it
         self.node = canopen.RemoteNode(config.node_id, config.od)
         self.network.add_node(self.node)
         serialize_sdo(self.node)
@@ -193,6 +196,7 @@ class JointGuardDaemon:
             self._pending_event = None
             self.latencies_s.append(msg.timestamp - event.frame_time)
             self.internal_latencies_s.append(time.monotonic() - event.received_monotonic)
+            self._first_frame_out.set()
 
     def _barrier(self) -> None:
         """Lockstep: returns when the node has handled every frame sent before (an SDO upload
@@ -218,6 +222,7 @@ class JointGuardDaemon:
                                     "object": f"0x{v.index:04X}:{v.subindex}"} for v in c.node_values},
                     reactions={k: vars(r) for k, r in c.reactions.items()}, sync_period_updates=c.sync_period_updates)
         try:
+            check_server(c.bus)               # socketcand: python-can's client would retry for 10 s, busy
             self.network.connect(**c.bus)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise BringUpError(f"cannot open the CAN bus ({describe(c.bus)}): {' '.join(str(exc).split())}") from None
@@ -298,10 +303,17 @@ class JointGuardDaemon:
 
     def _on_event(self, event: CollisionEvent) -> None:
         with self._worker_lock:
-            if not self._worker_active:        # lockstep: the idle worker handles it before the next SYNC
+            idle = not self._worker_active
+            if idle:                           # lockstep: the idle worker handles it before the next SYNC
                 self._worker_active = True     # (a worker that is busy or parked takes it when it gets there)
                 self.gate.hold()
+                self._first_frame_out.clear()
             self._events.put(event)
+        if idle:
+            # hand the interpreter to the worker until its first reaction frame is out: otherwise it
+            # waits for this thread to decode the rest of the SYNC's frames, up to a switch interval
+            # (README: the reaction latency).  Bounded: the frames wait in the socket meanwhile.
+            self._first_frame_out.wait(_HANDOFF_S)
 
     def _on_emcy(self, can_id: int, data, timestamp: float) -> None:
         data = bytes(data)
@@ -345,6 +357,7 @@ class JointGuardDaemon:
                 self._set_state("holding", f"the daemon's reaction failed ({' '.join(str(exc).split())}); "
                                            "the FPGA's stays (ctl reset)")
             finally:
+                self._first_frame_out.set()
                 with self._worker_lock:
                     if self._events.empty():
                         self._worker_active = False
@@ -355,6 +368,8 @@ class JointGuardDaemon:
         plan = self.config.reactions.get(level)
         busy = self.state in ("holding", "admittance", "reacting")      # already reacting: report only
         acts = plan is not None and plan.daemon != "none" and self.state not in ("fault", "disconnected") and not busy
+        if not (acts and plan.daemon in ("backoff", "admittance")):
+            self._first_frame_out.set()          # no reaction frame due: the notifier thread goes on
         if acts:
             with self._lock:
                 previous = self.state
@@ -691,6 +706,7 @@ class JointGuardDaemon:
         except Exception:
             self.network.bus = None
         try:
+            check_server(self.config.bus)     # at once, not a 10 s busy retry that would starve the watchdog
             self.network.connect(**self.config.bus)
             self.heartbeat.last_seen = None           # what the node says now, not before the outage
             self.heartbeat.state = None

@@ -128,7 +128,7 @@ def bus_arguments(config: dict) -> list:
 
 
 def check_server(config: dict, timeout_s: float = 1.0) -> None:
-    """For a ``socketcand`` configuration: ValueError (one line) at once if nothing listens on
+    """For a ``socketcand`` configuration: ValueError ("nothing listens on HOST:PORT (why)") at once if nothing listens on
     its host and port — python-can's socketcand client would retry its connection for 10 s in a
     busy loop.  Other interfaces (they fail fast by themselves): nothing is checked."""
     if config.get("interface") != "socketcand":
@@ -137,14 +137,13 @@ def check_server(config: dict, timeout_s: float = 1.0) -> None:
     try:
         socket.create_connection(address, timeout_s).close()
     except OSError as exc:
-        raise ValueError(f"cannot open the CAN bus ({describe(config)}): nothing listens on "
-                         f"{address[0]}:{address[1]} ({exc.strerror or exc}) (is 'jointguard bus serve' running?)") from None
+        raise ValueError(f"nothing listens on {address[0]}:{address[1]} ({exc.strerror or exc})") from None
 
 
 def open_bus(config: dict, **extra) -> can.BusABC:
     """``can.Bus(**config, **extra)``; a bus that cannot be opened raises ValueError naming it."""
-    check_server(config)
     try:
+        check_server(config)
         return can.Bus(**config, **extra)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         message = " ".join(str(exc).split())
