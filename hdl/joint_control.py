@@ -28,7 +28,7 @@ Control law (joint j, one update; ``rnd(x, f)`` = round half up of x/2^f)
 
 The four products per joint (Kp·e, Kd·ė, K_R·r, τ·inv_kt) run on the trajectory's multiplier
 (``TrajectoryInterpolator.mul_*``, 42 × 42 bit signed, exact, ``MULTIPLY_CYCLES`` clocks a
-product), which is idle after its ``done``; ``segment_hold`` keeps a segment check from starting
+product, rounded by ``mul_round``: the rnd of each product needs no adder), which is idle after its ``done``; ``segment_hold`` keeps a segment check from starting
 while the loop runs.
 
 Reactions (registers ``contact_reaction``, ``collision_reaction``, ``fault_reaction``: :data:`REACTION_NAMES`)
@@ -423,8 +423,9 @@ class JointControl(wiring.Component):
         sp_vel = Array(traj.velocity)
         e_raw = Signal(signed(50))
         m.d.comb += e_raw.eq(sp_pos[j] - (positions[j] << 16))
+        # g(q) of joint j aligned to Q.20, registered in ERROR as e and ė are: the TAU sum then
+        # starts from a register, not from the joint multiplexer
         g20 = Signal(signed(len(ma) + 24))
-        m.d.comb += g20.eq(align(gravities[j], cfg.gravity_frac, 20))
         tmax = TORQUE_NM.max_int
         m.d.sync += [self.done.eq(0), traj.start.eq(0), traj.abort.eq(0)]
 
@@ -452,43 +453,46 @@ class JointControl(wiring.Component):
                 with m.Else():
                     m.d.sync += [err.eq(Mux(e_raw > POSITION_ERROR_LIMIT, POSITION_ERROR_LIMIT,
                                             Mux(e_raw < -POSITION_ERROR_LIMIT, -POSITION_ERROR_LIMIT, e_raw))),
-                                 derr.eq(sp_vel[j] - velocities[j])]
+                                 derr.eq(sp_vel[j] - velocities[j]),
+                                 g20.eq(align(gravities[j], cfg.gravity_frac, 20))]
                     m.next = "KP"
             with m.State("KP"):
-                m.d.comb += [self.busy.eq(1), ma.eq(kp[j]), mb.eq(err)]
+                m.d.comb += [self.busy.eq(1), ma.eq(kp[j]), mb.eq(err), traj.mul_round.eq(24)]
                 with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
-                    m.d.sync += tau_p.eq(_rnd(prod, 24))
+                    m.d.sync += tau_p.eq(prod >> 24)
                     m.next = "KD"
             with m.State("KD"):
-                m.d.comb += [self.busy.eq(1), ma.eq(kd[j]), mb.eq(derr)]
+                m.d.comb += [self.busy.eq(1), ma.eq(kd[j]), mb.eq(derr), traj.mul_round.eq(20)]
                 with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
-                    m.d.sync += tau_p.eq(tau_p + _rnd(prod, 20))
+                    m.d.sync += tau_p.eq(tau_p + (prod >> 20))
                     m.next = "KR"
             with m.State("KR"):
-                m.d.comb += [self.busy.eq(1), ma.eq(kr[j]), mb.eq(residuals[j])]
+                reflex_round = 16 + cfg.residual_frac - 20
+                m.d.comb += [self.busy.eq(1), ma.eq(kr[j]), mb.eq(residuals[j]), traj.mul_round.eq(reflex_round)]
                 with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
-                    m.d.sync += tau_r.eq(_rnd(prod, 16 + cfg.residual_frac - 20))
+                    m.d.sync += tau_r.eq(prod >> reflex_round)
                     m.next = "TAU"
             with m.State("TAU"):
                 m.d.comb += self.busy.eq(1)
+                # one adder: g(q) plus the reaction's term (tau_p, tau_r or 0)
                 total = Signal(signed(max(len(g20), len(tau_p), len(tau_r)) + 1))
+                term = Signal(signed(max(len(tau_p), len(tau_r))))
                 with m.Switch(self.reaction):
-                    with m.Case(REACTION_ZERO_G):
-                        m.d.comb += total.eq(g20)
+                    with m.Case(REACTION_ZERO_G, REACTION_CUT_TORQUE):
+                        m.d.comb += term.eq(0)
                     with m.Case(REACTION_REFLEX):
-                        m.d.comb += total.eq(g20 + tau_r)
-                    with m.Case(REACTION_CUT_TORQUE):
-                        m.d.comb += total.eq(0)
+                        m.d.comb += term.eq(tau_r)
                     with m.Default():
-                        m.d.comb += total.eq(g20 + tau_p)
+                        m.d.comb += term.eq(tau_p)
+                m.d.comb += total.eq(Mux(self.reaction == REACTION_CUT_TORQUE, 0, g20 + term))
                 m.d.sync += tau.eq(Mux(total > tmax, tmax, Mux(total < -tmax, -tmax, total)))
                 m.next = "CURRENT"
             with m.State("CURRENT"):
-                m.d.comb += [self.busy.eq(1), ma.eq(tau), mb.eq(inv_kt[j])]
+                m.d.comb += [self.busy.eq(1), ma.eq(tau), mb.eq(inv_kt[j]), traj.mul_round.eq(37)]
                 with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
                     amps = Signal(signed(len(ma) + 4))
                     limit = Signal(signed(CURRENT_A.width))
-                    m.d.comb += [amps.eq(_rnd(prod, 37)), limit.eq(i_lim[j])]
+                    m.d.comb += [amps.eq(prod >> 37), limit.eq(i_lim[j])]
                     clamped = Mux(amps > limit, limit, Mux(amps < -limit, -limit, amps))   # one clamp for all joints
                     for jj in range(n):
                         with m.If(j == jj):

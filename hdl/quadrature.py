@@ -344,6 +344,7 @@ class QuadratureDecoder(wiring.Component):
         remainder = Signal(dt_bits + 1)
         quotient = Signal(q_bits)
         overflow = Signal()
+        speed = Signal(q_bits)              # |velocity| (the BOUND mode's previous speed)
         steps = Signal(range(max(dn_bits, q_bits) + 1))
         IDLE, SETUP, MULTIPLY, DIVIDE_INIT, DIVIDE, FINISH = range(6)
         job = Signal(range(6))
@@ -398,18 +399,18 @@ class QuadratureDecoder(wiring.Component):
                 with m.If(steps == 1):
                     m.d.sync += job.eq(FINISH)
             with m.Case(FINISH):
+                # one magnitude and one negation: |velocity| is kept in ``speed``, not recomputed
                 magnitude = Mux(overflow, (1 << q_bits) - 1, quotient)
-                previous = self.velocity
-                previous_abs = Mux(previous < 0, -previous, previous)
-                bounded = Mux(magnitude < previous_abs, magnitude, previous_abs)
+                bounded = Mux(magnitude < speed, magnitude, speed)
+                value = Signal(q_bits)
+                sign = Signal()
                 with m.Switch(mode):
                     with m.Case(MEASURE):
-                        m.d.sync += self.velocity.eq(Mux(negative, -magnitude, magnitude))
+                        m.d.comb += [value.eq(magnitude), sign.eq(negative)]
                     with m.Case(BOUND):
-                        m.d.sync += self.velocity.eq(Mux(previous < 0, -bounded, bounded))
-                    with m.Default():
-                        m.d.sync += self.velocity.eq(0)
-                m.d.sync += [self.velocity_valid.eq(1), job.eq(IDLE)]
+                        m.d.comb += [value.eq(bounded), sign.eq(self.velocity < 0)]
+                m.d.sync += [self.velocity.eq(Mux(sign, -value, value)), speed.eq(value),
+                             self.velocity_valid.eq(1), job.eq(IDLE)]
         # A capture (re)starts the job whatever its state: captures are a period apart, far
         # longer than the job, so this only matters for an irregular capture (one in the clock
         # right after another would also see the stale flag from before SETUP updated it).

@@ -37,7 +37,8 @@ Arithmetic each update (per joint; ``rnd(x, f)`` = round half up of x/2^f)
 One multiplier (42 × 42 bit signed, exact), shared with the checks and lent to the outside: the
 sum of 3 × 3 limb products, one 18 × 18 product (one MULT18X18D) per clock, accumulated in a
 register (the limb product registered before its accumulation); a product takes
-``MULTIPLY_CYCLES`` clocks of the state that needs it.
+``MULTIPLY_CYCLES`` clocks of the state that needs it.  A product that is rounded, rnd(x, f),
+starts its accumulator at 2^(f−1) (:func:`round_bias`) and is then shifted: no rounding adder.
 At the start of a segment: ``inv = ⌊2^32/N⌋`` (restoring divider, 33 clocks, UQ1.32) and the
 speed scale ``rate = rnd(rnd(Δ·inv, 16)·update_hz, 8)`` (counts/s, Q.8; |Δ|/N is bounded by the
 velocity check, so it fits 41 bits).  Then, with 32 fraction bits (UQ0.32 / Q4.32):
@@ -74,7 +75,7 @@ from amaranth.lib.wiring import In, Out
 from .qformat import POSITION_COUNTS, VELOCITY_CPS, QFormat
 
 __all__ = ["TrajectoryInterpolator", "JointLimits", "segment_layout", "SETPOINT_COUNTS", "ACCEL_PEAK_Q16",
-           "MULTIPLIER_BITS", "MULTIPLY_CYCLES", "CHECK_CYCLES", "multiply_step",
+           "MULTIPLIER_BITS", "MULTIPLY_CYCLES", "CHECK_CYCLES", "multiply_step", "round_bias",
            "REFUSE_NONE", "REFUSE_JOINT", "REFUSE_INHIBITED", "REFUSE_QUEUE_FULL", "REFUSE_DURATION",
            "REFUSE_POSITION", "REFUSE_VELOCITY", "REFUSE_ACCELERATION", "REFUSAL_NAMES"]
 
@@ -134,15 +135,18 @@ class JointLimits:
         return tuple(out)
 
 
-def _rnd(x, f):
-    """Round half up of x / 2^f (Amaranth value or int); f >= 1."""
-    return ((x >> (f - 1)) + 1) >> 1
+def round_bias(f: int) -> int:
+    """What the multiplier adds to a product that is rounded half up by ``f`` bits: ``(x +
+    2^(f−1)) >> f`` is round half up of x / 2^f, so the rounding costs no adder (0 for f = 0)."""
+    return 0 if f == 0 else 1 << (f - 1)
 
 
 
-def _sequential_multiplier(m, a, b, start, done):
+def _sequential_multiplier(m, a, b, bias, start, done):
     """The product of the signed ``a`` and ``b`` (``MULTIPLIER_BITS`` each, taken at ``start``)
-    as a register of 2·MULTIPLIER_BITS bits, exact: the sum of the _LIMBS² limb products (one
+    plus ``bias`` (taken at ``start``: the accumulator's initial value, so that a rounding
+    product needs no adder of its own) as a register of 2·MULTIPLIER_BITS bits, exact: the
+    sum of ``bias`` and the _LIMBS² limb products (one
     18 × 18 bit product per clock, registered, then shifted and accumulated in the next clock:
     the limb select and the MULT18X18D in one clock, the wide sum in the other); ``done`` pulses
     when it is final (``_LIMBS² + 2`` clocks after ``start``) and it holds until the next
@@ -171,7 +175,7 @@ def _sequential_multiplier(m, a, b, start, done):
                 m.d.comb += shifted.eq(partial << (_LIMB_BITS * w))
     m.d.sync += done.eq(0)
     with m.If(start):
-        m.d.sync += [a_r.eq(a), b_r.eq(b), acc.eq(0), ia.eq(0), kb.eq(0), running.eq(1), partial_valid.eq(0),
+        m.d.sync += [a_r.eq(a), b_r.eq(b), acc.eq(bias), ia.eq(0), kb.eq(0), running.eq(1), partial_valid.eq(0),
                      partial_last.eq(0)]
     with m.Else():
         with m.If(partial_valid):
@@ -232,11 +236,13 @@ class TrajectoryInterpolator(wiring.Component):
     moving : Out(n), pending : Out(n)
         Joint j runs a segment / has one queued (after the last update; while an update runs
         these and the setpoints rotate through the joints).
-    mul_a, mul_b : In(signed(MULTIPLIER_BITS)); mul_start : In(1); mul_product : Out(signed(2·MULTIPLIER_BITS));
-    mul_done : Out(1)
+    mul_a, mul_b : In(signed(MULTIPLIER_BITS)); mul_round : In(7); mul_start : In(1);
+    mul_product : Out(signed(2·MULTIPLIER_BITS)); mul_done : Out(1)
         The multiplier, for the outside while the trajectory is idle (module docstring):
         operands taken at ``mul_start``, the product valid from the ``mul_done`` pulse (11
-        clocks later) until the next start (:func:`multiply_step`).
+        clocks later) until the next start (:func:`multiply_step`).  ``mul_product`` is
+        ``mul_a·mul_b + 2^(f−1)`` for ``mul_round`` f > 0 (``mul_a·mul_b`` for 0), so that
+        ``mul_product >> f`` is ``rnd(mul_a·mul_b, f)`` (:func:`round_bias`).
     busy : Out(1), done : Out(1)
     """
 
@@ -280,6 +286,7 @@ class TrajectoryInterpolator(wiring.Component):
             "mul_a": In(signed(MULTIPLIER_BITS)),
             "mul_b": In(signed(MULTIPLIER_BITS)),
             "mul_product": Out(signed(2 * MULTIPLIER_BITS)),
+            "mul_round": In(7),
             "mul_start": In(1),
             "mul_done": Out(1),
         })
@@ -363,7 +370,8 @@ class TrajectoryInterpolator(wiring.Component):
         mul_start = Signal()
         mul_done = Signal()
         waiting = Signal()
-        prod = _sequential_multiplier(m, ma, mb, mul_start, mul_done)
+        bias = Signal(signed(2 * MULTIPLIER_BITS))      # rounding of the product (round_bias)
+        prod = _sequential_multiplier(m, ma, mb, bias, mul_start, mul_done)
         m.d.comb += [self.mul_product.eq(prod), self.mul_done.eq(mul_done)]
         s = Signal(signed(35))
         s2 = Signal(signed(35))
@@ -383,17 +391,23 @@ class TrajectoryInterpolator(wiring.Component):
             m.d.sync += [start_pending.eq(1), abort_pending.eq(abort_pending | self.abort)]
 
         @contextmanager
-        def product(state, a, b, busy=True):
-            """FSM state ``state``: the product a·b on the shared multiplier; the body (what is
-            done with ``prod``, ``m.next``) runs in the clock it is ready."""
+        def product(state, a, b, busy=True, round_bits=0):
+            """FSM state ``state``: the product a·b (plus ``round_bias(round_bits)``: ``prod >>
+            round_bits`` is then rnd(a·b, round_bits)) on the shared multiplier; the body (what
+            is done with ``prod``, ``m.next``) runs in the clock it is ready."""
             with m.State(state):
-                m.d.comb += [ma.eq(a), mb.eq(b)] + ([self.busy.eq(1)] if busy else [])
+                m.d.comb += [ma.eq(a), mb.eq(b), bias.eq(round_bias(round_bits))] + \
+                    ([self.busy.eq(1)] if busy else [])
                 with multiply_step(m, waiting, mul_start, mul_done):
                     yield
 
         with m.FSM():
             with m.State("IDLE"):
                 m.d.comb += [ma.eq(self.mul_a), mb.eq(self.mul_b), mul_start.eq(self.mul_start)]
+                with m.Switch(self.mul_round):
+                    for f in range(1, 2 * MULTIPLIER_BITS):
+                        with m.Case(f):
+                            m.d.comb += bias.eq(round_bias(f))
                 with m.If(self.start | start_pending):
                     m.d.sync += [j.eq(0), start_pending.eq(0), abort_pending.eq(0)]
                     with m.If(self.abort | abort_pending):
@@ -479,40 +493,40 @@ class TrajectoryInterpolator(wiring.Component):
                 m.d.sync += bit.eq(bit - 1)
                 with m.If(bit == 1):
                     m.next = "RATE"
-            with product("RATE", delta[0], quo):
-                m.d.sync += [inv[0].eq(quo), acc.eq(_rnd(prod, 16))]
+            with product("RATE", delta[0], quo, round_bits=16):
+                m.d.sync += [inv[0].eq(quo), acc.eq(prod >> 16)]
                 m.next = "RATE_HZ"
-            with product("RATE_HZ", acc, f_hz):
-                m.d.sync += rate[0].eq(_rnd(prod, 8))
+            with product("RATE_HZ", acc, f_hz, round_bits=8):
+                m.d.sync += rate[0].eq(prod >> 8)
                 m.next = "JOINT"                                # now active: evaluates k = 1
             with product("S", k[0], inv[0]):
                 m.d.sync += s.eq(prod)
                 m.next = "S2"
-            with product("S2", s, s):
-                m.d.sync += s2.eq(_rnd(prod, _FRAC))
+            with product("S2", s, s, round_bits=_FRAC):
+                m.d.sync += s2.eq(prod >> _FRAC)
                 m.next = "S3"
-            with product("S3", s2, s):
-                m.d.sync += s3.eq(_rnd(prod, _FRAC))
+            with product("S3", s2, s, round_bits=_FRAC):
+                m.d.sync += s3.eq(prod >> _FRAC)
                 m.next = "H"
-            with product("H", (s << 2) + (s << 1) - 15 * _ONE, s):
-                m.d.sync += h.eq(_rnd(prod, _FRAC) + 10 * _ONE)
+            with product("H", (s << 2) + (s << 1) - 15 * _ONE, s, round_bits=_FRAC):
+                m.d.sync += h.eq((prod >> _FRAC) + 10 * _ONE)
                 m.next = "B"
-            with product("B", h, s3):
-                m.d.sync += blend.eq(_rnd(prod, _FRAC))
+            with product("B", h, s3, round_bits=_FRAC):
+                m.d.sync += blend.eq(prod >> _FRAC)
                 m.next = "U"
-            with product("U", s, _ONE - s):
-                m.d.sync += u.eq(_rnd(prod, _FRAC))
+            with product("U", s, _ONE - s, round_bits=_FRAC):
+                m.d.sync += u.eq(prod >> _FRAC)
                 m.next = "U2"
-            with product("U2", u, u):
+            with product("U2", u, u, round_bits=_FRAC):
                 sq = Signal(signed(36))
-                m.d.comb += sq.eq(_rnd(prod, _FRAC))
+                m.d.comb += sq.eq(prod >> _FRAC)
                 m.d.sync += vel.eq((sq << 5) - (sq << 1))
                 m.next = "POSITION"
-            with product("POSITION", delta[0], blend):
-                m.d.sync += out_pos[0].eq((start_pos[0] << 16) + _rnd(prod, 16))
+            with product("POSITION", delta[0], blend, round_bits=16):
+                m.d.sync += out_pos[0].eq((start_pos[0] << 16) + (prod >> 16))
                 m.next = "VELOCITY"
-            with product("VELOCITY", rate[0], vel):
-                m.d.sync += out_vel[0].eq(_rnd(prod, _FRAC))
+            with product("VELOCITY", rate[0], vel, round_bits=_FRAC):
+                m.d.sync += out_vel[0].eq(prod >> _FRAC)
                 m.next = "ROTATE"
             with m.State("ROTATE"):                             # joint j + 1 into slot 0
                 m.d.comb += self.busy.eq(1)
