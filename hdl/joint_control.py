@@ -28,7 +28,7 @@ Control law (joint j, one update; ``rnd(x, f)`` = round half up of x/2^f)
 
 The four products per joint (Kp·e, Kd·ė, K_R·r, τ·inv_kt) run on the trajectory's multiplier
 (``TrajectoryInterpolator.mul_*``, 42 × 42 bit signed, exact, ``MULTIPLY_CYCLES`` clocks a
-product, rounded by ``mul_round``: the rnd of each product needs no adder), which is idle after its ``done``; ``segment_hold`` keeps a segment check from starting
+product, rounded by ``mul_bias``: the rnd of each product needs no adder), which is idle after its ``done``; ``segment_hold`` keeps a segment check from starting
 while the loop runs.
 
 Reactions (registers ``contact_reaction``, ``collision_reaction``, ``fault_reaction``: :data:`REACTION_NAMES`)
@@ -77,7 +77,7 @@ from jointguard.protocol.registers import REACTION_NAMES, Status
 
 from .qformat import CURRENT_A, POSITION_COUNTS, VELOCITY_CPS, QFormat
 from .trajectory import (CHECK_CYCLES, MULTIPLY_CYCLES, SETPOINT_COUNTS, JointLimits, TrajectoryInterpolator,
-                         multiply_step, segment_layout)
+                         multiply_step, round_bias, segment_layout)
 
 __all__ = ["JointControl", "ControlConfig", "KP_FORMAT", "KD_FORMAT", "KR_FORMAT", "INV_KT_FORMAT", "TORQUE_NM",
            "REACTION_NONE", "REACTION_STOP", "REACTION_ZERO_G", "REACTION_REFLEX", "REACTION_CUT_TORQUE",
@@ -457,18 +457,18 @@ class JointControl(wiring.Component):
                                  g20.eq(align(gravities[j], cfg.gravity_frac, 20))]
                     m.next = "KP"
             with m.State("KP"):
-                m.d.comb += [self.busy.eq(1), ma.eq(kp[j]), mb.eq(err), traj.mul_round.eq(24)]
+                m.d.comb += [self.busy.eq(1), ma.eq(kp[j]), mb.eq(err), traj.mul_bias.eq(round_bias(24))]
                 with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
                     m.d.sync += tau_p.eq(prod >> 24)
                     m.next = "KD"
             with m.State("KD"):
-                m.d.comb += [self.busy.eq(1), ma.eq(kd[j]), mb.eq(derr), traj.mul_round.eq(20)]
+                m.d.comb += [self.busy.eq(1), ma.eq(kd[j]), mb.eq(derr), traj.mul_bias.eq(round_bias(20))]
                 with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
                     m.d.sync += tau_p.eq(tau_p + (prod >> 20))
                     m.next = "KR"
             with m.State("KR"):
                 reflex_round = 16 + cfg.residual_frac - 20
-                m.d.comb += [self.busy.eq(1), ma.eq(kr[j]), mb.eq(residuals[j]), traj.mul_round.eq(reflex_round)]
+                m.d.comb += [self.busy.eq(1), ma.eq(kr[j]), mb.eq(residuals[j]), traj.mul_bias.eq(round_bias(reflex_round))]
                 with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
                     m.d.sync += tau_r.eq(prod >> reflex_round)
                     m.next = "TAU"
@@ -488,7 +488,7 @@ class JointControl(wiring.Component):
                 m.d.sync += tau.eq(Mux(total > tmax, tmax, Mux(total < -tmax, -tmax, total)))
                 m.next = "CURRENT"
             with m.State("CURRENT"):
-                m.d.comb += [self.busy.eq(1), ma.eq(tau), mb.eq(inv_kt[j]), traj.mul_round.eq(37)]
+                m.d.comb += [self.busy.eq(1), ma.eq(tau), mb.eq(inv_kt[j]), traj.mul_bias.eq(round_bias(37))]
                 with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
                     amps = Signal(signed(len(ma) + 4))
                     limit = Signal(signed(CURRENT_A.width))

@@ -279,7 +279,8 @@ class QuadratureDecoder(wiring.Component):
         ]
         count = Signal(signed(width))
         count_next = Signal(signed(width))
-        m.d.comb += count_next.eq(count + up - down)
+        delta = Signal(signed(2))               # +1, -1 or 0: one adder per counter
+        m.d.comb += [delta.eq(Mux(up, 1, Mux(down, -1, 0))), count_next.eq(count + delta)]
         moved = Signal()
         m.d.comb += moved.eq(up | down)
         with m.If(illegal & (self.illegal_count != (1 << ILLEGAL_COUNT_BITS) - 1)):
@@ -292,13 +293,11 @@ class QuadratureDecoder(wiring.Component):
             index_edge.eq(settled & z & ~prev_z & (self.index_mode != IndexMode.OFF)),
             zero_now.eq(index_edge & (self.index_mode == IndexMode.ZERO) & ~self.index_seen),
         ]
-        removed = Signal(signed(width))         # counts taken out of the counter this cycle
-        m.d.comb += removed.eq(Mux(zero_now, count_next, 0))
         with m.If(index_edge):
             m.d.sync += [self.index_position.eq(count_next), self.index_seen.eq(1)]
         with m.If(self.index_arm):
             m.d.sync += self.index_seen.eq(0)
-        m.d.sync += count.eq(count_next - removed)
+        m.d.sync += count.eq(Mux(zero_now, 0, count_next))      # the index zeroes it: all counts removed
         m.d.comb += self.position.eq(count)
 
         # ------------------------------------------------------------------ edge time stamps
@@ -313,8 +312,11 @@ class QuadratureDecoder(wiring.Component):
         t_first = Signal(self._stamp_bits)   # the first count change after the last capture
         edges_seen = Signal()                # a count change since the last capture
         stale = Signal(init=1)               # no usable reference edge (none since reset/timeout)
-        ref_count = Signal(signed(width))
-        first_count = Signal(signed(width))
+        # counts since the reference edge / since the first change after the last capture:
+        # count − ref_count and count − first_count, kept as counters (the index's zeroing
+        # removes the same counts from both sides, so it does not change them)
+        since_ref = Signal(signed(width))
+        since_first = Signal(signed(width))
         new_first = Signal()
         m.d.comb += new_first.eq(moved & (~edges_seen | self.capture))
         with m.If(moved):
@@ -323,9 +325,8 @@ class QuadratureDecoder(wiring.Component):
             m.d.sync += edges_seen.eq(0)
         with m.If(new_first):
             m.d.sync += t_first.eq(now)
-        ref_base = Mux(self.capture & edges_seen, count, ref_count)
-        first_base = Mux(new_first, count_next, first_count)
-        m.d.sync += [ref_count.eq(ref_base - removed), first_count.eq(first_base - removed)]
+        m.d.sync += [since_ref.eq(Mux(self.capture & edges_seen, 0, since_ref) + delta),
+                     since_first.eq(Mux(new_first, 0, since_first + delta))]
 
         # ------------------------------------------------------------------ velocity job
         dn_bits, dt_bits, q_bits = self._dn_bits, self._dt_bits, self._quotient_bits
@@ -420,8 +421,8 @@ class QuadratureDecoder(wiring.Component):
             m.d.sync += [
                 cap_edges.eq(edges_seen), cap_stale.eq(stale), cap_elapsed.eq(elapsed),
                 cap_timed_out.eq(elapsed > timeout),
-                cap_dn_first.eq(modular(count - first_count, width)),
-                cap_dn_ref.eq(modular(count - ref_count, width)),
+                cap_dn_first.eq(since_first),
+                cap_dn_ref.eq(since_ref),
                 cap_dt_first.eq(modular(t_last - t_first, self._stamp_bits)),
                 cap_dt_ref.eq(modular(t_last - t_ref, self._stamp_bits)),
                 self.captured_position.eq(count), product.eq(0), steps.eq(dn_bits), job.eq(SETUP),

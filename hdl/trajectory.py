@@ -236,13 +236,13 @@ class TrajectoryInterpolator(wiring.Component):
     moving : Out(n), pending : Out(n)
         Joint j runs a segment / has one queued (after the last update; while an update runs
         these and the setpoints rotate through the joints).
-    mul_a, mul_b : In(signed(MULTIPLIER_BITS)); mul_round : In(7); mul_start : In(1);
-    mul_product : Out(signed(2·MULTIPLIER_BITS)); mul_done : Out(1)
+    mul_a, mul_b : In(signed(MULTIPLIER_BITS)); mul_bias : In(unsigned(2·MULTIPLIER_BITS - 1));
+    mul_start : In(1); mul_product : Out(signed(2·MULTIPLIER_BITS)); mul_done : Out(1)
         The multiplier, for the outside while the trajectory is idle (module docstring):
-        operands taken at ``mul_start``, the product valid from the ``mul_done`` pulse (11
-        clocks later) until the next start (:func:`multiply_step`).  ``mul_product`` is
-        ``mul_a·mul_b + 2^(f−1)`` for ``mul_round`` f > 0 (``mul_a·mul_b`` for 0), so that
-        ``mul_product >> f`` is ``rnd(mul_a·mul_b, f)`` (:func:`round_bias`).
+        operands and bias taken at ``mul_start``, ``mul_product = mul_a·mul_b + mul_bias``
+        valid from the ``mul_done`` pulse (11 clocks later) until the next start
+        (:func:`multiply_step`); with ``mul_bias = round_bias(f)``, ``mul_product >> f`` is
+        rnd(mul_a·mul_b, f).
     busy : Out(1), done : Out(1)
     """
 
@@ -286,7 +286,7 @@ class TrajectoryInterpolator(wiring.Component):
             "mul_a": In(signed(MULTIPLIER_BITS)),
             "mul_b": In(signed(MULTIPLIER_BITS)),
             "mul_product": Out(signed(2 * MULTIPLIER_BITS)),
-            "mul_round": In(7),
+            "mul_bias": In(unsigned(2 * MULTIPLIER_BITS - 1)),
             "mul_start": In(1),
             "mul_done": Out(1),
         })
@@ -403,11 +403,8 @@ class TrajectoryInterpolator(wiring.Component):
 
         with m.FSM():
             with m.State("IDLE"):
-                m.d.comb += [ma.eq(self.mul_a), mb.eq(self.mul_b), mul_start.eq(self.mul_start)]
-                with m.Switch(self.mul_round):
-                    for f in range(1, 2 * MULTIPLIER_BITS):
-                        with m.Case(f):
-                            m.d.comb += bias.eq(round_bias(f))
+                m.d.comb += [ma.eq(self.mul_a), mb.eq(self.mul_b), bias.eq(self.mul_bias),
+                             mul_start.eq(self.mul_start)]
                 with m.If(self.start | start_pending):
                     m.d.sync += [j.eq(0), start_pending.eq(0), abort_pending.eq(0)]
                     with m.If(self.abort | abort_pending):
