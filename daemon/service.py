@@ -51,7 +51,7 @@ import canopen
 
 from jointguard.can_bus import check_server, describe
 from jointguard.protocol.messages import MODE_CSP, MODE_SEGMENTS, Cia402Command, Cia402State, EmcyCode
-from jointguard.protocol.registers import REACTION_NAMES
+from jointguard.protocol.registers import REACTION_NAMES, REFUSE_INHIBITED, refusal_name
 
 from .config import DaemonConfig
 from .logs import RunLogs
@@ -69,6 +69,8 @@ log = logging.getLogger("jointguard.daemon")
 #: The daemon's states.
 STATES = ("starting", "ready", "moving", "reacting", "holding", "admittance", "fault", "disconnected", "stopping")
 _PATH_POINTS = 20_000
+#: How many times a back-off segment is offered when the node refuses it as "reaction active".
+BACKOFF_ATTEMPTS = 5
 _HANDOFF_S = 0.005                  # the longest the notifier thread yields to the reaction worker (_on_event)
 _LOCKSTEP_SDO_TIMEOUT_S = 3.0       # lockstep: how long an SDO answer may take (the node runs its period first)
 
@@ -436,7 +438,22 @@ class JointGuardDaemon:
             return
         segment = self._plan_from_here(target)
         self._event("backoff", target_rad=target, duration_updates=segment.duration_updates)
-        self._send_segment(segment)
+        for attempt in range(1, BACKOFF_ATTEMPTS):
+            status = self._offer_segment(segment)
+            if status != REFUSE_INHIBITED:
+                break
+            # the FPGA entered its reaction again between the statusword read and the segment
+            # (another joint's flag rose: the arm still leans on what it hit): leave it again, re-plan
+            self._event("backoff", retry=attempt, refused=refusal_name(status))
+            self._write_object("reaction_reset", 1, verify=False)
+            self._mark_reset()
+            self._wait_reaction_left()
+            segment = self._plan_from_here(target)
+        else:
+            status = self._offer_segment(segment)
+        if status:
+            raise DaemonError(f"the node refused the back-off segment to {list(segment.targets_counts)} counts in "
+                              f"{segment.duration_updates} updates (segment_status {status}: {refusal_name(status)})")
         self._wait_updates(segment.duration_updates, self._stop)
 
     def _start_admittance(self) -> None:
@@ -505,6 +522,13 @@ class JointGuardDaemon:
             time.sleep(wait)
 
     def _send_segment(self, segment: Segment) -> None:
+        status = self._offer_segment(segment)
+        if status:
+            raise DaemonError(f"the node refused the segment to {list(segment.targets_counts)} counts in "
+                              f"{segment.duration_updates} updates (segment_status {status}: {refusal_name(status)})")
+
+    def _offer_segment(self, segment: Segment) -> int:
+        """Send ``segment`` as the node's segment RPDOs; its ``segment_status`` (``REFUSE_*``, 0: accepted)."""
         self._after_reset()
         segment_pdos = [p for p in self.node.rpdo.map.values() if p.enabled and p.trans_type is not None
                         and p.trans_type > 240]
@@ -514,10 +538,7 @@ class JointGuardDaemon:
                 name = var.name.split(".")[0]
                 var.raw = segment.targets_counts[joint] if name == "segment_target" else segment.duration_updates
             pdo.transmit()
-        status = self._read_object("segment_status")
-        if status:
-            raise DaemonError(f"the node refused the segment to {list(segment.targets_counts)} counts in "
-                              f"{segment.duration_updates} updates (segment_status {status})")
+        return self._read_object("segment_status")
 
     def _wait_updates(self, updates: int, abort: threading.Event) -> bool:
         """Until the node has run ``updates`` updates (counted in telemetry sets); False if aborted."""

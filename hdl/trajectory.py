@@ -72,6 +72,9 @@ from amaranth.hdl import Array, Module, Mux, Signal, signed, unsigned
 from amaranth.lib import data, stream, wiring
 from amaranth.lib.wiring import In, Out
 
+from jointguard.protocol.registers import (REFUSAL_NAMES, REFUSE_ACCELERATION, REFUSE_DURATION, REFUSE_INHIBITED,
+                                         REFUSE_JOINT, REFUSE_NONE, REFUSE_POSITION, REFUSE_QUEUE_FULL,
+                                         REFUSE_VELOCITY)
 from .qformat import POSITION_COUNTS, VELOCITY_CPS, QFormat
 
 __all__ = ["TrajectoryInterpolator", "JointLimits", "segment_layout", "SETPOINT_COUNTS", "ACCEL_PEAK_Q16",
@@ -84,11 +87,6 @@ SETPOINT_COUNTS = QFormat(31, 16)
 #: ⌈(10/√3)·2^16⌉: peak |s''| of the quintic blend, UQ3.16 (rounded up: the check is conservative).
 ACCEL_PEAK_Q16 = math.ceil(10 / math.sqrt(3) * 65536)
 
-REFUSE_NONE, REFUSE_JOINT, REFUSE_INHIBITED, REFUSE_QUEUE_FULL, REFUSE_DURATION, REFUSE_POSITION, \
-    REFUSE_VELOCITY, REFUSE_ACCELERATION = range(8)
-REFUSAL_NAMES = ("accepted", "no such joint", "reaction active", "queue full", "zero duration",
-                 "target beyond the position limits", "peak velocity above the limit",
-                 "peak acceleration above the limit")
 
 #: One segment: 7 bytes (module docstring).
 segment_layout = data.StructLayout({"joint": unsigned(8), "target": signed(32), "duration": unsigned(16)})

@@ -40,7 +40,9 @@ from typing import Iterator
 
 __all__ = ["Register", "RegisterMap", "Status", "BlockSpec", "BLOCKS", "build_register_map", "object_of",
            "address_of_object", "REACTION_NAMES", "REACTION_LEVELS", "SENSOR_FLAG_NAMES", "ADDRESS_BITS",
-           "DATA_BITS", "STATUS_BITS", "MAX_JOINTS", "DEVICE_ID", "OBJECT_INDEX_BASE", "ACCESSES"]
+           "DATA_BITS", "STATUS_BITS", "MAX_JOINTS", "DEVICE_ID", "OBJECT_INDEX_BASE", "ACCESSES",
+           "REFUSE_NONE", "REFUSE_JOINT", "REFUSE_INHIBITED", "REFUSE_QUEUE_FULL", "REFUSE_DURATION",
+           "REFUSE_POSITION", "REFUSE_VELOCITY", "REFUSE_ACCELERATION", "REFUSAL_NAMES", "refusal_name"]
 
 #: Bus widths (bits): address, read/write data, status.
 ADDRESS_BITS, DATA_BITS, STATUS_BITS = 16, 32, 3
@@ -60,6 +62,18 @@ REACTION_NAMES = ("none", "stop", "zero-g", "reflex", "cut-torque")
 REACTION_LEVELS = ("tracking", "contact", "collision", "fault")
 #: Bits of the ``sensor_flags`` telemetry, LSB first (the front end's sample flags).
 SENSOR_FLAG_NAMES = ("saturated", "stuck", "missing", "index_seen")
+#: ``segment_status``: why the trajectory refused the last segment offered (0: accepted), the
+#: gateware's reason code (``hdl.trajectory``) and what a master reports.
+REFUSE_NONE, REFUSE_JOINT, REFUSE_INHIBITED, REFUSE_QUEUE_FULL, REFUSE_DURATION, REFUSE_POSITION, \
+    REFUSE_VELOCITY, REFUSE_ACCELERATION = range(8)
+REFUSAL_NAMES = ("accepted", "no such joint", "reaction active", "queue full", "zero duration",
+                 "target beyond the position limits", "peak velocity above the limit",
+                 "peak acceleration above the limit")
+
+
+def refusal_name(code: int) -> str:
+    """The meaning of a ``segment_status`` code (an unknown code says so)."""
+    return REFUSAL_NAMES[code] if 0 <= code < len(REFUSAL_NAMES) else f"unknown reason {code}"
 
 
 class Status(enum.IntEnum):

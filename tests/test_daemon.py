@@ -4,6 +4,7 @@ supervision, reactions, logs, systemd notify datagrams and the control socket.""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -410,6 +411,33 @@ class _Lines:
         pass
 
 
+@contextlib.contextmanager
+def running_daemon(config):
+    """The daemon started and run in a thread; stopped and closed at the end of the block."""
+    daemon = JointGuardDaemon(config)
+    runner = threading.Thread(target=daemon.run, daemon=True)
+    try:
+        daemon.start()
+        runner.start()
+        yield daemon
+    finally:
+        daemon.request_stop()
+        runner.join(2.0)
+        daemon.close()
+
+
+def move_then_collide(daemon, config, harness):
+    """The daemon moves joint 1 towards 0.2 rad, the harness's arm reaches 0.1 rad (the path the
+    daemon records), then +3.9 A on joint 1: a collision."""
+    wait_until(lambda: daemon.telemetry.sample_count >= 3, what="telemetry")
+    move = request(config.socket_path, {"command": "move", "target_rad": [0.2, 0.0]})
+    assert move["ok"], move
+    wait_until(lambda: len(daemon._path) >= 3, what="path recorded")
+    harness.positions = [round(0.1 * CPR), 0]
+    wait_until(lambda: len(daemon._path) >= 6, what="path recorded")
+    harness.currents = [8000, 0]
+
+
 def test_collision_then_backoff_and_logs(tmp_path, eds_file):
     """A current step makes the observer's residual cross both thresholds: the node sends its
     event frames; the daemon logs the collision, sends reaction_reset then a back-off segment,
@@ -423,13 +451,7 @@ def test_collision_then_backoff_and_logs(tmp_path, eds_file):
         try:
             daemon.start()
             runner.start()
-            wait_until(lambda: daemon.telemetry.sample_count >= 3, what="telemetry")
-            move = request(config.socket_path, {"command": "move", "target_rad": [0.2, 0.0]})
-            assert move["ok"], move
-            wait_until(lambda: len(daemon._path) >= 3, what="path recorded")
-            harness.positions = [round(0.1 * CPR), 0]    # the arm has moved 0.1 rad (the harness's arm)
-            wait_until(lambda: len(daemon._path) >= 6, what="path recorded")
-            harness.currents = [8000, 0]                # +3.9 A on joint 1: a collision
+            move_then_collide(daemon, config, harness)
             wait_until(lambda: daemon.state == "holding", 5.0, "back-off done")
             answer = request(config.socket_path, {"command": "move", "target_rad": [0.0, 0.0]})
             assert not answer["ok"] and "holding" in answer["error"]
@@ -484,6 +506,48 @@ def test_collision_then_backoff_and_logs(tmp_path, eds_file):
     assert {"/joints", "/events"} <= topics
     above = [abs(j["residual_nm"][0]) > j["collision_threshold_nm"][0] for j in joints]
     assert any(above) and not above[0]
+
+
+def test_backoff_refused_as_reaction_active_is_offered_again(tmp_path, eds_file):
+    """Between the daemon's statusword read (the reaction left) and its back-off segment, a flag
+    of joint 2 rises (the arm still leans on what it hit): the FPGA enters its reaction again
+    and refuses the segment, ``segment_status`` 2.  The daemon resets the reaction again, waits
+    for it to be left, re-plans and offers the back-off again: it is accepted, the daemon holds."""
+    channel = channel_name()
+    config = load_config(write_config(tmp_path, eds_file, channel))
+    with NodeHarness(channel) as harness:
+        seg = harness.profile.segment_rpdo(0).cob_id
+        original = harness.adapter._receive
+        armed = {"push": True, "refused": []}
+        daemons = []
+
+        def receive(can_id, data):
+            if can_id == seg and armed["push"] and daemons and daemons[0].state == "reacting" \
+                    and harness.node.top.control.reaction == 0:
+                armed["push"] = False                # joint 2 crosses its thresholds now, before the segment
+                with harness.adapter.lock:
+                    for _ in range(2000):
+                        harness.node.update([8000, 8000], list(harness.positions), [0, 0])
+                        if harness.node.top.control.reaction != 0:
+                            break
+                    harness.adapter._flush()
+                original(can_id, data)
+                armed["refused"].append(harness.read("segment_status"))
+                return
+            original(can_id, data)
+
+        harness.adapter._receive = receive
+        with running_daemon(config) as daemon:
+            daemons.append(daemon)
+            move_then_collide(daemon, config, harness)
+            wait_until(lambda: daemon.state == "holding", 8.0, "back-off done")
+            harness.currents = [0, 0]
+    assert armed["refused"] == [2]                   # REFUSE_INHIBITED: "reaction active"
+    events = events_of(config)
+    backoff = [e for e in events if e["kind"] == "backoff"]
+    assert backoff[0]["target_rad"][0] == pytest.approx(0.05, abs=1e-3)
+    assert [e.get("refused") for e in backoff[1:]] == ["reaction active"]
+    assert daemon.state != "fault"
 
 
 def test_restarted_daemon_resynchronizes_without_moving(tmp_path, eds_file):
@@ -646,17 +710,8 @@ def test_watchdog_at_half_watchdog_usec_and_stopping(tmp_path, eds_file, monkeyp
                 pass
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
-    with NodeHarness(channel):
-        daemon = JointGuardDaemon(config)
-        runner = threading.Thread(target=daemon.run, daemon=True)
-        try:
-            daemon.start()
-            runner.start()
-            time.sleep(1.0)
-        finally:
-            daemon.request_stop()
-            runner.join(2.0)
-            daemon.close()
+    with NodeHarness(channel), running_daemon(config):
+        time.sleep(1.0)
     time.sleep(0.2)
     reading.set()
     reader.join(1.0)

@@ -127,3 +127,20 @@ def test_register_codes_and_words():
         rmap["kp", 2]
     with pytest.raises(KeyError, match="register 'nope'"):
         rmap["nope"]
+
+
+def test_segment_refusal_codes_are_the_gateways_and_have_names():
+    """The trajectory's reason codes are the protocol's (one definition), each with its name;
+    ``segment_status`` holds all of them; an unknown code is named as unknown."""
+    from jointguard.hdl import trajectory
+    from jointguard.protocol import registers
+
+    codes = [registers.REFUSE_NONE, registers.REFUSE_JOINT, registers.REFUSE_INHIBITED,
+             registers.REFUSE_QUEUE_FULL, registers.REFUSE_DURATION, registers.REFUSE_POSITION,
+             registers.REFUSE_VELOCITY, registers.REFUSE_ACCELERATION]
+    assert codes == list(range(len(registers.REFUSAL_NAMES)))
+    assert trajectory.REFUSE_INHIBITED is registers.REFUSE_INHIBITED
+    assert registers.refusal_name(registers.REFUSE_INHIBITED) == "reaction active"
+    assert registers.refusal_name(99) == "unknown reason 99"
+    status = next(b for b in registers.BLOCKS if b.name == "segment_status")
+    assert max(codes) < 1 << status.width
