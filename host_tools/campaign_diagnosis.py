@@ -47,19 +47,31 @@ friction model (``sim.friction``), so a hypothesis acts there only while the joi
 models are compared by the Bayesian information criterion with the effective number of samples
 of a low-passed signal (one per observer time constant 1/K and joint), so a 3- or 6-parameter
 contact must explain the data clearly better than the 1-parameter torque loss to win, and an
-exact tie goes to the simpler model.  A torque loss is an exact model of the residual, so it is
-also required to leave no more than the same run's collision-free residual (its mean square per
-joint over the motion before the onset); when it does not, no model explains the alarm and the
-reading is the safe one, a collision.  (That test is strict — on white noise alone it would
-reject half the true losses; it holds here because the residual's model error during the motion
-is larger than in the short window: on the UR5 a torque loss leaves 5–90 % of it.)  The window ends one time constant after the alarm: later, the
-reaction's transients (the arm braking through zero velocity, where the friction model is least
-accurate) dominate every joint.
+exact tie goes to the simpler model.  A joint that stays below its contact level and runs at or
+below its Stribeck velocity in the window (the move's end, a reversal: where the friction model
+is least accurate) carries model error, not the disturbance: fitting it earns no credit.  A
+torque loss is an exact model of the residual, so what it leaves must also be consistent with
+the same run's collision-free residual (its mean square per joint over the motion before the
+onset): a chi-square test with the window's effective samples at
+:data:`NOISE_TEST_PROBABILITY`; when it fails, no model explains the alarm and the reading is the
+safe one, a collision.
+
+The window: from the onset (the last sample with every residual below :data:`QUIET_FRACTION` of
+its contact level) — or, when the alarmed joints had an earlier excursion above that level
+lasting the residual's half-life (ln 2 time constants) within
+:data:`EXPLAIN_HISTORY_S` (a hand's first impacts, after
+which the residual fell back), from before that excursion: a torque loss cannot make a
+disturbance come and go while its motor torque stays — to one time constant after the alarm, or
+up to :data:`EXPLAIN_AFTER_MAX_TIME_CONSTANTS` while every joint moving faster than its Stribeck
+velocity at the alarm still does.  After the alarm the reaction changes the motor torques
+(zero-g: gravity compensation), which a torque loss follows and a contact force does not;
+slower, the arm braking through zero velocity, the friction model's error dominates.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import numpy as np
 
@@ -70,7 +82,8 @@ from jointguard.sim.robot import Robot
 from jointguard.sim.sensors import CurrentDecoder, EncoderQuantizer
 
 __all__ = ["RunDiagnosis", "Hypothesis", "Explanation", "Diagnoser", "STUCK_SAMPLES", "ENCODER_JUMP_COUNTS",
-           "CURRENT_WINDOW", "CURRENT_SIGMAS", "EXPLAIN_AFTER_TIME_CONSTANTS", "EXPLAIN_HISTORY_S", "QUIET_FRACTION"]
+           "CURRENT_WINDOW", "CURRENT_SIGMAS", "EXPLAIN_AFTER_TIME_CONSTANTS", "EXPLAIN_AFTER_MAX_TIME_CONSTANTS",
+           "EXPLAIN_HISTORY_S", "QUIET_FRACTION", "EXCURSION_TIME_CONSTANTS", "NOISE_TEST_PROBABILITY"]
 
 #: Identical ADC codes in a row that mean a stuck converter.
 STUCK_SAMPLES = 10
@@ -81,11 +94,21 @@ CURRENT_WINDOW = 32
 CURRENT_SIGMAS = 6.0
 #: The observer alarm's window ends this many observer time constants (1/K) after the alarm.
 EXPLAIN_AFTER_TIME_CONSTANTS = 1.0
+#: ... or later, up to this many, while every joint moving at the alarm still moves faster than
+#: its Stribeck velocity (the reaction changes the motor torques there, a contact force does not
+#: follow them; slower, the friction model is least accurate).
+EXPLAIN_AFTER_MAX_TIME_CONSTANTS = 4.0
+#: A torque loss is rejected when what it leaves exceeds the collision-free level by more than
+#: chance would at this probability (chi-square with the window's effective samples).
+NOISE_TEST_PROBABILITY = 0.01
 #: Longest history before the alarm that the window holds (s).
 EXPLAIN_HISTORY_S = 0.5
 #: The onset of the disturbance: the last sample with every residual below this share of its
 #: contact level.
 QUIET_FRACTION = 0.5
+#: An excursion above the quiet level that lasts this many observer time constants (ln 2: the
+#: half-life of the residual after a pulse) is a disturbance, not a noise spike.
+EXCURSION_TIME_CONSTANTS = float(np.log(2.0))
 #: Unexplained residual below 1 % of the contact level (rms) is noise (as ``MomentumObserver.diagnose``).
 _FLOOR = 0.01
 #: Candidate end samples of a contact that ended within the window (evenly spread).
@@ -128,24 +151,28 @@ class Hypothesis:
 @dataclass(frozen=True)
 class Explanation:
     """:meth:`Diagnoser.explain`'s result: every hypothesis (best first), the window
-    ``[start, stop]`` (ticks), the weighted residual energy in it and the run's collision-free
-    residual level over the same samples (``noise``, same units)."""
+    ``[start, stop]`` (ticks), the weighted residual energy in it, the run's collision-free
+    residual level over the same samples (``noise``, same units) and the most a torque loss may
+    leave (``noise_limit``: ``noise`` times the chi-square ratio at
+    :data:`NOISE_TEST_PROBABILITY`)."""
 
     hypotheses: tuple
     start: int
     stop: int
     energy: float
     noise: float
+    noise_limit: float
 
     @property
     def best(self) -> Hypothesis:
         return self.hypotheses[0]
 
     def torque_loss(self) -> Hypothesis | None:
-        """The torque loss, when it is the best model and explains the residual down to the
-        collision-free level; else None (then a contact is the reading)."""
+        """The torque loss, when it is the best model and what it leaves passes the chi-square
+        test against the collision-free level (``noise_limit``); else None (then a contact is the
+        reading)."""
         best = self.best
-        return best if best.kind == "torque_loss" and best.unexplained <= self.noise else None
+        return best if best.kind == "torque_loss" and best.unexplained <= self.noise_limit else None
 
     def contact(self) -> Hypothesis | None:
         """The best contact hypothesis, None without contact points."""
@@ -160,6 +187,17 @@ def _first_run(mask: np.ndarray, length: int) -> int | None:
     run = np.convolve(mask.astype(np.int64), np.ones(length, dtype=np.int64), mode="full")[: mask.size]
     hits = np.flatnonzero(run >= length)
     return int(hits[0]) if hits.size else None
+
+
+def _chi_square_ratio(dof: float) -> float:
+    """χ²_p(ν)/ν at :data:`NOISE_TEST_PROBABILITY` p (upper tail) for ν = ``dof`` (at least
+    1): the Wilson–Hilferty approximation (within a few % for ν >= 1), so that no statistics
+    package is needed; 1.0 when the probability is 0 (the strict test)."""
+    if NOISE_TEST_PROBABILITY <= 0.0:
+        return 1.0
+    z = NormalDist().inv_cdf(1.0 - NOISE_TEST_PROBABILITY)
+    nu = max(float(dof), 1.0)
+    return max(1.0 - 2.0 / (9.0 * nu) + z * np.sqrt(2.0 / (9.0 * nu)), 0.0) ** 3
 
 
 class Diagnoser:
@@ -189,7 +227,12 @@ class Diagnoser:
         self._torque_per_amp = robot.torque_per_amp()
         self._points = [(name, int(link), self.dynamics.point_kinematics(int(link), point, raw=True))
                         for name, (link, point) in sorted(robot.contact_points.items())]
-        self._after = max(1, int(round(EXPLAIN_AFTER_TIME_CONSTANTS / (float(np.min(config.gain_per_s)) * self.period))))
+        time_constant = 1.0 / (float(np.min(config.gain_per_s)) * self.period)
+        self._after = max(1, int(round(EXPLAIN_AFTER_TIME_CONSTANTS * time_constant)))
+        self._excursion = max(1, int(round(EXCURSION_TIME_CONSTANTS * time_constant)))
+        self._after_max = max(self._after, int(round(EXPLAIN_AFTER_MAX_TIME_CONSTANTS * time_constant)))
+        self._stribeck = (np.asarray(friction.stribeck_velocity_rad_s, dtype=float) if friction is not None
+                          else np.zeros(self.n))
         self._history = max(2, int(round(EXPLAIN_HISTORY_S / self.period)))
 
     # ----------------------------------------------------------------- monitors
@@ -281,12 +324,12 @@ class Diagnoser:
             return RunDiagnosis("actuator_fault", loss.joint + 1, alarm_s, monitor_s,
                                 f"joint {loss.joint + 1}'s residual follows its motor torque: a torque loss "
                                 f"alpha = {loss.parameters[0]:.2f} explains it best (unexplained "
-                                f"{loss.unexplained:.3g} <= collision-free {explanation.noise:.3g})")
+                                f"{loss.unexplained:.3g} <= collision-free limit {explanation.noise_limit:.3g})")
         contact = explanation.contact()
         if contact is not None:
             why = ("a contact explains it best" if explanation.best.kind == "contact" else
                    f"no torque loss explains it down to the collision-free level ({explanation.best.unexplained:.3g} > "
-                   f"{explanation.noise:.3g})")
+                   f"{explanation.noise_limit:.3g})")
             return RunDiagnosis("collision", contact.joint + 1, alarm_s, monitor_s,
                                 f"{why}: a contact at '{contact.point}' on link {contact.joint + 1}")
         residual = series["residual_nm"][explanation.start:explanation.stop + 1]
@@ -310,11 +353,11 @@ class Diagnoser:
 
     def explain(self, series: dict, alarm_tick: int) -> Explanation:
         """Fit the torque-loss and contact models (module docstring) to the residual around the
-        observer alarm at ``alarm_tick``: from the onset (the last sample before it with every
-        residual below :data:`QUIET_FRACTION` of its contact level, at most
-        :data:`EXPLAIN_HISTORY_S` back) to :data:`EXPLAIN_AFTER_TIME_CONSTANTS` time constants
-        after it.  ``series`` needs ``residual_nm``, ``current_meas_a``, ``q_meas_rad`` and
-        ``qd_est_rad_s``."""
+        observer alarm at ``alarm_tick``, over the window of the module docstring (from the
+        onset, or before an earlier excursion of the alarmed joints, at most
+        :data:`EXPLAIN_HISTORY_S` back, to one to :data:`EXPLAIN_AFTER_MAX_TIME_CONSTANTS` time
+        constants after the alarm).  ``series`` needs ``residual_nm``, ``current_meas_a``,
+        ``q_meas_rad`` and ``qd_est_rad_s``."""
         residual = np.asarray(series["residual_nm"], dtype=float)
         ticks, n = residual.shape
         if not 0 <= alarm_tick < ticks:
@@ -322,7 +365,26 @@ class Diagnoser:
         level = self._contact_nm
         quiet = np.flatnonzero(np.all(np.abs(residual[:alarm_tick + 1]) < QUIET_FRACTION * level, axis=1))
         start = min(max(int(quiet[-1]) if quiet.size else 0, alarm_tick - self._history), max(alarm_tick - 1, 0))
+        # an earlier excursion within the history (a hand's first impacts, after which the residual
+        # fell back below the quiet level): the window starts before it, so that a model must also
+        # explain that the disturbance came and went (a torque loss cannot, its motor torque stayed)
+        first = max(0, alarm_tick - self._history)
+        alarmed = np.abs(residual[alarm_tick]) >= QUIET_FRACTION * level
+        loud = np.any(np.abs(residual[first:start + 1, alarmed]) >= QUIET_FRACTION * level[alarmed], axis=1)
+        held = np.flatnonzero(np.convolve(loud.astype(np.int64), np.ones(self._excursion, dtype=np.int64),
+                                          mode="valid") >= self._excursion)
+        if held.size:
+            calm = np.flatnonzero(~loud[:int(held[0])])
+            if calm.size:
+                start = first + int(calm[-1])
         stop = min(ticks - 1, alarm_tick + self._after)
+        velocity = np.asarray(series["qd_est_rad_s"], dtype=float)
+        if self._after_max > self._after:
+            fast = np.abs(velocity[alarm_tick]) > self._stribeck
+            later = velocity[alarm_tick + 1:min(ticks, alarm_tick + self._after_max + 1)]
+            slowed = np.flatnonzero((np.abs(later[:, fast]) <= self._stribeck[fast]).any(axis=1))
+            if fast.any():
+                stop = max(stop, min(ticks - 1, alarm_tick + (int(slowed[0]) if slowed.size else later.shape[0])))
         if stop <= start:
             raise ValueError(f"alarm tick {alarm_tick} of {ticks}: no history to explain")
         m = stop - start
@@ -331,7 +393,6 @@ class Diagnoser:
         # the residual after the onset minus the free decay of its value at the onset
         y = (residual[rows] - self._pole[None, :] ** steps * residual[start][None, :]) / level
         energy = float(np.sum(y * y))
-        velocity = np.asarray(series["qd_est_rad_s"], dtype=float)
         band = self._rest_band if self._rest_band is not None else np.zeros(n)
         # the run's collision-free residual level: its mean square over the motion before the onset
         before = residual[:start][(np.abs(velocity[:start]) > band).any(axis=1)] / level
@@ -356,7 +417,17 @@ class Diagnoser:
         effective = max(1.0, m * float(np.sum(1.0 - self._pole)))
         floor = samples * _FLOOR ** 2
 
-        def score(unexplained, count):
+        column_energy = np.sum(y * y, axis=0)
+        # a joint that stays below its contact level and runs at or below its Stribeck velocity
+        # somewhere in the window (the motion's end, a reversal) carries the friction model's error,
+        # not the disturbance's: a model that fits it there (a contact's force has the freedom to)
+        # earns no credit for that, and doing worse there still costs
+        slow = np.any(np.abs(velocity[start:stop + 1]) <= self._stribeck, axis=0)
+        quiet_joint = (np.max(np.abs(residual[start:stop + 1]), axis=0) < level) & slow
+        credit_floor = np.where(quiet_joint, column_energy, 0.0)
+
+        def score(per_joint, count):
+            unexplained = float(np.sum(np.maximum(per_joint, credit_floor)))
             return effective * float(np.log(max(unexplained, floor) / samples)) + count * float(np.log(effective))
 
         hypotheses = []
@@ -367,8 +438,9 @@ class Diagnoser:
             # least squares under the constraint 0 <= alpha <= 1 (a drive cannot invert or amplify its torque)
             alpha = min(max(float(x @ target) / xx, 0.0), 1.0) if xx > 0 else 0.0
             left = target - alpha * x
-            unexplained = energy - float(target @ target) + float(left @ left)
-            hypotheses.append(Hypothesis("torque_loss", j, None, (alpha,), unexplained, score(unexplained, 1)))
+            per_joint = column_energy.copy()
+            per_joint[j] = float(left @ left)
+            hypotheses.append(Hypothesis("torque_loss", j, None, (alpha,), float(per_joint.sum()), score(per_joint, 1)))
         flat = y.reshape(-1)
         # the free decay after a sample: powers[i, j] = pole_j^(i + 1)
         powers = self._pole[None, :] ** np.arange(1, m + 1)[:, None]
@@ -383,7 +455,7 @@ class Diagnoser:
                 regressors = block[:, :, :count].reshape(samples, count)
                 force, *_ = np.linalg.lstsq(regressors, flat, rcond=None)
                 left = regressors @ force - flat
-                fits.append((float(left @ left), count, tuple(np.round(force, 6))))
+                fits.append((np.sum(left.reshape(m, n) ** 2, axis=0), count, tuple(np.round(force, 6))))
             # a contact that ended at sample e (the arm bounced off or the reaction backed it away):
             # a constant force before, none after, so the residual then decays freely
             constant = block[:, :, :3]
@@ -392,13 +464,15 @@ class Diagnoser:
                 regressors = regressors.reshape(samples, 3)
                 force, *_ = np.linalg.lstsq(regressors, flat, rcond=None)
                 left = regressors @ force - flat
-                fits.append((float(left @ left), 4, tuple(np.round(force, 6)) + (round((end - 1) * self.period, 6),)))
-            for unexplained, count, parameters in fits:
+                fits.append((np.sum(left.reshape(m, n) ** 2, axis=0), 4,
+                             tuple(np.round(force, 6)) + (round((end - 1) * self.period, 6),)))
+            for per_joint, count, parameters in fits:
                 mean_force = np.asarray(parameters[:3]) + (np.asarray(parameters[3:6]) / 2 if count == 6 else 0.0)
                 if float(mean_force @ point_velocity) > 0.0:
                     # a passive object only pushes back against the motion that runs into it: a force
                     # along the point's own motion at the onset is no contact at that point
                     continue
-                hypotheses.append(Hypothesis("contact", link, name, parameters, unexplained, score(unexplained, count)))
+                hypotheses.append(Hypothesis("contact", link, name, parameters, float(per_joint.sum()),
+                                             score(per_joint, count)))
         hypotheses.sort(key=lambda h: (h.score, h.kind != "torque_loss"))
-        return Explanation(tuple(hypotheses), start, stop, energy, noise)
+        return Explanation(tuple(hypotheses), start, stop, energy, noise, noise * _chi_square_ratio(effective - 1.0))

@@ -69,11 +69,13 @@ def test_monitors_on_synthetic_streams():
 
 # ----------------------------------------------------------------------------- collision or actuator fault
 
-def _synthetic_run(robot_name, disturbance, *, ticks=1400, onset=800, seed=0):
+def _synthetic_run(robot_name, disturbance, *, ticks=1400, onset=800, seed=0, motor_torque=None):
     """A moving arm's recorded streams with the residual the observer leaves for
     ``disturbance(t_s, q, tau_m) -> d (n,)`` from ``onset``: the closed form of its recursion
     r_k = pole·r_{k−1} + (1 − pole)·d_k, plus the motion's model error before the onset (5 % of
-    the contact level) and measurement noise (2 %) after it."""
+    the contact level) and measurement noise (2 %) after it.  ``motor_torque(t_s, alarm) ->
+    (ticks, n)`` N·m replaces the default motor torques; it is called again with the alarm tick
+    (None the first time), as a reaction changes them from the alarm on."""
     robot = load_robot(robot_name)
     config = ObserverConfig.for_robot(robot)
     diagnoser = Diagnoser(robot, config)
@@ -83,20 +85,31 @@ def _synthetic_run(robot_name, disturbance, *, ticks=1400, onset=800, seed=0):
     home = robot.position_limits().mean(axis=1)
     q = home + 0.3 * np.sin(2 * np.pi * 0.4 * t[:, None] + phase)
     qd = 0.3 * 2 * np.pi * 0.4 * np.cos(2 * np.pi * 0.4 * t[:, None] + phase)
-    tau_m = (20.0 + 8.0 * np.sin(2 * np.pi * 3.0 * t[:, None] + 2 * phase)) * np.linspace(1.0, 0.2, n)
     pole = diagnoser._pole
     level = np.asarray(config.contact_threshold_nm)
-    rng = np.random.default_rng(seed)
-    residual = np.zeros((ticks, n))
-    state = np.zeros(n)
-    for k in range(ticks):
-        d = disturbance(t[k], q[k], tau_m[k]) if k >= onset else np.zeros(n)
-        state = pole * state + (1 - pole) * d
-        residual[k] = state + rng.normal(0.0, 0.05 if k < onset else 0.02, n) * level
-    current = tau_m / robot.torque_per_amp()
-    series = {"t_s": t, "residual_nm": residual, "current_meas_a": current, "q_meas_rad": q, "qd_est_rad_s": qd}
-    crossings = np.flatnonzero((np.abs(residual[onset:]) > np.asarray(config.collision_threshold_nm)).any(axis=1))
-    return robot, diagnoser, series, onset + int(crossings[0]) if crossings.size else None
+
+    def record(tau_m):
+        rng = np.random.default_rng(seed)
+        residual = np.zeros((ticks, n))
+        state = np.zeros(n)
+        for k in range(ticks):
+            d = disturbance(t[k], q[k], tau_m[k]) if k >= onset else np.zeros(n)
+            state = pole * state + (1 - pole) * d
+            residual[k] = state + rng.normal(0.0, 0.05 if k < onset else 0.02, n) * level
+        crossings = np.flatnonzero((np.abs(residual[onset:]) > np.asarray(config.collision_threshold_nm)).any(axis=1))
+        return residual, onset + int(crossings[0]) if crossings.size else None
+
+    if motor_torque is None:
+        tau_m = (20.0 + 8.0 * np.sin(2 * np.pi * 3.0 * t[:, None] + 2 * phase)) * np.linspace(1.0, 0.2, n)
+        residual, alarm = record(tau_m)
+    else:
+        residual, alarm = record(motor_torque(t, None))
+        # the residual up to the alarm does not depend on the torques after it: the same alarm
+        tau_m = motor_torque(t, alarm)
+        residual, alarm = record(tau_m)
+    series = {"t_s": t, "residual_nm": residual, "current_meas_a": tau_m / robot.torque_per_amp(),
+              "q_meas_rad": q, "qd_est_rad_s": qd}
+    return robot, diagnoser, series, alarm
 
 
 def test_a_torque_loss_is_the_residual_following_its_motor_torque():
@@ -138,6 +151,45 @@ def test_a_contact_force_is_a_collision_on_its_link():
         assert np.allclose(jac_t @ np.asarray(best.parameters[:3]), jac_t @ force, atol=0.05 * np.abs(jac_t @ force).max())
 
 
+def test_paper_2r_joint_1_torque_loss_or_link_1_contact_by_the_reaction():
+    """On paper-2r joint 1 alone carries a joint-1 torque loss and any contact on link 1, and in
+    the window before the alarm both are a nearly constant disturbance.  At the alarm the
+    reaction (zero-g) changes the motor torque to gravity compensation: a torque loss
+    lag(−α·τ_m,1) follows it, a contact's lag(J_cᵀF) does not — each is named right."""
+    robot = load_robot("paper-2r")
+    dynamics = Dynamics(robot)
+    link, point = robot.contact_points["link1_mid"]
+
+    def holding(t, alarm):
+        # joint 1 holds about 5 N·m against gravity while moving; from the alarm on, 2 N·m (gravity only)
+        tau_m = np.tile([-5.0, 0.4], (t.size, 1)) + 0.05 * np.sin(2 * np.pi * 1.5 * t)[:, None]
+        if alarm is not None:
+            tau_m[alarm:] = [-2.0, -0.8]
+        return tau_m
+
+    def loss(t, q, tau_m):
+        return np.array([-0.3 * tau_m[0], 0.0])            # a drive keeping 70 % of its torque
+
+    _, diagnoser, series, alarm = _synthetic_run("paper-2r", loss, motor_torque=holding)
+    explanation = diagnoser.explain(series, alarm)
+    assert explanation.stop - alarm > diagnoser._after        # the window reaches past the reaction
+    found = explanation.torque_loss()
+    assert found is not None and found.joint == 0 and abs(found.parameters[0] - 0.3) < 0.05, explanation.hypotheses[:3]
+
+    free = _synthetic_run("paper-2r", lambda t, q, tau_m: np.zeros(2), motor_torque=holding)[2]
+    velocity = dynamics.jacobian(free["q_meas_rad"][801], int(link), point)[:3] @ free["qd_est_rad_s"][801]
+    force = -15.0 * velocity / np.linalg.norm(velocity)        # 15 N back against the point's motion
+
+    def contact(t, q, tau_m):
+        return dynamics.jacobian(q, int(link), point)[:3].T @ force
+
+    _, diagnoser, series, alarm = _synthetic_run("paper-2r", contact, motor_torque=holding)
+    explanation = diagnoser.explain(series, alarm)
+    assert explanation.torque_loss() is None, explanation.hypotheses[:3]
+    best = explanation.contact()
+    assert (best.point, best.joint) == ("link1_mid", int(link))
+
+
 def test_the_offset_or_gain_fit_uses_the_whole_record():
     """A gain drift while the command is constant is an offset to any fit; once the command
     changes (here 1.2 s after the trip, later than the 1 s the fit used to look), only the gain
@@ -173,7 +225,7 @@ def _accuracy(robot, families, runs, seed):
 def test_torque_losses_and_collisions_on_a_seeded_paper_2r_set():
     accuracy, total = _accuracy("paper-2r", ("torque-loss", "hard-hit", "iso-hand"), 60, 5)
     assert set(total) == {"torque-loss", "hard-hit", "iso-hand"}
-    assert accuracy["torque-loss"] >= 0.7, (accuracy, total)     # 85 % over 1,000 runs (README)
+    assert accuracy["torque-loss"] >= 0.85, (accuracy, total)    # 97 % over 1,000 runs (README)
     assert accuracy["hard-hit"] == 1.0 and accuracy["iso-hand"] >= 0.9, (accuracy, total)
 
 
