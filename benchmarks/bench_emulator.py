@@ -10,7 +10,9 @@ sends SYNC at the default SYNC period (object 0x3000 of the generated profile) w
 real-time factor (simulated / wall seconds), the computing real-time factor (simulated seconds
 per wall second spent in updates, and per CPU second of the emulator's thread), the lateness of
 the updates against the wall clock (p50, p99, p99.9, max) and how often it fell behind (an
-update later than one SYNC period).
+update later than one SYNC period).  Before each run, the same count for the machine alone
+(:func:`machine_stalls`: a deadline loop at the update period doing nothing): the floor that no
+emulator on this machine can go under.
 
 ``--lockstep`` instead: ``emulate --lockstep``, the master sends each SYNC as soon as the node's
 last TPDO of the previous one arrived (as fast as the emulator and the bus allow) for
@@ -65,6 +67,31 @@ def run(robot: str, duration_s: float, protocol: str, priority: list) -> dict:
     return summary
 
 
+def machine_stalls(duration_s: float, period_s: float, threshold_s: float) -> dict:
+    """The machine's own scheduling stalls, as the emulator would count them: a deadline loop
+    that does nothing but wait for update k's due time (``period_s`` apart, this process, no bus)
+    and counts "behind" the emulator's way (later than ``threshold_s``; caught up at half of it).
+    The floor under the emulator's count: its updates cannot be on time when the interpreter is
+    not run at all."""
+    lateness, events, behind = [], 0, False
+    start = time.monotonic()
+    for k in range(round(duration_s / period_s)):
+        due = start + k * period_s
+        while (wait := due - time.monotonic()) > 0:
+            if wait > 1e-4:
+                time.sleep(wait - 5e-5)
+        late = time.monotonic() - due
+        lateness.append(late)
+        if not behind and late > threshold_s:
+            events, behind = events + 1, True
+        elif behind and late <= threshold_s / 2:
+            behind = False
+    lateness.sort()
+    n = len(lateness)
+    return {"falls_behind": events, "p99_ms": round(lateness[int(n * 0.99)] * 1e3, 3),
+            "p99.9_ms": round(lateness[int(n * 0.999)] * 1e3, 3), "max_ms": round(lateness[-1] * 1e3, 3)}
+
+
 def run_lockstep(robot: str, duration_s: float, protocol: str) -> dict:
     profile = robot_device(robot).profile
     last = [t for t in profile.tpdos if t.synchronous][-1].cob_id
@@ -111,6 +138,11 @@ def main() -> None:
                   f"{s['compute_real_time_factor']}x wall / {s['cpu_real_time_factor']}x CPU of the updates / "
                   f"{s['process_cpu_real_time_factor']}x CPU of the process)", flush=True)
             continue
+        profile = robot_device(robot).profile
+        floor = machine_stalls(args.duration, 1 / profile.update_hz, profile.sync_period_updates / profile.update_hz)
+        print(f"{robot}: the machine alone (a deadline loop at the update period, no work, {args.duration:.0f} s): "
+              f"fell behind {floor['falls_behind']} times, lateness p99 {floor['p99_ms']} ms, p99.9 "
+              f"{floor['p99.9_ms']} ms, max {floor['max_ms']} ms", flush=True)
         s = run(robot, args.duration, protocol, priority)
         late = s.get("lateness_ms", {})
         print(f"{robot} ({protocol}, {' '.join(priority) or 'normal priority'}, load average {load:.2f} at start, {os.getloadavg()[0]:.2f} at end): {s['duration_s']:.0f} s at SYNC {s['sync_hz']:.0f} Hz ({s['syncs']} SYNCs, {s['frames_out']} "
