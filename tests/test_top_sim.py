@@ -16,6 +16,8 @@ needs_compiler = pytest.mark.skipif(cxxrtl.default_simulator() != "cxxrtl",
 
 #: The run of test_verify's CXXRTL test: the same top, so the same cached model.
 UPDATES, SEED = 20, 3
+#: Updates of the comparison with the Python devices (every clock edge in Python: the slow side).
+COMPARED = 10
 
 
 @pytest.fixture(scope="module")
@@ -24,9 +26,9 @@ def paper_2r():
     return robot, prepare(robot, updates=UPDATES, seed=SEED)
 
 
-def _replay(paper_2r, **options):
+def _replay(paper_2r, updates=UPDATES, **options):
     robot, run = paper_2r
-    return replay_top(run.top, robot, run.recording, start=0, updates=UPDATES, simulator="cxxrtl", **options)
+    return replay_top(run.top, robot, run.recording, start=0, updates=updates, simulator="cxxrtl", **options)
 
 
 @needs_compiler
@@ -35,15 +37,18 @@ def test_compiled_devices_are_the_python_devices(paper_2r):
     once compiled into the model: every update's sample, outputs and residuals, the bus answers,
     the cycle count the same; the encoders' pins equal EncoderModel's cycle for cycle."""
     robot, run = paper_2r
-    python = _replay(paper_2r, devices="python")
-    compiled = _replay(paper_2r, log_encoder_changes=200_000)
+    python = _replay(paper_2r, COMPARED, devices="python")
+    compiled = _replay(paper_2r, COMPARED)
     assert (python.devices, compiled.devices) == ("python", "compiled")
-    assert compiled.samples == python.samples and len(compiled.samples) == UPDATES
+    assert compiled.samples == python.samples and len(compiled.samples) == COMPARED
     assert compiled.hdl == python.hdl and compiled.model == python.model
     assert compiled.residuals == python.residuals and compiled.requests == python.requests
     assert compiled.cycles == python.cycles and compiled.mismatches == 0
     # every CS and SCLK change of every frame went through the Python AD7476 models' checks
-    assert compiled.adc_pin_changes >= 2 * 16 * UPDATES and compiled.adc_violations == 0
+    assert compiled.adc_pin_changes >= 2 * 16 * COMPARED and compiled.adc_violations == 0
+
+    compiled = _replay(paper_2r, log_encoder_changes=200_000)          # the encoders over the whole run
+    assert compiled.mismatches == 0 and compiled.samples[:COMPARED] == python.samples
 
     cycles = compiled.cycles
     angles = cycle_angles(run.recording, run.top.frontend.clock_hz, 0, cycles)
