@@ -140,8 +140,20 @@ def check_server(config: dict, timeout_s: float = 1.0) -> None:
         raise ValueError(f"nothing listens on {address[0]}:{address[1]} ({exc.strerror or exc})") from None
 
 
+class _SplitFrameFilter(logging.Filter):
+    """python-can's socketcand client warns "Got incomplete message" whenever a frame is split
+    between two TCP reads — normal on a busy stream, and it then reads the rest: not a warning."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("Got incomplete message")
+
+
 def open_bus(config: dict, **extra) -> can.BusABC:
     """``can.Bus(**config, **extra)``; a bus that cannot be opened raises ValueError naming it."""
+    if config.get("interface") == "socketcand":
+        socketcand_log = logging.getLogger("can.interfaces.socketcand.socketcand")
+        if not any(isinstance(f, _SplitFrameFilter) for f in socketcand_log.filters):
+            socketcand_log.addFilter(_SplitFrameFilter())
     try:
         check_server(config)
         return can.Bus(**config, **extra)

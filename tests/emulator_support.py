@@ -6,6 +6,7 @@ each SYNC, so that the frames it sends are the same, in the same order, run afte
 from __future__ import annotations
 
 import os
+import pathlib
 import queue
 import signal
 import subprocess
@@ -85,8 +86,13 @@ def can_logger(config: dict, path) -> subprocess.Popen:
     """python-can's ``can_logger`` recording the bus into ``path`` (format by suffix), once connected
     (the settings beyond interface and channel — socketcand's host, port — as ``--bus-kwargs``)."""
     extra = [f"{key}={value}" for key, value in config.items() if key not in ("interface", "channel")]
+    # its stderr to a file, not a pipe nobody reads: python-can's socketcand client logs a warning
+    # for every frame split between two TCP reads, and a full pipe would block the logger (it
+    # then missed SIGINT and was killed before writing its .blf)
+    errors = open(pathlib.Path(path).with_suffix(".stderr"), "wb")
     process = start([sys.executable, "-m", "can.logger", "-i", config["interface"], "-c", config["channel"],
-                     *(["--bus-kwargs", *extra] if extra else []), "-f", str(path)])
+                     *(["--bus-kwargs", *extra] if extra else []), "-f", str(path)], stderr=errors)
+    errors.close()
     wait_for_line(process, "Connected to")
     return process
 

@@ -80,3 +80,18 @@ def test_unreachable_bus_names_itself():
         remote_channel(0)
     with pytest.raises(ValueError, match="cannot open the CAN bus .*port=1\\b.*nothing listens on 127.0.0.1:1"):
         open_bus(socketcand_config(1))       # our check, at once: python-can's client would retry for 10 s
+
+
+def test_split_frame_warnings_of_the_socketcand_client_are_dropped_others_kept():
+    """Only the socketcand client's "incomplete message" warning (a frame split between two TCP
+    reads, then read whole) is filtered; its other warnings stay."""
+    import logging
+
+    from jointguard.can_bus import _SplitFrameFilter
+
+    def record(text):
+        return logging.LogRecord("can.interfaces.socketcand.socketcand", logging.WARNING, __file__, 1, text, (), None)
+
+    split = _SplitFrameFilter()
+    assert not split.filter(record("Got incomplete message => waiting for more data"))
+    assert split.filter(record("Invalid Frame: < frame 181 >"))
