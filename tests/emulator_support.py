@@ -25,11 +25,19 @@ from jointguard.sim.dynamics import Dynamics
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
 
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT at its default and not blocked, whatever the test process
+    inherited or set (an ignored or blocked disposition survives exec, and a ``can_logger`` told to
+    stop by SIGINT then never writes its .blf)."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start(args, **kw) -> subprocess.Popen:
     """A child process (own stdout/stderr pipes unless given)."""
     kw.setdefault("stdout", subprocess.PIPE)
     kw.setdefault("stderr", subprocess.PIPE)
-    return subprocess.Popen(args, env=ENV, stdin=subprocess.DEVNULL, **kw)
+    return subprocess.Popen(args, env=ENV, stdin=subprocess.DEVNULL, preexec_fn=_default_sigint, **kw)
 
 
 def wait_for_line(process: subprocess.Popen, text: str, timeout_s: float = 30.0) -> str:

@@ -390,7 +390,8 @@ def test_node_heartbeat_timeout_puts_the_daemon_into_fault(tmp_path, eds_file):
             harness.paused.set()                       # the node falls silent
             wait_until(lambda: daemon.state == "fault", 3.0, "fault")
             assert "heartbeat lost" in daemon.state_detail and "timeout 400 ms" in daemon.state_detail
-            assert any("FAULT: node 1 heartbeat lost" in line for line in err.lines)
+            wait_until(lambda: any("FAULT: node 1 heartbeat lost" in line for line in err.lines), 2.0,
+                       "the fault said on stderr")
             answer = request(config.socket_path, {"command": "move", "target_rad": [0.1, 0.0]})
             assert not answer["ok"] and "the daemon is fault" in answer["error"]
         finally:
