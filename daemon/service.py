@@ -88,6 +88,13 @@ class DaemonError(RuntimeError):
     """A request the daemon refuses now (one line)."""
 
 
+def _check_accepted(segment: "Segment", status: int) -> None:
+    """DaemonError naming the segment and the node's reason, unless ``segment_status`` is 0."""
+    if status:
+        raise DaemonError(f"the node refused the segment to {list(segment.targets_counts)} counts in "
+                          f"{segment.duration_updates} updates (segment_status {status}: {refusal_name(status)})")
+
+
 class _LoggedNetwork(canopen.Network):
     """A ``canopen.Network`` whose sent frames also go to the bus log (python-can interfaces
     do not receive their own frames by default) and mark the first reaction frame."""
@@ -438,10 +445,8 @@ class JointGuardDaemon:
             return
         segment = self._plan_from_here(target)
         self._event("backoff", target_rad=target, duration_updates=segment.duration_updates)
-        for attempt in range(1, BACKOFF_ATTEMPTS):
-            status = self._offer_segment(segment)
-            if status != REFUSE_INHIBITED:
-                break
+        attempt = 1
+        while (status := self._offer_segment(segment)) == REFUSE_INHIBITED and attempt < BACKOFF_ATTEMPTS:
             # the FPGA entered its reaction again between the statusword read and the segment
             # (another joint's flag rose: the arm still leans on what it hit): leave it again, re-plan
             self._event("backoff", retry=attempt, refused=refusal_name(status))
@@ -449,11 +454,8 @@ class JointGuardDaemon:
             self._mark_reset()
             self._wait_reaction_left()
             segment = self._plan_from_here(target)
-        else:
-            status = self._offer_segment(segment)
-        if status:
-            raise DaemonError(f"the node refused the back-off segment to {list(segment.targets_counts)} counts in "
-                              f"{segment.duration_updates} updates (segment_status {status}: {refusal_name(status)})")
+            attempt += 1
+        _check_accepted(segment, status)
         self._wait_updates(segment.duration_updates, self._stop)
 
     def _start_admittance(self) -> None:
@@ -522,10 +524,7 @@ class JointGuardDaemon:
             time.sleep(wait)
 
     def _send_segment(self, segment: Segment) -> None:
-        status = self._offer_segment(segment)
-        if status:
-            raise DaemonError(f"the node refused the segment to {list(segment.targets_counts)} counts in "
-                              f"{segment.duration_updates} updates (segment_status {status}: {refusal_name(status)})")
+        _check_accepted(segment, self._offer_segment(segment))
 
     def _offer_segment(self, segment: Segment) -> int:
         """Send ``segment`` as the node's segment RPDOs; its ``segment_status`` (``REFUSE_*``, 0: accepted)."""
