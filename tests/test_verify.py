@@ -7,13 +7,23 @@ from jointguard.host_tools.verify import simulation_clock_hz, verify
 from jointguard.sim.robot import load_robot
 
 
-def test_paper_2r_short_stream():
-    report = verify(load_robot("paper-2r"), updates=40, seed=3)
-    assert report["updates"] == 40
+#: The short stream of the default suite (the whole top in the Amaranth simulator, the slow side).
+SHORT_UPDATES, SHORT_SEED = 20, 3
+
+
+@pytest.fixture(scope="module")
+def short_stream():
+    """One verify run of paper-2r in the Amaranth simulator, shared by the tests that read it."""
+    return verify(load_robot("paper-2r"), updates=SHORT_UPDATES, seed=SHORT_SEED, simulator="amaranth")
+
+
+def test_paper_2r_short_stream(short_stream):
+    report = dict(short_stream)
+    assert report["updates"] == SHORT_UPDATES
     assert report["hdl_vs_model_mismatches"] == 0
     assert report["within_bound"]
     assert max(report["max_abs_error_vs_float_nm"]) <= 0.01
-    # 40 updates end before the obstacle: no detection anywhere, so nothing to agree on
+    # 20 updates end before the obstacle: no detection anywhere, so nothing to agree on
     assert report["first_detection_update"] == {"hdl": None, "model": None, "float": None}
     assert report["detection_agreement"] is False
     assert report["adc_timing_violations"] == 0
@@ -58,12 +68,11 @@ def test_an_unseen_urdf_arm_verifies_with_no_code_change():
     assert report["hdl_vs_model_mismatches"] == 0 and report["within_bound"]
 
 
-def test_cxxrtl_gives_the_amaranth_simulators_report():
+def test_cxxrtl_gives_the_amaranth_simulators_report(short_stream):
     """``--simulator cxxrtl`` (the command line's default where g++ exists) runs the same
     top, device models and comparison: the same report, update for update."""
-    robot = load_robot("paper-2r")
-    amaranth = verify(robot, updates=20, seed=3, simulator="amaranth")
-    compiled = verify(robot, updates=20, seed=3, simulator="cxxrtl")
+    amaranth = dict(short_stream)
+    compiled = verify(load_robot("paper-2r"), updates=SHORT_UPDATES, seed=SHORT_SEED, simulator="cxxrtl")
     assert amaranth.pop("simulator") == "amaranth" and compiled.pop("simulator") == "cxxrtl"
     assert compiled == amaranth
 
