@@ -1,7 +1,8 @@
 """The FPGA sensor front end: every joint's motor current and encoder, one sample per update tick.
 
-Owns the update tick generator, the composition of :class:`~jointguard.hdl.adc.Ad7476Sampler`
-and one :class:`~jointguard.hdl.quadrature.QuadratureDecoder` per joint, the run-time register
+Owns the update tick generator, the composition of :class:`~jointguard.hdl.adc.Ad7476Sampler`,
+one :class:`~jointguard.hdl.quadrature.QuadratureDecoder` per joint and the one
+:class:`~jointguard.hdl.quadrature.MtVelocityEstimator` that computes their velocities, the run-time register
 file of both (written through the ``config`` stream) and the layout of the sample that the
 observer consumes.  It does not sample, decode or filter anything itself, and it must not hold
 observer logic: the observer connects to ``samples`` and ``update``.
@@ -12,10 +13,14 @@ Timing
 of a period are scheduled so that the last one's CS falling edge (the ADC's sampling instant)
 comes ``schedule.lead_cycles`` clocks before the tick; the encoder positions are captured in that
 same clock (``Ad7476Sampler.acquire``), and the velocity measurement, started there, is finished
-before the tick.  At the clock edge ending the ``update`` cycle all fields of ``samples.payload``
-take the values of this period together, and ``samples.valid`` is high in the next clock.  The
-payload then holds until the next tick.  Latency from the sampling instant to ``samples.valid``:
-``lead_cycles + 1`` clocks (:attr:`SensorFrontEnd.sample_latency_s`; 1.4 us at 50 MHz).  The
+before the tick: the lead is at least the estimator's ``velocity_latency_cycles`` (``2 + 29 n``
+clocks at 50 MHz and 1 kHz for n joints, one joint after the other).  At the clock edge ending
+the ``update`` cycle all fields of ``samples.payload`` take the values of this period together,
+and ``samples.valid`` is high in the next clock.  The payload then holds until the next tick.
+Latency from the sampling instant to ``samples.valid``: ``lead_cycles + 1`` clocks
+(:attr:`SensorFrontEnd.sample_latency_s`; at 50 MHz 1.44 us for paper-2r, where the ADC frame
+and correction set the lead, and 3.56 us for the UR5, where its six velocities do; 1.52 us when
+each decoder had its own velocity unit).  The
 captured position is the encoder state ``filter_length + 3`` clocks before the sampling instant
 (synchronizer and glitch filter), and the current is the mean of the period's ``R`` conversions
 (``schedule.mean_age_s`` old at the tick).
@@ -50,7 +55,7 @@ from amaranth.lib.wiring import In, Out
 from jointguard.board import FPGA_CLOCK_HZ, VELOCITY_TIMEOUT_S
 from jointguard.hdl.adc import Ad7476Bus, Ad7476Sampler, OVERSAMPLING_RATIOS, sensor_calibration
 from jointguard.hdl.qformat import ADC_CODE, CURRENT_A, GAIN_Q, OFFSET_A, VELOCITY_CPS
-from jointguard.hdl.quadrature import (ILLEGAL_COUNT_BITS, EncoderSignature, IndexMode,
+from jointguard.hdl.quadrature import (ILLEGAL_COUNT_BITS, EncoderSignature, IndexMode, MtVelocityEstimator,
                                        QuadratureDecoder, position_width_for)
 
 __all__ = ["FrontEndRegister", "ConfigWrite", "SampleFlags", "joint_sample_layout",
@@ -180,8 +185,9 @@ class SensorFrontEnd(wiring.Component):
         timeout = max(2, int(round(velocity_timeout_s * clock)))
         widths = [int(w) for w in _per_joint(position_widths, n, "position_widths")]
         for w in widths:
-            QuadratureDecoder.check_parameters(w, clock, period, timeout, max_filter_length)
-        velocity_latency = QuadratureDecoder.velocity_latency_for(period)
+            QuadratureDecoder.check_parameters(w, period, timeout, max_filter_length)
+        MtVelocityEstimator.check_parameters(n, clock, period, timeout, max(widths))
+        velocity_latency = MtVelocityEstimator.latency_for(n, period)
         if sample_hz is None:
             sample_hz = update_hz
             for ratio in reversed(OVERSAMPLING_RATIOS):
@@ -361,18 +367,23 @@ class SensorFrontEnd(wiring.Component):
             m.d.comb += [adc.offset[j].eq(offsets[j]), adc.gain[j].eq(gains[j])]
 
         # ------------------------------------------------------------------ encoders
+        # one velocity unit for all the decoders, done by the tick (the schedule's lead)
+        m.submodules.velocity_unit = estimator = MtVelocityEstimator(
+            n, clock_hz=self.clock_hz, capture_period_cycles=self.update_period_cycles,
+            velocity_timeout_cycles=self.velocity_timeout_cycles, count_bits=self.position_width)
+        assert estimator.velocity_latency_cycles <= sch.lead_cycles
+        m.d.comb += estimator.capture.eq(adc.acquire)
         payload = self.samples.payload
         m.d.comb += self.samples.valid.eq(adc.valid)
         for j in range(n):
-            dec = QuadratureDecoder(position_width=self.position_widths[j], clock_hz=self.clock_hz,
+            dec = QuadratureDecoder(position_width=self.position_widths[j],
                                     capture_period_cycles=self.update_period_cycles,
                                     velocity_timeout_cycles=self.velocity_timeout_cycles,
                                     max_filter_length=self.max_filter_length)
-            assert dec.velocity_latency_cycles <= sch.lead_cycles
             m.submodules[f"quadrature{j}"] = dec
+            estimator.attach(m, j, dec)
             wiring.connect(m, wiring.flipped(self.encoder[j]), dec.encoder)
             m.d.comb += [
-                dec.capture.eq(adc.acquire),
                 dec.filter_length.eq(filters[j]),
                 dec.index_mode.eq(modes[j]),
                 dec.index_arm.eq(arms[j]),
@@ -390,7 +401,7 @@ class SensorFrontEnd(wiring.Component):
             velocity = Signal(VELOCITY_CPS.shape(), name=f"sample_velocity{j}")
             index_seen = Signal(name=f"sample_index_seen{j}")
             with m.If(self.update):
-                m.d.sync += [position.eq(dec.captured_position), velocity.eq(dec.velocity),
+                m.d.sync += [position.eq(dec.captured_position), velocity.eq(estimator.velocity[j]),
                              index_seen.eq(dec.index_seen)]
             m.d.comb += [
                 payload[j].position.eq(position),

@@ -15,7 +15,8 @@ from amaranth.sim import Simulator
 from jointguard.hdl.adc import adc_current, sensor_calibration
 from jointguard.hdl.frontend import FrontEndRegister, SensorFrontEnd
 from jointguard.hdl.qformat import ADC_CODE, CURRENT_A, GAIN_Q, VELOCITY_CPS
-from jointguard.hdl.quadrature import IndexMode, QuadratureDecoder, position_width_for, velocity_error_bound
+from jointguard.hdl.quadrature import (IndexMode, MtVelocityEstimator, QuadratureDecoder, position_width_for,
+                                       velocity_error_bound)
 from jointguard.sim.ad7476 import Ad7476Model, ClockEdgeCounter, voltage_to_code
 from jointguard.sim.encoder_model import EncoderModel
 from jointguard.sim.robot import load_robot
@@ -111,8 +112,14 @@ def test_from_robot_parameters_at_the_target_clock():
         assert fe.filter_length_init == [15] * robot.n_dof
         assert [(o, g) for o, g in zip(fe.offsets_init, fe.gains_init)] == \
             [sensor_calibration(j.current_sensor) for j in robot.joints]
+        # one velocity unit for all joints: 2 + n * 29 clocks, within the ADC schedule's lead
+        assert fe.velocity_latency_cycles == MtVelocityEstimator.latency_for(robot.n_dof, 50_000) == \
+            2 + robot.n_dof * 29
         assert fe.velocity_latency_cycles <= fe.schedule.lead_cycles
-        assert fe.sample_latency_s < 2e-6
+        assert fe.sample_latency_s == (fe.schedule.lead_cycles + 1) / 50e6
+    # paper-2r's lead is the ADC frame's (1.44 us), the UR5's the six velocities' (3.56 us)
+    assert SensorFrontEnd.from_robot(PAPER_2R).schedule.lead_cycles == 71
+    assert SensorFrontEnd.from_robot(UR5).schedule.lead_cycles == 2 + 6 * 29 + 1
     assert SensorFrontEnd.from_robot(UR5).position_width == 22
 
 
@@ -222,10 +229,15 @@ def test_six_joint_ur5_front_end_runs():
             sensor = joint.current_sensor
             code = voltage_to_code(sensor.zero_current_v + currents[k][j] * sensor.sensitivity_v_a, 5.0)
             assert payload[j].current == adc_current(code << 4, dut.offsets_init[j], dut.gains_init[j])
-    # joints move in the direction of their rates
+    # joints move in the direction of their rates; each joint's velocity is its own (the
+    # shared unit's channels in joint order), within the bound of its interval
     last = samples[-1][1]
     assert [np.sign(last[j].position) for j in range(6)] == [1, -1, 1, 1, -1, 1]
     assert [np.sign(last[j].velocity) for j in range(6)] == [1, -1, 1, 1, -1, 1]
+    for j, joint in enumerate(UR5.joints):
+        true = bench.joint_rates[j] * joint.gear_ratio * 4 * joint.encoder.lines_per_rev / (2 * math.pi)
+        dt = bench.period - CLOCK_HZ / abs(true)
+        assert abs(VELOCITY_CPS.to_float(last[j].velocity) - true) <= velocity_error_bound(true, int(dt))
 
 
 @pytest.mark.slow

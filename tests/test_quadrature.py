@@ -6,11 +6,12 @@ import math
 
 import numpy as np
 import pytest
+from amaranth.hdl import Elaboratable, Module
 from amaranth.sim import Simulator
 
 from jointguard.hdl.qformat import VELOCITY_CPS
-from jointguard.hdl.quadrature import (IndexMode, QuadratureDecoder, mt_velocity, position_width_for,
-                                       velocity_error_bound)
+from jointguard.hdl.quadrature import (IndexMode, MtVelocityEstimator, QuadratureDecoder, mt_velocity,
+                                       position_width_for, velocity_error_bound)
 from jointguard.sim.encoder_model import EncoderModel, angle_of_count
 from jointguard.sim.robot import load_robot
 
@@ -28,8 +29,25 @@ async def _ticks(ctx, count):
 
 
 def _decoder(period=250, timeout=2000, width=24):
-    return QuadratureDecoder(position_width=width, clock_hz=CLOCK_HZ, capture_period_cycles=period,
+    return QuadratureDecoder(position_width=width, capture_period_cycles=period,
                              velocity_timeout_cycles=timeout, max_filter_length=MAX_FILTER)
+
+
+class _Decoders(Elaboratable):
+    """``n`` decoders and the estimator they share, attached as the front end attaches them."""
+
+    def __init__(self, n, period, timeout, width=24):
+        self.decoders = [_decoder(period, timeout, width) for _ in range(n)]
+        self.estimator = MtVelocityEstimator(n, clock_hz=CLOCK_HZ, capture_period_cycles=period,
+                                             velocity_timeout_cycles=timeout, count_bits=width)
+
+    def elaborate(self, platform):
+        m = Module()
+        m.submodules.estimator = self.estimator
+        for k, dec in enumerate(self.decoders):
+            m.submodules[f"decoder{k}"] = dec
+            self.estimator.attach(m, k, dec)
+        return m
 
 
 def _walk(rng, n_edges, spacing, reversal_probability, start=0, lead_in=LEAD_IN):
@@ -214,117 +232,190 @@ def test_index_off_mode_ignores_z():
 
 # ----------------------------------------------------------------------------- velocity
 
-def _emulate_velocity(edges_x, counts_after, captures, latency, timeout, clock_hz):
-    """Python emulation of the decoder's M/T state machine (module docstring), bit-exact.
+def _emulate_velocity(edges_x, counts_after, captures, latency, timeout, clock_hz, done=None):
+    """Python emulation of the decoder's and the estimator's M/T state machine (module docstring),
+    bit-exact.
 
     ``edges_x``: pin-change cycles of the count; the decoder's ``moved`` cycle is x + latency - 1.
-    Returns per capture: (velocity, mode, m_ref, m_last) with m_* the moved cycles of the interval.
+    ``done[i]``: the estimator finished this channel for capture i (default all): the decoder's
+    reference moves at every capture, the estimator's stale flag and velocity only when done.
+    Returns per capture: (velocity, mode, m_ref, m_last, dt) with m_* the moved cycles of the
+    interval (velocity None when not done).
     """
     moved = [x + latency - 1 for x in edges_x]
+    done = [True] * len(captures) if done is None else done
     out = []
     ref_cycle, ref_count = None, 0          # None: reset, no reference (stale)
     stale = True
     velocity = 0
     seen = 0                                # edges consumed (moved cycle < capture cycle)
-    for c in captures:
+    for c, finished in zip(captures, done):
         new = [i for i in range(seen, len(moved)) if moved[i] < c]
         count = counts_after[new[-1]] if new else (counts_after[seen - 1] if seen else 0)
         elapsed = None if ref_cycle is None else c - ref_cycle
-        stale = stale or elapsed is None or elapsed > timeout
+        stale_now = stale or elapsed is None or elapsed > timeout
         if new:
             m_last = moved[new[-1]]
-            if stale:
+            if stale_now:
                 m_first = moved[new[0]]
                 dn, dt = count - counts_after[new[0]], m_last - m_first
                 m_ref = m_first
             else:
                 dn, dt = count - ref_count, m_last - ref_cycle
                 m_ref = ref_cycle
-            velocity = mt_velocity(dn, dt, clock_hz)
-            out.append((velocity, "measure", m_ref, m_last, dt))
-            ref_cycle, ref_count, stale = m_last, count, False
+            result = (mt_velocity(dn, dt, clock_hz), "measure", m_ref, m_last, dt)
+            ref_cycle, ref_count, stale_next = m_last, count, False
             seen = new[-1] + 1
-        elif stale:
-            velocity = 0
-            out.append((0, "zero", None, None, None))
+        elif stale_now:
+            result, stale_next = (0, "zero", None, None, None), True
         else:
             bound = mt_velocity(1, elapsed, clock_hz)
-            velocity = int(math.copysign(min(abs(velocity), bound), velocity)) if velocity else 0
-            out.append((velocity, "bound", None, None, None))
+            value = int(math.copysign(min(abs(velocity), bound), velocity)) if velocity else 0
+            result, stale_next = (value, "bound", None, None, None), False
+        if finished:
+            velocity, stale = result[0], stale_next
+            out.append(result)
+        else:
+            out.append((None,) + result[1:])
     return out
 
 
-def test_velocity_is_bit_exact_and_within_its_bound():
-    period, timeout, filter_length, lines = 250, 2000, 3, 16
-    dut = _decoder(period=period, timeout=timeout)
-    # piecewise constant motor velocity, counts/s: fast, reversal, slow (< 1 count per period),
-    # stop (decay then zero), faster still
-    segments = [(0, 0.0), (400, 20000.0), (3400, -7000.0), (6400, 900.0), (9400, 0.0), (13000, 45000.0)]
-    n = 15000
-    rate = np.zeros(n)
-    for (start, v), (stop, _) in zip(segments, segments[1:] + [(n, 0.0)]):
-        rate[start:stop] = v
-    position = 0.3 + np.cumsum(rate) / CLOCK_HZ
-    angles = position * 2 * math.pi / (4 * lines)
-    model = EncoderModel(dut.encoder.a, dut.encoder.b, dut.encoder.z, lines_per_rev=lines, angles_rad=angles)
-    sim = Simulator(dut)
+def _estimator_schedule(captures, n, channel_cycles):
+    """The documented timing of the shared estimator: per capture, the clock its channel 0 is
+    selected in less one (``start``), and per channel whether it finishes before the next
+    capture.  After an idle estimator, one clock gathers channel 0's interval; an early capture
+    instead realigns the state file (n - channels done clocks, n if all were done in that very
+    clock)."""
+    starts, done, busy_until = [], [], None
+    for i, c in enumerate(captures):
+        if busy_until is None or c > busy_until:
+            start = c + 1
+        else:
+            finished = sum(c >= starts[-1] + (k + 1) * channel_cycles for k in range(n))
+            start = c + (n - finished if finished < n else n)
+        starts.append(start)
+        busy_until = start + n * channel_cycles
+        nxt = captures[i + 1] if i + 1 < len(captures) else math.inf
+        done.append([nxt >= start + (k + 1) * channel_cycles for k in range(n)])
+    return starts, done
+
+
+#: velocity segments (start clock, counts/s): fast, reversal, slow (< 1 count per period), stop
+#: (decay then zero), faster still
+_SEGMENTS = [(0, 0.0), (400, 20000.0), (3400, -7000.0), (6400, 900.0), (9400, 0.0), (13000, 45000.0)]
+
+
+def _run_velocity(n, captures, factors, period=250, timeout=2000, filter_length=3, lines=16, cycles=15000):
+    """Simulate ``n`` decoders sharing an estimator, channel k moving as _SEGMENTS x factors[k];
+    return the bench, the models, the segments per channel and per channel [(cycle, velocity)]
+    of its ``velocity_valid`` strobes."""
+    bench = _Decoders(n, period, timeout)
+    sim = Simulator(bench)
     sim.add_clock(1 / CLOCK_HZ)
-    sim.add_process(model.process)
-    captures = list(range(period - 1, n, period))
-    got = []
+    models, segments = [], []
+    for dec, factor in zip(bench.decoders, factors):
+        segs = [(start, v * factor) for start, v in _SEGMENTS]
+        rate = np.zeros(cycles)
+        for (start, v), (stop, _) in zip(segs, segs[1:] + [(cycles, 0.0)]):
+            rate[start:stop] = v
+        position = 0.3 + np.cumsum(rate) / CLOCK_HZ
+        model = EncoderModel(dec.encoder.a, dec.encoder.b, dec.encoder.z, lines_per_rev=lines,
+                             angles_rad=position * 2 * math.pi / (4 * lines))
+        sim.add_process(model.process)
+        models.append(model)
+        segments.append(segs)
+    strobes = [[] for _ in range(n)]
+    est = bench.estimator
+    capture_set = set(captures)
 
     async def testbench(ctx):
-        ctx.set(dut.filter_length, filter_length)
-        cycle = 0
-        for c in captures:
-            await _ticks(ctx, c - cycle)
-            ctx.set(dut.capture, 1)
+        for dec in bench.decoders:
+            ctx.set(dec.filter_length, filter_length)
+        for cycle in range(cycles):
+            ctx.set(est.capture, cycle in capture_set)
+            valid = ctx.get(est.velocity_valid)
+            for k in range(n):
+                if valid >> k & 1:
+                    strobes[k].append((cycle, ctx.get(est.velocity[k])))
             await ctx.tick()
-            ctx.set(dut.capture, 0)
-            await _ticks(ctx, dut.velocity_latency_cycles - 2)
-            assert ctx.get(dut.velocity_valid) == 0
-            await ctx.tick()
-            assert ctx.get(dut.velocity_valid) == 1
-            got.append(ctx.get(dut.velocity))
-            cycle = c + dut.velocity_latency_cycles
 
     sim.add_testbench(testbench)
     sim.run()
+    return bench, models, segments, strobes
 
-    edges = np.flatnonzero(np.diff(model.counts)) + 1
-    expected = _emulate_velocity(edges.tolist(), model.counts[edges].tolist(), captures,
-                                 dut.latency_cycles(filter_length), timeout, CLOCK_HZ)
-    assert got == [e[0] for e in expected]
-    modes = [e[1] for e in expected]
-    assert {"measure", "bound", "zero"} <= set(modes)
 
-    # bound against the true (segment) velocity, where the interval lies inside one segment
-    latency = dut.latency_cycles(filter_length)
-    checked, worst = 0, 0.0
-    for value, mode, m_ref, m_last, dt in expected:
-        if mode != "measure" or dt is None or dt < 2:
-            continue
-        x_ref, x_last = m_ref - latency + 1, m_last - latency + 1
-        seg = [s for s in segments if s[0] <= x_ref]
-        start = seg[-1][0]
-        following = [s[0] for s in segments if s[0] > start]
-        stop = following[0] if following else n
-        # the count before the reference edge must already be at the segment's speed
-        if not (start + 2 * CLOCK_HZ / max(abs(seg[-1][1]), 1) <= x_ref and x_last < stop):
-            continue
-        true = seg[-1][1]
-        error = abs(VELOCITY_CPS.to_float(value) - true)
-        bound = velocity_error_bound(true, dt)
-        assert error <= bound, (value, true, dt)
-        worst = max(worst, error / bound)
-        checked += 1
-    counts = {m: modes.count(m) for m in set(modes)}
-    print(f"velocity bound: {checked} intervals checked, worst error {worst:.3f} x bound; modes {counts}")
-    assert checked >= 25
-    # the zero velocity after the stop and the decay before it
-    zero_index = modes.index("zero")
-    assert all(got[i] == 0 for i, mode in enumerate(modes) if mode == "zero")
-    assert got[zero_index - 1] != 0 and abs(got[zero_index - 1]) < abs(got[zero_index - 3])
+@pytest.mark.parametrize("n", [1, 3])
+def test_velocity_is_bit_exact_and_within_its_bound(n):
+    period, timeout, filter_length = 250, 2000, 3
+    cycles = 15000
+    captures = list(range(period - 1, cycles - period, period))
+    factors = [1.0, -1.3, 1.7][:n]
+    bench, models, segments, strobes = _run_velocity(n, captures, factors, period, timeout, filter_length,
+                                                     cycles=cycles)
+    est = bench.estimator
+    assert est.velocity_latency_cycles == 2 + n * est.channel_cycles
+    latency = QuadratureDecoder.latency_cycles(filter_length)
+    for k in range(n):
+        # channel k's velocity strobes 2 + (k + 1) * channel_cycles clocks after each capture
+        assert [c for c, _ in strobes[k]] == [c + 2 + (k + 1) * est.channel_cycles for c in captures]
+        got = [v for _, v in strobes[k]]
+        model = models[k]
+        edges = np.flatnonzero(np.diff(model.counts)) + 1
+        expected = _emulate_velocity(edges.tolist(), model.counts[edges].tolist(), captures, latency,
+                                     timeout, CLOCK_HZ)
+        assert got == [e[0] for e in expected]
+        modes = [e[1] for e in expected]
+        assert {"measure", "bound", "zero"} <= set(modes)
+
+        # bound against the true (segment) velocity, where the interval lies inside one segment
+        checked, worst = 0, 0.0
+        segs = segments[k]
+        for value, mode, m_ref, m_last, dt in expected:
+            if mode != "measure" or dt is None or dt < 2:
+                continue
+            x_ref, x_last = m_ref - latency + 1, m_last - latency + 1
+            seg = [s for s in segs if s[0] <= x_ref]
+            start = seg[-1][0]
+            following = [s[0] for s in segs if s[0] > start]
+            stop = following[0] if following else cycles
+            # the count before the reference edge must already be at the segment's speed
+            if not (start + 2 * CLOCK_HZ / max(abs(seg[-1][1]), 1) <= x_ref and x_last < stop):
+                continue
+            true = seg[-1][1]
+            error = abs(VELOCITY_CPS.to_float(value) - true)
+            bound = velocity_error_bound(true, dt)
+            assert error <= bound, (value, true, dt)
+            worst = max(worst, error / bound)
+            checked += 1
+        counts = {m: modes.count(m) for m in set(modes)}
+        print(f"channel {k}: {checked} intervals checked, worst error {worst:.3f} x bound; modes {counts}")
+        assert checked >= 25
+        # the zero velocity after the stop and the decay before it
+        zero_index = next(i for i, c in enumerate(captures) if c > _SEGMENTS[4][0] and modes[i] == "zero")
+        assert all(got[i] == 0 for i, mode in enumerate(modes) if mode == "zero")
+        assert got[zero_index - 1] != 0 and abs(got[zero_index - 1]) < abs(got[zero_index - 3])
+
+
+def test_an_early_capture_abandons_the_channels_not_done():
+    n, period = 3, 250
+    bench = _Decoders(n, period, 2000)
+    channel_cycles = bench.estimator.channel_cycles
+    regular = list(range(period - 1, 14000, period))
+    # 10 clocks after capture 10: no channel done; 40 after capture 20: channel 0 done (25 clocks);
+    # in the clock where capture 30's last channel finishes: all done, then the file realigns
+    captures = sorted(regular + [regular[10] + 10, regular[20] + 40, regular[30] + 1 + 3 * channel_cycles])
+    starts, done = _estimator_schedule(captures, n, channel_cycles)
+    assert [i for i, d in enumerate(done) if not all(d)] == [10, 21] and done[21] == [True, False, False]
+    assert [s - c for s, c in zip(starts, captures) if s != c + 1] == [3, 2, 3]
+    _, models, _, strobes = _run_velocity(n, captures, [1.0, -1.3, 1.7], period)
+    latency = QuadratureDecoder.latency_cycles(3)
+    for k in range(n):
+        model = models[k]
+        edges = np.flatnonzero(np.diff(model.counts)) + 1
+        expected = _emulate_velocity(edges.tolist(), model.counts[edges].tolist(), captures, latency, 2000,
+                                     CLOCK_HZ, done=[d[k] for d in done])
+        assert strobes[k] == [(start + 1 + (k + 1) * channel_cycles, e[0])
+                              for start, e in zip(starts, expected) if e[0] is not None]
 
 
 def test_velocity_bound_at_the_target_clock():
@@ -358,11 +449,20 @@ def test_position_width_from_the_robot():
 
 def test_parameters_are_checked():
     with pytest.raises(ValueError, match="position_width = 8: a capture period of 50000"):
-        QuadratureDecoder(position_width=8, clock_hz=50e6, capture_period_cycles=50000,
-                          velocity_timeout_cycles=10 ** 6)
+        QuadratureDecoder(position_width=8, capture_period_cycles=50000, velocity_timeout_cycles=10 ** 6)
     with pytest.raises(ValueError, match="max_filter_length = 0"):
-        QuadratureDecoder(position_width=24, clock_hz=1e6, capture_period_cycles=100,
-                          velocity_timeout_cycles=1000, max_filter_length=0)
+        QuadratureDecoder(position_width=24, capture_period_cycles=100, velocity_timeout_cycles=1000,
+                          max_filter_length=0)
     with pytest.raises(ValueError, match=r"clock_hz = 1500000.5"):
-        QuadratureDecoder(position_width=24, clock_hz=1500000.5, capture_period_cycles=100,
-                          velocity_timeout_cycles=1000)
+        MtVelocityEstimator(2, clock_hz=1500000.5, capture_period_cycles=100, velocity_timeout_cycles=1000,
+                            count_bits=24)
+    with pytest.raises(ValueError, match=r"n_channels = 0"):
+        MtVelocityEstimator(0, clock_hz=1e6, capture_period_cycles=100, velocity_timeout_cycles=1000, count_bits=24)
+    with pytest.raises(ValueError, match=r"count_bits = 8; expected 9 .. 64"):
+        MtVelocityEstimator(1, clock_hz=1e6, capture_period_cycles=100, velocity_timeout_cycles=1000, count_bits=8)
+    estimator = MtVelocityEstimator(2, clock_hz=1e6, capture_period_cycles=100, velocity_timeout_cycles=1000,
+                                    count_bits=24)
+    with pytest.raises(ValueError, match=r"decoder: 11-bit stamps, 24-bit counts; expected 12-bit stamps"):
+        estimator.attach(Module(), 0, _decoder(period=100, timeout=500))
+    with pytest.raises(ValueError, match=r"channel = 2; expected 0 .. 1"):
+        estimator.attach(Module(), 2, _decoder(period=100, timeout=1000))
