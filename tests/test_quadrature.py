@@ -36,9 +36,9 @@ def _decoder(period=250, timeout=2000, width=24):
 class _Decoders(Elaboratable):
     """``n`` decoders and the estimator they share, attached as the front end attaches them."""
 
-    def __init__(self, n, period, timeout, width=24):
+    def __init__(self, n, period, timeout, width=24, clock_hz=CLOCK_HZ):
         self.decoders = [_decoder(period, timeout, width) for _ in range(n)]
-        self.estimator = MtVelocityEstimator(n, clock_hz=CLOCK_HZ, capture_period_cycles=period,
+        self.estimator = MtVelocityEstimator(n, clock_hz=clock_hz, capture_period_cycles=period,
                                              velocity_timeout_cycles=timeout, count_bits=width)
 
     def elaborate(self, platform):
@@ -305,20 +305,21 @@ def _estimator_schedule(captures, n, channel_cycles):
 _SEGMENTS = [(0, 0.0), (400, 20000.0), (3400, -7000.0), (6400, 900.0), (9400, 0.0), (13000, 45000.0)]
 
 
-def _run_velocity(n, captures, factors, period=250, timeout=2000, filter_length=3, lines=16, cycles=15000):
-    """Simulate ``n`` decoders sharing an estimator, channel k moving as _SEGMENTS x factors[k];
-    return the bench, the models, the segments per channel and per channel [(cycle, velocity)]
-    of its ``velocity_valid`` strobes."""
-    bench = _Decoders(n, period, timeout)
+def _run_velocity(n, captures, factors, period=250, timeout=2000, filter_length=3, lines=16, cycles=15000,
+                  clock_hz=CLOCK_HZ):
+    """Simulate ``n`` decoders sharing an estimator, channel k moving as _SEGMENTS x factors[k]
+    (the same counts per clock at any ``clock_hz``); return the bench, the models, the segments
+    per channel (counts/s) and per channel [(cycle, velocity)] of its ``velocity_valid`` strobes."""
+    bench = _Decoders(n, period, timeout, clock_hz=clock_hz)
     sim = Simulator(bench)
-    sim.add_clock(1 / CLOCK_HZ)
+    sim.add_clock(1 / clock_hz)
     models, segments = [], []
     for dec, factor in zip(bench.decoders, factors):
-        segs = [(start, v * factor) for start, v in _SEGMENTS]
+        segs = [(start, v * factor * clock_hz / CLOCK_HZ) for start, v in _SEGMENTS]
         rate = np.zeros(cycles)
         for (start, v), (stop, _) in zip(segs, segs[1:] + [(cycles, 0.0)]):
             rate[start:stop] = v
-        position = 0.3 + np.cumsum(rate) / CLOCK_HZ
+        position = 0.3 + np.cumsum(rate) / clock_hz
         model = EncoderModel(dec.encoder.a, dec.encoder.b, dec.encoder.z, lines_per_rev=lines,
                              angles_rad=position * 2 * math.pi / (4 * lines))
         sim.add_process(model.process)
@@ -344,14 +345,15 @@ def _run_velocity(n, captures, factors, period=250, timeout=2000, filter_length=
     return bench, models, segments, strobes
 
 
-@pytest.mark.parametrize("n", [1, 3])
-def test_velocity_is_bit_exact_and_within_its_bound(n):
+# 50 MHz: the target's scale constant (its odd part 390625 << 15) with a short capture period
+@pytest.mark.parametrize("n, clock_hz", [(1, CLOCK_HZ), (3, CLOCK_HZ), (3, 50_000_000)])
+def test_velocity_is_bit_exact_and_within_its_bound(n, clock_hz):
     period, timeout, filter_length = 250, 2000, 3
     cycles = 15000
     captures = list(range(period - 1, cycles - period, period))
     factors = [1.0, -1.3, 1.7][:n]
     bench, models, segments, strobes = _run_velocity(n, captures, factors, period, timeout, filter_length,
-                                                     cycles=cycles)
+                                                     cycles=cycles, clock_hz=clock_hz)
     est = bench.estimator
     assert est.velocity_latency_cycles == 2 + n * est.channel_cycles
     latency = QuadratureDecoder.latency_cycles(filter_length)
@@ -362,7 +364,7 @@ def test_velocity_is_bit_exact_and_within_its_bound(n):
         model = models[k]
         edges = np.flatnonzero(np.diff(model.counts)) + 1
         expected = _emulate_velocity(edges.tolist(), model.counts[edges].tolist(), captures, latency,
-                                     timeout, CLOCK_HZ)
+                                     timeout, clock_hz)
         assert got == [e[0] for e in expected]
         modes = [e[1] for e in expected]
         assert {"measure", "bound", "zero"} <= set(modes)
@@ -379,7 +381,7 @@ def test_velocity_is_bit_exact_and_within_its_bound(n):
             following = [s[0] for s in segs if s[0] > start]
             stop = following[0] if following else cycles
             # the count before the reference edge must already be at the segment's speed
-            if not (start + 2 * CLOCK_HZ / max(abs(seg[-1][1]), 1) <= x_ref and x_last < stop):
+            if not (start + 2 * clock_hz / max(abs(seg[-1][1]), 1) <= x_ref and x_last < stop):
                 continue
             true = seg[-1][1]
             error = abs(VELOCITY_CPS.to_float(value) - true)
@@ -394,6 +396,22 @@ def test_velocity_is_bit_exact_and_within_its_bound(n):
         zero_index = next(i for i, c in enumerate(captures) if c > _SEGMENTS[4][0] and modes[i] == "zero")
         assert all(got[i] == 0 for i, mode in enumerate(modes) if mode == "zero")
         assert got[zero_index - 1] != 0 and abs(got[zero_index - 1]) < abs(got[zero_index - 3])
+
+
+def test_velocity_saturates_bit_exact():
+    # 50 MHz, the last segment at 8 x 45000 x 50 = 1.8e7 counts/s, beyond VELOCITY_CPS (8.4e6)
+    period, timeout, filter_length = 250, 2000, 2
+    captures = list(range(period - 1, 15000 - period, period))
+    bench, models, _, strobes = _run_velocity(2, captures, [8.0, -8.0], period, timeout, filter_length,
+                                              clock_hz=50_000_000)
+    latency = QuadratureDecoder.latency_cycles(filter_length)
+    for k, sign in enumerate((1, -1)):
+        edges = np.flatnonzero(np.diff(models[k].counts)) + 1
+        expected = _emulate_velocity(edges.tolist(), models[k].counts[edges].tolist(), captures, latency,
+                                     timeout, 50_000_000)
+        got = [v for _, v in strobes[k]]
+        assert got == [e[0] for e in expected]
+        assert got[-1] == sign * VELOCITY_CPS.max_int and got.count(sign * VELOCITY_CPS.max_int) >= 5
 
 
 def test_an_early_capture_abandons_the_channels_not_done():
