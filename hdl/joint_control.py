@@ -59,9 +59,14 @@ contact_reaction, ``3·n + 1`` collision_reaction, ``3·n + 2`` fault_reaction (
 ``3·n + 3 + 4·j + k``: joint j's acceleration_limit (counts/s², 1..2^31−1), position_min,
 position_max (counts, signed), velocity_max (VELOCITY_CPS code, 1..2^31−1), k = 0..3: the
 trajectory's limits.  ``reg_status`` is the last write's ``protocol.registers.Status``;
-``reg_read_address`` → ``reg_read_data`` reads a register back (combinational; ``hdl.top``
-reads its own copy instead).  The registers are reset-less: a reset of the ``sync`` domain keeps
-the configuration (as the observer's parameter RAM does).
+``reg_read_address`` → ``reg_read_data`` reads a register back, valid the clock after the address
+(``hdl.top`` reads its own copy instead).  The reactions are reset-less flip-flops; the gains
+(one block RAM each, read at the loop's joint) and the limits (the trajectory's block RAM) are
+RAM: a reset of the ``sync`` domain keeps the configuration (as the observer's parameter RAM
+does).  With the trajectory's state, this took the UR5's control (trajectory included) from
+6,055 to 5,082 LUT4 slots by synthesis (``benchmarks/bench_area.py``): no multiplexer over the
+joints' gains and limits.  A gain written during an update takes effect one clock later than a flip-flop would
+(the bit-exact model applies writes between updates).
 """
 
 from __future__ import annotations
@@ -71,13 +76,14 @@ from dataclasses import dataclass
 
 from amaranth.hdl import Array, Const, Module, Mux, Signal, signed, unsigned
 from amaranth.lib import stream, wiring
+from amaranth.lib.memory import Memory
 from amaranth.lib.wiring import In, Out
 
 from jointguard.protocol.registers import REACTION_NAMES, Status
 
 from .qformat import CURRENT_A, POSITION_COUNTS, VELOCITY_CPS, QFormat
-from .trajectory import (CHECK_CYCLES, MULTIPLY_CYCLES, SETPOINT_COUNTS, JointLimits, TrajectoryInterpolator,
-                         multiply_step, round_bias, segment_layout)
+from .trajectory import (BLOCK_RAM, CHECK_CYCLES, LIMIT_FIELDS, MULTIPLY_CYCLES, SETPOINT_COUNTS, JointLimits,
+                         TrajectoryInterpolator, multiply_step, round_bias, segment_layout)
 
 __all__ = ["JointControl", "ControlConfig", "KP_FORMAT", "KD_FORMAT", "KR_FORMAT", "INV_KT_FORMAT", "TORQUE_NM",
            "REACTION_NONE", "REACTION_STOP", "REACTION_ZERO_G", "REACTION_REFLEX", "REACTION_CUT_TORQUE",
@@ -100,11 +106,11 @@ POSITION_ERROR_LIMIT = (1 << 39) - 1
 REACTION_NONE, REACTION_STOP, REACTION_ZERO_G, REACTION_REFLEX, REACTION_CUT_TORQUE = range(len(REACTION_NAMES))
 #: ``reaction_level`` codes (``protocol.registers.REACTION_LEVELS``).
 LEVEL_CONTACT, LEVEL_COLLISION, LEVEL_FAULT = 1, 2, 3
-#: Local register slots of a joint's trajectory limits (after the three reactions).
+#: Local register slots of a joint's trajectory limits (after the three reactions), in the
+#: order of ``trajectory.LIMIT_FIELDS`` (the trajectory's ``limit_field``).
 LIMIT_REGISTERS = ("acceleration_limit", "position_min", "position_max", "velocity_max")
 _GAIN_REGISTERS = ("kp", "kd", "kr")
 _REACTION_REGISTERS = ("contact_reaction", "collision_reaction", "fault_reaction")
-_LIMIT_FIELDS = ("acceleration_max", "position_min", "position_max", "velocity_max")
 
 
 @dataclass(frozen=True)
@@ -218,15 +224,16 @@ class ControlConfig:
         if name in _REACTION_REGISTERS:
             return (*self.reaction_init, self.fault_reaction_init)[_REACTION_REGISTERS.index(name)]
         self.register_address(name, joint)          # checks name and joint
-        return getattr(self.limits[joint], _LIMIT_FIELDS[LIMIT_REGISTERS.index(name)])
+        return getattr(self.limits[joint], LIMIT_FIELDS[LIMIT_REGISTERS.index(name)])
 
     @property
     def cycles_bound(self) -> int:
         """Upper bound of ``start`` → ``done`` (clocks): a segment check still running
-        (``trajectory.CHECK_CYCLES``), the trajectory (per joint at most 37 clocks and 11 products
-        of ``trajectory.MULTIPLY_CYCLES``, a starting segment's division included) and the loop
-        (2 clocks and 4 products per joint), plus the hand-overs."""
-        return (39 + 15 * MULTIPLY_CYCLES) * self.n + 8 + CHECK_CYCLES
+        (``trajectory.CHECK_CYCLES``), the trajectory (per joint at most 38 clocks and 11 products
+        of ``trajectory.MULTIPLY_CYCLES``, a starting segment's division included; 37 before its
+        state was in block RAM) and the loop (2 clocks and 4 products per joint), plus the
+        hand-overs."""
+        return (40 + 15 * MULTIPLY_CYCLES) * self.n + 8 + CHECK_CYCLES
 
 
 def _reaction_code(name: str) -> int:
@@ -341,41 +348,78 @@ class JointControl(wiring.Component):
                          traj.hold_position[j].eq(self.position[j])]
 
         # ---------------------------------------------------------------- registers
+        # The reactions in flip-flops; the gains in block RAM, one memory per gain, read at the
+        # loop's joint (and at ``reg_read_address``); the limits in the trajectory's block RAM
+        # (its ``limit_*`` ports).  A check or the loop reads its joint's row: no multiplexer
+        # over the joints.  RAM, like these flip-flops, keeps its contents over a reset.
         storage = {}
+        gains = {}
+        for name in _GAIN_REGISTERS:
+            memory = Memory(shape=unsigned(cfg.register_range(name)[1].bit_length()), depth=n,
+                            init=[cfg.register_init(name, j) for j in range(n)], attrs=BLOCK_RAM)
+            m.submodules[f"gain_{name}"] = memory
+            gains[name] = (memory.read_port(), memory.write_port(), memory.read_port())
         for address in range(cfg.register_count):
             name, joint = cfg.register_kind(address)
+            if name in LIMIT_REGISTERS or name in _GAIN_REGISTERS:
+                continue
             low, high = cfg.register_range(name)
             shape = signed(32) if low < 0 else unsigned(max(1, high.bit_length()))
             # reset-less: a reset keeps the configuration, as the observer's parameter RAM and
             # the top's read-back copy of these registers do
             storage[address] = Signal(shape, name=name if joint is None else f"{name}{joint}", reset_less=True,
                                       init=cfg.register_init(name, joint))
-        kp = Array(storage[cfg.register_address("kp", j)] for j in range(n))
-        kd = Array(storage[cfg.register_address("kd", j)] for j in range(n))
-        kr = Array(storage[cfg.register_address("kr", j)] for j in range(n))
+        kp, kd, kr = (gains[name][0].data for name in _GAIN_REGISTERS)
         contact_reaction = storage[cfg.register_address("contact_reaction")]
         collision_reaction = storage[cfg.register_address("collision_reaction")]
         fault_reaction = storage[cfg.register_address("fault_reaction")]
-        for j in range(n):
-            for name, port in zip(LIMIT_REGISTERS, (traj.acceleration_max, traj.position_min, traj.position_max,
-                                                    traj.velocity_max)):
-                m.d.comb += port[j].eq(storage[cfg.register_address(name, j)])
+        m.d.comb += [traj.limit_value.eq(self.reg_data)] + [gains[name][1].data.eq(self.reg_data) for name in gains]
         with m.If(self.reg_write):
             with m.Switch(self.reg_address):
-                for address, reg in storage.items():
+                for address in range(cfg.register_count):
                     low, high = cfg.register_range(cfg.register_kind(address)[0])
                     with m.Case(address):
                         data = self.reg_data.as_signed() if low < 0 else self.reg_data
                         with m.If((data >= low) & (data <= high)):
-                            m.d.sync += [reg.eq(data), self.reg_status.eq(Status.OK)]
+                            m.d.sync += self.reg_status.eq(Status.OK)
+                            name, joint = cfg.register_kind(address)
+                            if address in storage:
+                                m.d.sync += storage[address].eq(data)
+                            elif name in gains:
+                                m.d.comb += [gains[name][1].en.eq(1), gains[name][1].addr.eq(joint)]
+                            else:
+                                m.d.comb += [traj.limit_write.eq(1), traj.limit_joint.eq(joint),
+                                             traj.limit_field.eq(LIMIT_REGISTERS.index(name))]
                         with m.Else():
                             m.d.sync += [self.reg_error.eq(1), self.reg_status.eq(Status.OUT_OF_RANGE)]
                 with m.Default():
                     m.d.sync += [self.reg_error.eq(1), self.reg_status.eq(Status.BAD_ADDRESS)]
+        # the read-back: a flip-flop register's code registered, or a RAM's read port (its row
+        # addressed now, its data the next clock), chosen by the registered ``read_from``
+        read_from = Signal(range(len(gains) + 2))       # 0 read_reaction, 1.. a gain, last a limit
+        read_reaction = Signal(32)
+        m.d.sync += [read_from.eq(0), read_reaction.eq(0)]
+        m.d.comb += traj.limit_read_joint.eq(0)
         with m.Switch(self.reg_read_address):
-            for address, reg in storage.items():
+            for address in range(cfg.register_count):
+                name, joint = cfg.register_kind(address)
                 with m.Case(address):
-                    m.d.comb += self.reg_read_data.eq(reg)
+                    if address in storage:
+                        m.d.sync += read_reaction.eq(storage[address])
+                    elif name in gains:
+                        m.d.comb += gains[name][2].addr.eq(joint)
+                        m.d.sync += read_from.eq(1 + _GAIN_REGISTERS.index(name))
+                    else:
+                        m.d.comb += [traj.limit_read_joint.eq(joint), traj.limit_read_field.eq(LIMIT_REGISTERS.index(name))]
+                        m.d.sync += read_from.eq(len(gains) + 1)
+        with m.Switch(read_from):
+            with m.Case(0):
+                m.d.comb += self.reg_read_data.eq(read_reaction)
+            for index, name in enumerate(_GAIN_REGISTERS):
+                with m.Case(1 + index):
+                    m.d.comb += self.reg_read_data.eq(gains[name][2].data)
+            with m.Default():
+                m.d.comb += self.reg_read_data.eq(traj.limit_read_value)
 
         # ---------------------------------------------------------------- reactions
         prev_contact = Signal(n)
@@ -403,6 +447,7 @@ class JointControl(wiring.Component):
         # ---------------------------------------------------------------- loop datapath
         # on the trajectory's multiplier, idle then; no segment check starts while busy
         j = Signal(range(n + 1))
+        m.d.comb += [gains[name][0].addr.eq(j) for name in gains]     # read in ERROR, used from KP on
         ma, mb, prod = traj.mul_a, traj.mul_b, traj.mul_product
         waiting = Signal()
         m.d.comb += traj.segment_hold.eq(self.busy)
@@ -457,18 +502,18 @@ class JointControl(wiring.Component):
                                  g20.eq(align(gravities[j], cfg.gravity_frac, 20))]
                     m.next = "KP"
             with m.State("KP"):
-                m.d.comb += [self.busy.eq(1), ma.eq(kp[j]), mb.eq(err), traj.mul_bias.eq(round_bias(24))]
+                m.d.comb += [self.busy.eq(1), ma.eq(kp), mb.eq(err), traj.mul_bias.eq(round_bias(24))]
                 with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
                     m.d.sync += tau_p.eq(prod >> 24)
                     m.next = "KD"
             with m.State("KD"):
-                m.d.comb += [self.busy.eq(1), ma.eq(kd[j]), mb.eq(derr), traj.mul_bias.eq(round_bias(20))]
+                m.d.comb += [self.busy.eq(1), ma.eq(kd), mb.eq(derr), traj.mul_bias.eq(round_bias(20))]
                 with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
                     m.d.sync += tau_p.eq(tau_p + (prod >> 20))
                     m.next = "KR"
             with m.State("KR"):
                 reflex_round = 16 + cfg.residual_frac - 20
-                m.d.comb += [self.busy.eq(1), ma.eq(kr[j]), mb.eq(residuals[j]), traj.mul_bias.eq(round_bias(reflex_round))]
+                m.d.comb += [self.busy.eq(1), ma.eq(kr), mb.eq(residuals[j]), traj.mul_bias.eq(round_bias(reflex_round))]
                 with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
                     m.d.sync += tau_r.eq(prod >> reflex_round)
                     m.next = "TAU"

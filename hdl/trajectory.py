@@ -1,6 +1,7 @@
 """Per-joint trajectory interpolator: rest-to-rest quintic segments → position and velocity setpoints.
 
-Owns the segment queue of every joint (one running segment, one pending), the refusal of a
+Owns the segment queue of every joint (one running segment, one pending; in block RAM), the
+joints' limits, the refusal of a
 segment that the joint cannot follow, and the setpoints each update.  It must not hold the
 position loop (``hdl.joint_control``) nor talk to the CPU beyond the segment stream.
 ``host_tools.bitexact_control.BitExactTrajectory`` is its bit-exact model.
@@ -50,11 +51,29 @@ derivative, 30s²(1−s)²);
 position (the last target, or the ``hold_position`` taken at ``abort``) and velocity 0.
 
 ``abort`` (sampled with ``start``): drop the running and the pending segment and hold
-``hold_position`` (counts) from this update on.  ``busy`` while an update runs; ``done`` pulses
-when the setpoints of all joints are valid: 2 clocks per joint at rest, ``2 + 9·MULTIPLY_CYCLES``
-per moving one, ``35 + 2·MULTIPLY_CYCLES`` more per starting segment.
+``hold_position`` (counts, read while joint j is loaded: held from ``start`` to ``done``) from
+this update on.  ``busy`` while an update runs; ``done`` pulses when the setpoints of all joints
+are valid: 3 clocks per joint at rest, ``3 + 9·MULTIPLY_CYCLES`` per moving one (2 and ``2 +
+9·MULTIPLY_CYCLES`` before the state was in block RAM: LOAD is the clock more), ``35 +
+2·MULTIPLY_CYCLES`` more per starting segment.
 A ``start`` that comes while a segment is being checked (with its ``abort``) is kept and runs
 when the check is done (at most :data:`CHECK_CYCLES` clocks later).
+
+Storage
+-------
+Per joint, in block RAM (DP16KD; one row a joint, read one clock after its address): the
+running segment's state (hold, q0, Δ, inv, rate, N, k: 205 bits), the pending segment (target,
+N) and the four limits (one memory each, written through ``limit_*`` one at a time, read by the
+check at its joint and by ``limit_read_*``).  The update walks the joints: LOAD takes joint j's
+row into one set of working registers, the states above compute on them, STORE writes them back
+while joint j + 1's row is read.  A check reads its joint's hold and limits, VERDICT writes its
+pending segment.  In flip-flops: ``moving`` and ``pending`` (``abort`` clears them at once), the
+setpoints.  Before (UR5, by synthesis of the block alone): the state of all joints in a ring
+of flip-flops that the update rotated, and multiplexers over the joints for the check: 3,980
+LUT4 slots and 2,780 flip-flops; now 3,130 and 2,066 (``benchmarks/bench_area.py``).  RAM keeps its contents over a reset of
+``sync``: until the first update after a reset stored them, the holds read as 0 (``fresh``), so
+that a reset behaves as before.  A limit written while a check runs takes effect from the
+clock after the one it would take in flip-flops (the top never writes during a check).
 
 The multiplier (``MULTIPLIER_BITS`` × ``MULTIPLIER_BITS`` signed, full product) computes
 ``mul_a·mul_b`` → ``mul_product`` (combinational) for the outside whenever the trajectory is
@@ -70,6 +89,7 @@ from dataclasses import dataclass
 
 from amaranth.hdl import Array, Module, Mux, Signal, signed, unsigned
 from amaranth.lib import data, stream, wiring
+from amaranth.lib.memory import Memory
 from amaranth.lib.wiring import In, Out
 
 from jointguard.protocol.registers import (REFUSAL_NAMES, REFUSE_ACCELERATION, REFUSE_DURATION, REFUSE_INHIBITED,
@@ -77,7 +97,8 @@ from jointguard.protocol.registers import (REFUSAL_NAMES, REFUSE_ACCELERATION, R
                                          REFUSE_VELOCITY)
 from .qformat import POSITION_COUNTS, VELOCITY_CPS, QFormat
 
-__all__ = ["TrajectoryInterpolator", "JointLimits", "segment_layout", "SETPOINT_COUNTS", "ACCEL_PEAK_Q16",
+__all__ = ["TrajectoryInterpolator", "JointLimits", "LIMIT_FIELDS", "BLOCK_RAM", "segment_layout", "SETPOINT_COUNTS",
+           "ACCEL_PEAK_Q16",
            "MULTIPLIER_BITS", "MULTIPLY_CYCLES", "CHECK_CYCLES", "multiply_step", "round_bias",
            "REFUSE_NONE", "REFUSE_JOINT", "REFUSE_INHIBITED", "REFUSE_QUEUE_FULL", "REFUSE_DURATION",
            "REFUSE_POSITION", "REFUSE_VELOCITY", "REFUSE_ACCELERATION", "REFUSAL_NAMES"]
@@ -103,6 +124,17 @@ _LIMBS = -(-(MULTIPLIER_BITS - 1) // _LIMB_BITS)
 MULTIPLY_CYCLES = _LIMBS ** 2 + 3
 #: Clocks from a segment's ``valid`` to its transfer (``ready``), at most: the check.
 CHECK_CYCLES = 3 + 6 * MULTIPLY_CYCLES
+#: The :class:`JointLimits` fields in the order of ``limit_field`` (the limits' write port).
+LIMIT_FIELDS = ("acceleration_max", "position_min", "position_max", "velocity_max")
+
+#: A joint's row of the update's state (module docstring, "Storage").
+_STATE_LAYOUT = data.StructLayout({"hold": signed(32), "start": signed(32), "delta": signed(34),
+                                   "inv": unsigned(33), "rate": signed(MULTIPLIER_BITS), "length": unsigned(16),
+                                   "k": unsigned(16)})
+#: A joint's pending segment (its ``queued`` bit is a flip-flop).
+_QUEUE_LAYOUT = data.StructLayout({"target": signed(32), "length": unsigned(16)})
+#: Yosys's memory_libmap: DP16KD, not LUT RAM (which takes logic slots) nor flip-flops.
+BLOCK_RAM = {"ram_style": "block"}
 
 
 @dataclass(frozen=True)
@@ -221,11 +253,12 @@ class TrajectoryInterpolator(wiring.Component):
         Reason code of the last segment (``REFUSE_*``); one-clock pulses.
     inhibit : In(1)
         Refuse every segment (:data:`REFUSE_INHIBITED`): a reaction is active.
-    position_min, position_max : In(ArrayLayout(signed(32), n)), velocity_max, acceleration_max :
-        In(ArrayLayout(unsigned(32), n))
-        The limits segments are checked against (counts; VELOCITY_CPS code; counts/s²); they
-        reset to ``limits`` (undriven: those constants; ``hdl.joint_control`` drives them from
-        its registers).
+    limit_write : In(1), limit_joint : In(range(n)), limit_field : In(range(4)), limit_value : In(32)
+        Write limit ``LIMIT_FIELDS[limit_field]`` of ``limit_joint`` (counts, signed, for the
+        positions; VELOCITY_CPS code; counts/s²): the limits segments are checked against, in
+        block RAM, initially ``limits`` (``hdl.joint_control`` writes them from its register port).
+    limit_read_joint : In(range(n)), limit_read_field : In(range(4)); limit_read_value : Out(32)
+        A limit's read-back, valid the clock after its address.
     start : In(1), abort : In(1), hold_position : In(POSITION_COUNTS).array(n)
         Compute this update's setpoints; with ``abort`` first drop all segments and hold
         ``hold_position``.
@@ -233,7 +266,7 @@ class TrajectoryInterpolator(wiring.Component):
         Setpoints (counts Q31.16, counts/s); valid at ``done``.
     moving : Out(n), pending : Out(n)
         Joint j runs a segment / has one queued (after the last update; while an update runs
-        these and the setpoints rotate through the joints).
+        joint j's change as it is computed, as its setpoints do).
     mul_a, mul_b : In(signed(MULTIPLIER_BITS)); mul_bias : In(unsigned(2·MULTIPLIER_BITS - 1));
     mul_start : In(1); mul_product : Out(signed(2·MULTIPLIER_BITS)); mul_done : Out(1)
         The multiplier, for the outside while the trajectory is idle (module docstring):
@@ -267,11 +300,13 @@ class TrajectoryInterpolator(wiring.Component):
             "refused": Out(1),
             "accepted": Out(1),
             "inhibit": In(1),
-            "position_min": In(data.ArrayLayout(signed(32), n), init=[lim.position_min for lim in limits]),
-            "position_max": In(data.ArrayLayout(signed(32), n), init=[lim.position_max for lim in limits]),
-            "velocity_max": In(data.ArrayLayout(unsigned(32), n), init=[lim.velocity_max for lim in limits]),
-            "acceleration_max": In(data.ArrayLayout(unsigned(32), n),
-                                   init=[lim.acceleration_max for lim in limits]),
+            "limit_write": In(1),
+            "limit_joint": In(range(max(n, 2))),
+            "limit_field": In(range(len(LIMIT_FIELDS))),
+            "limit_value": In(32),
+            "limit_read_joint": In(range(max(n, 2))),
+            "limit_read_field": In(range(len(LIMIT_FIELDS))),
+            "limit_read_value": Out(32),
             "start": In(1),
             "abort": In(1),
             "hold_position": In(POSITION_COUNTS.shape()).array(n),
@@ -293,29 +328,50 @@ class TrajectoryInterpolator(wiring.Component):
         m = Module()
         n, f_hz = self.n, self.update_hz
 
-        # Per-joint state: a ring of n slots that the update rotates once per joint (ROTATE), so
-        # that the joint being computed is always slot 0 (no multiplexer per field); at rest
-        # (idle, checking) slot j holds joint j.
-        def per_joint(shape, name):
-            return [Signal(shape, name=f"{name}{j}") for j in range(n)]
+        # Per-joint state in block RAM (module docstring, "Storage"): the update loads joint j's
+        # row into the working registers (LOAD), computes on them and writes them back (STORE);
+        # a check reads its joint's hold and limits.  The read address is ``j`` unless a state
+        # below sets it: the row a state uses is addressed in the clock before it.
+        m.submodules.state = state = Memory(shape=_STATE_LAYOUT, depth=n, init=[], attrs=BLOCK_RAM)
+        m.submodules.queue = queue = Memory(shape=_QUEUE_LAYOUT, depth=n, init=[], attrs=BLOCK_RAM)
+        state_read, state_write = state.read_port(), state.write_port()
+        queue_read, queue_write = queue.read_port(), queue.write_port()
+        limit_ports = {}
+        limit_back = []
+        for index, field in enumerate(LIMIT_FIELDS):
+            limit_shape = signed(32) if field.startswith("position") else unsigned(32)
+            memory = Memory(shape=limit_shape, depth=n, init=[getattr(limits, field) for limits in self.limits],
+                            attrs=BLOCK_RAM)
+            m.submodules[f"limit_{field}"] = memory
+            read, write, back = memory.read_port(), memory.write_port(), memory.read_port()
+            m.d.comb += [write.addr.eq(self.limit_joint), write.data.eq(self.limit_value),
+                         write.en.eq(self.limit_write & (self.limit_field == index)),
+                         back.addr.eq(self.limit_read_joint)]
+            limit_ports[field] = read
+            limit_back.append(back.data)
+        lim = {field: port.data for field, port in limit_ports.items()}
+        back_field = Signal.like(self.limit_read_field)
+        m.d.sync += back_field.eq(self.limit_read_field)
+        m.d.comb += self.limit_read_value.eq(Array(limit_back)[back_field])
 
-        hold = per_joint(signed(32), "end")               # end of the queue's running part / hold
-        start_pos = per_joint(signed(32), "q0")
-        delta = per_joint(signed(34), "delta")
-        inv = per_joint(unsigned(33), "inv")
-        rate = per_joint(signed(MULTIPLIER_BITS), "rate")
-        length = per_joint(unsigned(16), "n_updates")
-        k = per_joint(unsigned(16), "k")
-        active = per_joint(1, "active")
-        queued = per_joint(1, "queued")
-        q_target = per_joint(signed(32), "pending_target")
-        q_length = per_joint(unsigned(16), "pending_n")
-        out_pos = list(self.position)
-        out_vel = list(self.velocity)
-        rings = (hold, start_pos, delta, inv, rate, length, k, active, queued, q_target, q_length, out_pos, out_vel)
-        queued_sel, q_target_sel, q_length_sel, hold_sel = Array(queued), Array(q_target), Array(q_length), Array(hold)
-        m.d.comb += [self.moving[j].eq(active[j]) for j in range(n)]
-        m.d.comb += [self.pending[j].eq(queued[j]) for j in range(n)]
+        hold = Signal(signed(32))                   # end of the queue's running part / hold
+        start_pos = Signal(signed(32))
+        delta = Signal(signed(34))
+        inv = Signal(unsigned(33))
+        rate = Signal(signed(MULTIPLIER_BITS))
+        length = Signal(unsigned(16))
+        k = Signal(unsigned(16))
+        active = Signal(n)                          # flip-flops: ``abort`` clears them at once
+        queued = Signal(n)
+        fresh = Signal(init=1)                      # since the reset no update stored the holds: they are 0
+        aborting = Signal()                         # this update takes ``hold_position`` as hold
+        m.d.comb += [self.moving.eq(active), self.pending.eq(queued)]
+        stored = {"hold": hold, "start": start_pos, "delta": delta, "inv": inv, "rate": rate, "length": length, "k": k}
+        m.d.comb += [state_write.data[name].eq(value) for name, value in stored.items()]
+        out_pos = Signal(SETPOINT_COUNTS.shape())   # joint j's setpoints, written when ``*_write``
+        out_vel = Signal(VELOCITY_CPS.shape())
+        pos_write = Signal()
+        vel_write = Signal()
 
         # ---------------------------------------------------------------- segment check
         # Registered in stages, never the payload to the queue in one clock: the first clock
@@ -324,11 +380,8 @@ class TrajectoryInterpolator(wiring.Component):
         # products give the two verdicts; REASON registers the code that VERDICT applies.
         seg = self.segment.payload
         m.d.sync += [self.refused.eq(0), self.accepted.eq(0)]
-        pos_min = Array(self.position_min[jj] for jj in range(n))
-        pos_max = Array(self.position_max[jj] for jj in range(n))
-        v_max = Array(self.velocity_max[jj] for jj in range(n))
-        a_max = Array(self.acceleration_max[jj] for jj in range(n))
         c_joint = Signal(range(max(n, 2)))              # the segment's joint (0 if there is none)
+        seg_joint = Mux(seg.joint < n, seg.joint, 0)
         c_target = Signal(signed(32))
         dur = Signal(unsigned(16))
         bad_joint = Signal()
@@ -363,6 +416,9 @@ class TrajectoryInterpolator(wiring.Component):
 
         # ---------------------------------------------------------------- update sequencer
         j = Signal(range(n + 1))
+        row = Signal(range(max(n, 2)))                  # the rows read: j, the segment's joint, j + 1
+        m.d.comb += [row.eq(j), state_read.addr.eq(row), queue_read.addr.eq(row), state_write.addr.eq(j)]
+        m.d.comb += [port.addr.eq(row) for port in limit_ports.values()]
         ma = Signal(signed(MULTIPLIER_BITS))
         mb = Signal(signed(MULTIPLIER_BITS))
         mul_start = Signal()
@@ -402,26 +458,26 @@ class TrajectoryInterpolator(wiring.Component):
         with m.FSM():
             with m.State("IDLE"):
                 m.d.comb += [ma.eq(self.mul_a), mb.eq(self.mul_b), bias.eq(self.mul_bias),
-                             mul_start.eq(self.mul_start)]
+                             mul_start.eq(self.mul_start), row.eq(Mux(self.start | start_pending, 0, seg_joint))]
                 with m.If(self.start | start_pending):
                     m.d.sync += [j.eq(0), start_pending.eq(0), abort_pending.eq(0)]
                     with m.If(self.abort | abort_pending):
-                        for jj in range(n):
-                            m.d.sync += [active[jj].eq(0), queued[jj].eq(0), hold[jj].eq(self.hold_position[jj])]
-                    m.next = "JOINT"
+                        m.d.sync += [active.eq(0), queued.eq(0), aborting.eq(1)]
+                    m.next = "LOAD"
                 with m.Elif(self.segment.valid & ~self.segment_hold):
-                    m.d.sync += [c_joint.eq(Mux(seg.joint < n, seg.joint, 0)), bad_joint.eq(seg.joint >= n),
+                    m.d.sync += [c_joint.eq(seg_joint), bad_joint.eq(seg.joint >= n),
                                  c_target.eq(seg.target), dur.eq(seg.duration), inhibited.eq(self.inhibit)]
                     m.next = "CHECK_V"
             with m.State("CHECK_V"):
                 # the queue and limit look-ups, registered each clock of this product (valid
                 # from its second clock; the queue does not change while a check runs)
+                # (the origin is the hold: a pending segment refuses the check, QUEUE_FULL)
                 d_seg = Signal(signed(33))
                 m.d.comb += d_seg.eq(c_target - origin)
-                m.d.sync += [origin.eq(Mux(queued_sel[c_joint], q_target_sel[c_joint], hold_sel[c_joint])),
-                             d_abs.eq(Mux(d_seg < 0, -d_seg, d_seg)), queue_full.eq(queued_sel[c_joint]),
-                             beyond.eq((c_target < pos_min[c_joint]) | (c_target > pos_max[c_joint]))]
-                m.d.comb += [ma.eq(v_max[c_joint]), mb.eq(dur)]
+                m.d.sync += [origin.eq(Mux(fresh, 0, state_read.data.hold)),
+                             d_abs.eq(Mux(d_seg < 0, -d_seg, d_seg)), queue_full.eq(queued.bit_select(c_joint, 1)),
+                             beyond.eq((c_target < lim["position_min"]) | (c_target > lim["position_max"]))]
+                m.d.comb += [ma.eq(lim["velocity_max"]), mb.eq(dur)]
                 with multiply_step(m, waiting, mul_start, mul_done):
                     m.d.sync += bound.eq(prod)
                     m.next = "CHECK_VD"
@@ -431,7 +487,7 @@ class TrajectoryInterpolator(wiring.Component):
             with product("CHECK_NN", dur, dur, busy=False):
                 m.d.sync += bound.eq(prod)
                 m.next = "CHECK_A"
-            with product("CHECK_A", a_max[c_joint], bound[:32], busy=False):
+            with product("CHECK_A", lim["acceleration_max"], bound[:32], busy=False):
                 m.d.sync += bound.eq(prod)
                 m.next = "CHECK_AH" if accel_high else "CHECK_AD"
             if accel_high:
@@ -450,51 +506,62 @@ class TrajectoryInterpolator(wiring.Component):
                 with m.If(self.segment.valid):
                     m.d.sync += self.status.eq(verdict)
                     with m.If(verdict == REFUSE_NONE):
-                        m.d.sync += [self.accepted.eq(1), queued_sel[c_joint].eq(1), q_target_sel[c_joint].eq(c_target),
-                                     q_length_sel[c_joint].eq(dur)]
+                        m.d.sync += [self.accepted.eq(1), queued.bit_select(c_joint, 1).eq(1)]
+                        m.d.comb += [queue_write.addr.eq(c_joint), queue_write.en.eq(1),
+                                     queue_write.data.target.eq(c_target), queue_write.data.length.eq(dur)]
                     with m.Else():
                         m.d.sync += self.refused.eq(1)
                 m.next = "IDLE"
-            with m.State("JOINT"):
+            with m.State("LOAD"):                               # joint j's row: read since the last clock
                 m.d.comb += self.busy.eq(1)
                 with m.If(j == n):
-                    m.d.sync += self.done.eq(1)
+                    m.d.sync += [self.done.eq(1), fresh.eq(0), aborting.eq(0)]
                     m.next = "IDLE"
-                with m.Elif(~active[0] & queued[0]):           # the pending segment starts
-                    m.d.sync += [start_pos[0].eq(hold[0]), delta[0].eq(q_target[0] - hold[0]),
-                                 hold[0].eq(q_target[0]), length[0].eq(q_length[0]), k[0].eq(0),
-                                 active[0].eq(1), queued[0].eq(0),
+                with m.Else():
+                    row_data = state_read.data
+                    m.d.sync += [hold.eq(Mux(aborting, Array(self.hold_position)[j], Mux(fresh, 0, row_data.hold))),
+                                 start_pos.eq(row_data.start), delta.eq(row_data.delta), inv.eq(row_data.inv),
+                                 rate.eq(row_data.rate), length.eq(row_data.length), k.eq(row_data.k)]
+                    m.next = "JOINT"
+            with m.State("JOINT"):
+                m.d.comb += self.busy.eq(1)
+                is_active, is_queued = active.bit_select(j, 1), queued.bit_select(j, 1)
+                pending = queue_read.data
+                with m.If(~is_active & is_queued):              # the pending segment starts
+                    m.d.sync += [start_pos.eq(hold), delta.eq(pending.target - hold),
+                                 hold.eq(pending.target), length.eq(pending.length), k.eq(0),
+                                 is_active.eq(1), is_queued.eq(0),
                                  rem.eq(0), quo.eq(0), bit.eq(33)]
                     m.next = "DIVIDE"
-                with m.Elif(active[0] & (k[0] + 1 >= length[0])):   # last update: the target exactly
-                    m.d.sync += [active[0].eq(0), k[0].eq(length[0]),
-                                 out_pos[0].eq(hold[0] << 16), out_vel[0].eq(0)]
-                    m.next = "ROTATE"
-                with m.Elif(active[0]):
-                    m.d.sync += k[0].eq(k[0] + 1)
+                with m.Elif(is_active & (k + 1 >= length)):     # last update: the target exactly
+                    m.d.sync += [is_active.eq(0), k.eq(length)]
+                    m.d.comb += [pos_write.eq(1), vel_write.eq(1), out_pos.eq(hold << 16), out_vel.eq(0)]
+                    m.next = "STORE"
+                with m.Elif(is_active):
+                    m.d.sync += k.eq(k + 1)
                     m.next = "S"
                 with m.Else():
-                    m.d.sync += [out_pos[0].eq(hold[0] << 16), out_vel[0].eq(0)]
-                    m.next = "ROTATE"
+                    m.d.comb += [pos_write.eq(1), vel_write.eq(1), out_pos.eq(hold << 16), out_vel.eq(0)]
+                    m.next = "STORE"
             with m.State("DIVIDE"):                             # inv = floor(2^32 / N), one bit per clock
                 m.d.comb += self.busy.eq(1)
                 trial = Signal(unsigned(19))
                 numerator_bit = Signal()
                 m.d.comb += [numerator_bit.eq(bit == 33), trial.eq((rem << 1) | numerator_bit)]
-                with m.If(trial >= length[0]):
-                    m.d.sync += [rem.eq(trial - length[0]), quo.eq((quo << 1) | 1)]
+                with m.If(trial >= length):
+                    m.d.sync += [rem.eq(trial - length), quo.eq((quo << 1) | 1)]
                 with m.Else():
                     m.d.sync += [rem.eq(trial), quo.eq(quo << 1)]
                 m.d.sync += bit.eq(bit - 1)
                 with m.If(bit == 1):
                     m.next = "RATE"
-            with product("RATE", delta[0], quo, round_bits=16):
-                m.d.sync += [inv[0].eq(quo), acc.eq(prod >> 16)]
+            with product("RATE", delta, quo, round_bits=16):
+                m.d.sync += [inv.eq(quo), acc.eq(prod >> 16)]
                 m.next = "RATE_HZ"
             with product("RATE_HZ", acc, f_hz, round_bits=8):
-                m.d.sync += rate[0].eq(prod >> 8)
+                m.d.sync += rate.eq(prod >> 8)
                 m.next = "JOINT"                                # now active: evaluates k = 1
-            with product("S", k[0], inv[0]):
+            with product("S", k, inv):
                 m.d.sync += s.eq(prod)
                 m.next = "S2"
             with product("S2", s, s, round_bits=_FRAC):
@@ -517,16 +584,20 @@ class TrajectoryInterpolator(wiring.Component):
                 m.d.comb += sq.eq(prod >> _FRAC)
                 m.d.sync += vel.eq((sq << 5) - (sq << 1))
                 m.next = "POSITION"
-            with product("POSITION", delta[0], blend, round_bits=16):
-                m.d.sync += out_pos[0].eq((start_pos[0] << 16) + (prod >> 16))
+            with product("POSITION", delta, blend, round_bits=16):
+                m.d.comb += [pos_write.eq(1), out_pos.eq((start_pos << 16) + (prod >> 16))]
                 m.next = "VELOCITY"
-            with product("VELOCITY", rate[0], vel, round_bits=_FRAC):
-                m.d.sync += out_vel[0].eq(prod >> _FRAC)
-                m.next = "ROTATE"
-            with m.State("ROTATE"):                             # joint j + 1 into slot 0
-                m.d.comb += self.busy.eq(1)
-                for ring in rings:
-                    m.d.sync += [ring[i].eq(ring[(i + 1) % n]) for i in range(n)]
+            with product("VELOCITY", rate, vel, round_bits=_FRAC):
+                m.d.comb += [vel_write.eq(1), out_vel.eq(prod >> _FRAC)]
+                m.next = "STORE"
+            with m.State("STORE"):                              # joint j's row back; joint j + 1's read
+                m.d.comb += [self.busy.eq(1), state_write.en.eq(1), row.eq(j + 1)]
                 m.d.sync += j.eq(j + 1)
-                m.next = "JOINT"
+                m.next = "LOAD"
+        for jj in range(n):
+            with m.If(j == jj):
+                with m.If(pos_write):
+                    m.d.sync += self.position[jj].eq(out_pos)
+                with m.If(vel_write):
+                    m.d.sync += self.velocity[jj].eq(out_vel)
         return m

@@ -235,3 +235,40 @@ def test_closed_loop_paper_sheet_with_the_fpga_controller():
     assert np.all(error < 0.02)
     assert result.summary["detected"] and not result.summary["sheet_torn"]
     assert controller.model.reaction == REACTION_ZERO_G
+
+
+def test_register_read_back_the_clock_after_its_address(setup):
+    """Every local register reads back what was written (the reactions from flip-flops, the
+    gains from their RAM, the limits from the trajectory's RAM): ``reg_read_data`` is valid the
+    clock after ``reg_read_address``; a refused write leaves the code unchanged."""
+    _, _, config = setup
+    dut = JointControl(config)
+    written = {}
+    for address in range(config.register_count):
+        low, high = config.register_range(config.register_kind(address)[0])
+        written[address] = high - address if high - address >= low else low
+    refused = config.register_address("velocity_max", 1)
+    seen = {}
+
+    async def bench(ctx):
+        for address, code in written.items():
+            ctx.set(dut.reg_address, address)
+            ctx.set(dut.reg_data, code & 0xFFFFFFFF)
+            ctx.set(dut.reg_write, 1)
+            await ctx.tick()
+        ctx.set(dut.reg_address, refused)
+        ctx.set(dut.reg_data, 0)                          # below velocity_max's 1
+        await ctx.tick()
+        ctx.set(dut.reg_write, 0)
+        seen["error"] = ctx.get(dut.reg_error)
+        for address in written:
+            ctx.set(dut.reg_read_address, address)
+            await ctx.tick()
+            seen[address] = ctx.get(dut.reg_read_data)
+
+    sim = Simulator(dut)
+    sim.add_clock(1e-6)
+    sim.add_testbench(bench)
+    sim.run()
+    assert seen.pop("error") == 1
+    assert seen == {address: code & 0xFFFFFFFF for address, code in written.items()}

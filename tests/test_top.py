@@ -222,6 +222,7 @@ def test_reset_keeps_the_read_back_registers_and_their_copy(paper_2r):
         ctx.set(sync.rst, 0)
         await bench.tick(ctx)
         ctx.set(top.control.reg_read_address, control.register_address("kp", 1))   # the control's own port
+        await bench.tick(ctx)                                                     # (its RAM: the next clock)
         seen["control kp"] = ctx.get(top.control.reg_read_data)
         seen["timestamp after"] = (await bench.request(ctx, rmap["timestamp"].address))[1]
         for key in written:
