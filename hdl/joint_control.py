@@ -63,10 +63,15 @@ trajectory's limits.  ``reg_status`` is the last write's ``protocol.registers.St
 (``hdl.top`` reads its own copy instead).  The reactions are reset-less flip-flops; the gains
 (one block RAM each, read at the loop's joint) and the limits (the trajectory's block RAM) are
 RAM: a reset of the ``sync`` domain keeps the configuration (as the observer's parameter RAM
-does).  With the trajectory's state, this took the UR5's control (trajectory included) from
-6,055 to 5,082 LUT4 slots by synthesis (``benchmarks/bench_area.py``): no multiplexer over the
-joints' gains and limits.  A gain written during an update takes effect one clock later than a flip-flop would
-(the bit-exact model applies writes between updates).
+does).
+
+The loop walks the joints as the trajectory does: joint j's gains and setpoints (the
+trajectory's RAM copy, ``setpoint_*``) are read from block RAM, addressed in the clock before
+ERROR; one multiplexer over the measured positions serves the loop and the trajectory's hold
+(``TrajectoryInterpolator.joint``).  With the trajectory's state in RAM, this took the UR5's
+control (trajectory included) from 6,055 to 4,771 LUT4 slots by synthesis
+(``benchmarks/bench_area.py``).  A gain written during an update takes effect one clock later
+than a flip-flop's would (the bit-exact model applies writes between updates).
 """
 
 from __future__ import annotations
@@ -344,8 +349,7 @@ class JointControl(wiring.Component):
         m.d.comb += [self.segment_status.eq(traj.status), self.segment_refused.eq(traj.refused),
                      self.segment_accepted.eq(traj.accepted)]
         for j in range(n):
-            m.d.comb += [self.position_setpoint[j].eq(traj.position[j]), self.velocity_setpoint[j].eq(traj.velocity[j]),
-                         traj.hold_position[j].eq(self.position[j])]
+            m.d.comb += [self.position_setpoint[j].eq(traj.position[j]), self.velocity_setpoint[j].eq(traj.velocity[j])]
 
         # ---------------------------------------------------------------- registers
         # The reactions in flip-flops; the gains in block RAM, one memory per gain, read at the
@@ -410,7 +414,8 @@ class JointControl(wiring.Component):
                         m.d.comb += gains[name][2].addr.eq(joint)
                         m.d.sync += read_from.eq(1 + _GAIN_REGISTERS.index(name))
                     else:
-                        m.d.comb += [traj.limit_read_joint.eq(joint), traj.limit_read_field.eq(LIMIT_REGISTERS.index(name))]
+                        m.d.comb += [traj.limit_read_joint.eq(joint),
+                                     traj.limit_read_field.eq(LIMIT_REGISTERS.index(name))]
                         m.d.sync += read_from.eq(len(gains) + 1)
         with m.Switch(read_from):
             with m.Case(0):
@@ -464,10 +469,16 @@ class JointControl(wiring.Component):
         velocities = Array(self.velocity)
         gravities = Array(self.gravity)
         residuals = Array(self.residual)
-        sp_pos = Array(traj.position)
-        sp_vel = Array(traj.velocity)
+        # one multiplexer over the joints' positions: the trajectory's joint while it runs (its
+        # hold on an abort), then the loop's
+        joint_position = Signal(POSITION_COUNTS.shape())
+        in_trajectory = Signal()
+        m.d.comb += [joint_position.eq(positions[Mux(in_trajectory, traj.joint, j)]),
+                     traj.hold_position.eq(joint_position)]
         e_raw = Signal(signed(50))
-        m.d.comb += e_raw.eq(sp_pos[j] - (positions[j] << 16))
+        # joint j's setpoints from the trajectory's RAM copy: addressed in the clock before ERROR
+        # (CURRENT's last clock increments j; TRAJECTORY has j = 0)
+        m.d.comb += [e_raw.eq(traj.setpoint_position - (joint_position << 16)), traj.setpoint_joint.eq(j)]
         # g(q) of joint j aligned to Q.20, registered in ERROR as e and ė are: the TAU sum then
         # starts from a register, not from the joint multiplexer
         g20 = Signal(signed(len(ma) + 24))
@@ -487,7 +498,7 @@ class JointControl(wiring.Component):
                                      resume.eq(self.reaction_reset)]
                     m.next = "TRAJECTORY"
             with m.State("TRAJECTORY"):
-                m.d.comb += self.busy.eq(1)
+                m.d.comb += [self.busy.eq(1), in_trajectory.eq(1)]
                 with m.If(traj.done):
                     m.next = "ERROR"
             with m.State("ERROR"):
@@ -498,7 +509,7 @@ class JointControl(wiring.Component):
                 with m.Else():
                     m.d.sync += [err.eq(Mux(e_raw > POSITION_ERROR_LIMIT, POSITION_ERROR_LIMIT,
                                             Mux(e_raw < -POSITION_ERROR_LIMIT, -POSITION_ERROR_LIMIT, e_raw))),
-                                 derr.eq(sp_vel[j] - velocities[j]),
+                                 derr.eq(traj.setpoint_velocity - velocities[j]),
                                  g20.eq(align(gravities[j], cfg.gravity_frac, 20))]
                     m.next = "KP"
             with m.State("KP"):
@@ -513,7 +524,8 @@ class JointControl(wiring.Component):
                     m.next = "KR"
             with m.State("KR"):
                 reflex_round = 16 + cfg.residual_frac - 20
-                m.d.comb += [self.busy.eq(1), ma.eq(kr), mb.eq(residuals[j]), traj.mul_bias.eq(round_bias(reflex_round))]
+                m.d.comb += [self.busy.eq(1), ma.eq(kr), mb.eq(residuals[j]),
+                             traj.mul_bias.eq(round_bias(reflex_round))]
                 with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
                     m.d.sync += tau_r.eq(prod >> reflex_round)
                     m.next = "TAU"
@@ -533,7 +545,8 @@ class JointControl(wiring.Component):
                 m.d.sync += tau.eq(Mux(total > tmax, tmax, Mux(total < -tmax, -tmax, total)))
                 m.next = "CURRENT"
             with m.State("CURRENT"):
-                m.d.comb += [self.busy.eq(1), ma.eq(tau), mb.eq(inv_kt[j]), traj.mul_bias.eq(round_bias(37))]
+                m.d.comb += [self.busy.eq(1), ma.eq(tau), mb.eq(inv_kt[j]), traj.mul_bias.eq(round_bias(37)),
+                             traj.setpoint_joint.eq(j + 1)]
                 with multiply_step(m, waiting, traj.mul_start, traj.mul_done):
                     amps = Signal(signed(len(ma) + 4))
                     limit = Signal(signed(CURRENT_A.width))

@@ -51,7 +51,7 @@ derivative, 30s²(1−s)²);
 position (the last target, or the ``hold_position`` taken at ``abort``) and velocity 0.
 
 ``abort`` (sampled with ``start``): drop the running and the pending segment and hold
-``hold_position`` (counts, read while joint j is loaded: held from ``start`` to ``done``) from
+``hold_position`` (counts: the position of joint ``joint``, taken when its row is loaded) from
 this update on.  ``busy`` while an update runs; ``done`` pulses when the setpoints of all joints
 are valid: 3 clocks per joint at rest, ``3 + 9·MULTIPLY_CYCLES`` per moving one (2 and ``2 +
 9·MULTIPLY_CYCLES`` before the state was in block RAM: LOAD is the clock more), ``35 +
@@ -63,17 +63,19 @@ Storage
 -------
 Per joint, in block RAM (DP16KD; one row a joint, read one clock after its address): the
 running segment's state (hold, q0, Δ, inv, rate, N, k: 205 bits), the pending segment (target,
-N) and the four limits (one memory each, written through ``limit_*`` one at a time, read by the
-check at its joint and by ``limit_read_*``).  The update walks the joints: LOAD takes joint j's
-row into one set of working registers, the states above compute on them, STORE writes them back
-while joint j + 1's row is read.  A check reads its joint's hold and limits, VERDICT writes its
-pending segment.  In flip-flops: ``moving`` and ``pending`` (``abort`` clears them at once), the
-setpoints.  Before (UR5, by synthesis of the block alone): the state of all joints in a ring
-of flip-flops that the update rotated, and multiplexers over the joints for the check: 3,980
-LUT4 slots and 2,780 flip-flops; now 3,130 and 2,066 (``benchmarks/bench_area.py``).  RAM keeps its contents over a reset of
-``sync``: until the first update after a reset stored them, the holds read as 0 (``fresh``), so
-that a reset behaves as before.  A limit written while a check runs takes effect from the
-clock after the one it would take in flip-flops (the top never writes during a check).
+N), the four limits (one memory each, written through ``limit_*`` one at a time, read by the
+check at its joint and by ``limit_read_*``) and a copy of the setpoints (``setpoint_*``).  The
+update walks the joints: LOAD takes joint j's row into one set of working registers, the states
+above compute on them, STORE writes them back while joint j + 1's row is read.  A check reads
+its joint's hold and limits, VERDICT writes its pending segment.  In flip-flops: ``moving`` and
+``pending`` (``abort`` clears them at once) and the setpoints.  Before, the state of all joints
+was a ring of flip-flops that the update rotated, with multiplexers over the joints for the
+check: UR5, by synthesis of the block alone (``benchmarks/bench_area.py``), 3,980 LUT4 slots
+then, 3,062 now (about 190 of them the limits' read-back port, which the top does not use).
+RAM keeps its contents over a reset of ``sync``: until the first update after a reset stored
+them, the holds read as 0 (``fresh``), so that a reset behaves as before.  A limit written
+while a check runs takes effect one clock later than in flip-flops (the top never writes during
+a check).
 
 The multiplier (``MULTIPLIER_BITS`` × ``MULTIPLIER_BITS`` signed, full product) computes
 ``mul_a·mul_b`` → ``mul_product`` (combinational) for the outside whenever the trajectory is
@@ -259,11 +261,16 @@ class TrajectoryInterpolator(wiring.Component):
         block RAM, initially ``limits`` (``hdl.joint_control`` writes them from its register port).
     limit_read_joint : In(range(n)), limit_read_field : In(range(4)); limit_read_value : Out(32)
         A limit's read-back, valid the clock after its address.
-    start : In(1), abort : In(1), hold_position : In(POSITION_COUNTS).array(n)
-        Compute this update's setpoints; with ``abort`` first drop all segments and hold
-        ``hold_position``.
+    start : In(1), abort : In(1), hold_position : In(POSITION_COUNTS); joint : Out(range(n + 1))
+        Compute this update's setpoints; with ``abort`` first drop all segments and hold the
+        measured position: ``hold_position`` carries that of joint ``joint`` (the joint the update
+        is at; one multiplexer over the joints, outside, shared with the position loop's).
     position : Out(SETPOINT_COUNTS).array(n), velocity : Out(VELOCITY_CPS).array(n)
         Setpoints (counts Q31.16, counts/s); valid at ``done``.
+    setpoint_joint : In(range(n)); setpoint_position : Out(SETPOINT_COUNTS), setpoint_velocity : Out(VELOCITY_CPS)
+        Joint ``setpoint_joint``'s setpoints from their block-RAM copy (written with
+        ``position``/``velocity``), the clock after its address: for a reader that walks the
+        joints (``hdl.joint_control``) without a multiplexer over them.
     moving : Out(n), pending : Out(n)
         Joint j runs a segment / has one queued (after the last update; while an update runs
         joint j's change as it is computed, as its setpoints do).
@@ -309,9 +316,13 @@ class TrajectoryInterpolator(wiring.Component):
             "limit_read_value": Out(32),
             "start": In(1),
             "abort": In(1),
-            "hold_position": In(POSITION_COUNTS.shape()).array(n),
+            "hold_position": In(POSITION_COUNTS.shape()),
+            "joint": Out(range(n + 1)),
             "position": Out(SETPOINT_COUNTS.shape()).array(n),
             "velocity": Out(VELOCITY_CPS.shape()).array(n),
+            "setpoint_joint": In(range(max(n, 2))),
+            "setpoint_position": Out(SETPOINT_COUNTS.shape()),
+            "setpoint_velocity": Out(VELOCITY_CPS.shape()),
             "moving": Out(n),
             "pending": Out(n),
             "busy": Out(1),
@@ -417,6 +428,7 @@ class TrajectoryInterpolator(wiring.Component):
         # ---------------------------------------------------------------- update sequencer
         j = Signal(range(n + 1))
         row = Signal(range(max(n, 2)))                  # the rows read: j, the segment's joint, j + 1
+        m.d.comb += self.joint.eq(j)
         m.d.comb += [row.eq(j), state_read.addr.eq(row), queue_read.addr.eq(row), state_write.addr.eq(j)]
         m.d.comb += [port.addr.eq(row) for port in limit_ports.values()]
         ma = Signal(signed(MULTIPLIER_BITS))
@@ -519,7 +531,7 @@ class TrajectoryInterpolator(wiring.Component):
                     m.next = "IDLE"
                 with m.Else():
                     row_data = state_read.data
-                    m.d.sync += [hold.eq(Mux(aborting, Array(self.hold_position)[j], Mux(fresh, 0, row_data.hold))),
+                    m.d.sync += [hold.eq(Mux(aborting, self.hold_position, Mux(fresh, 0, row_data.hold))),
                                  start_pos.eq(row_data.start), delta.eq(row_data.delta), inv.eq(row_data.inv),
                                  rate.eq(row_data.rate), length.eq(row_data.length), k.eq(row_data.k)]
                     m.next = "JOINT"
@@ -594,6 +606,13 @@ class TrajectoryInterpolator(wiring.Component):
                 m.d.comb += [self.busy.eq(1), state_write.en.eq(1), row.eq(j + 1)]
                 m.d.sync += j.eq(j + 1)
                 m.next = "LOAD"
+        for name, value, write_en, port in (("position", out_pos, pos_write, self.setpoint_position),
+                                            ("velocity", out_vel, vel_write, self.setpoint_velocity)):
+            memory = Memory(shape=value.shape(), depth=n, init=[], attrs=BLOCK_RAM)
+            m.submodules[f"setpoint_{name}"] = memory
+            read, write = memory.read_port(), memory.write_port()
+            m.d.comb += [write.addr.eq(j), write.data.eq(value), write.en.eq(write_en),
+                         read.addr.eq(self.setpoint_joint), port.eq(read.data)]
         for jj in range(n):
             with m.If(j == jj):
                 with m.If(pos_write):
