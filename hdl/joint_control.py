@@ -234,10 +234,10 @@ class ControlConfig:
     @property
     def cycles_bound(self) -> int:
         """Upper bound of ``start`` → ``done`` (clocks): a segment check still running
-        (``trajectory.CHECK_CYCLES``), the trajectory (per joint at most 38 clocks and 11 products
-        of ``trajectory.MULTIPLY_CYCLES``, a starting segment's division included; 37 before its
-        state was in block RAM) and the loop (2 clocks and 4 products per joint), plus the
-        hand-overs."""
+        (``trajectory.CHECK_CYCLES``), the trajectory (per joint at most 37 clocks and 11 products
+        of ``trajectory.MULTIPLY_CYCLES``, a starting segment's division included; 36 before its
+        state was in block RAM: the bound's per-joint constant 39 → 40) and the loop (2 clocks
+        and 4 products per joint), plus the hand-overs and a clock per joint of margin."""
         return (40 + 15 * MULTIPLY_CYCLES) * self.n + 8 + CHECK_CYCLES
 
 

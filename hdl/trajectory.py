@@ -54,8 +54,9 @@ position (the last target, or the ``hold_position`` taken at ``abort``) and velo
 ``hold_position`` (counts: the position of joint ``joint``, taken when its row is loaded) from
 this update on.  ``busy`` while an update runs; ``done`` pulses when the setpoints of all joints
 are valid: 3 clocks per joint at rest, ``3 + 9·MULTIPLY_CYCLES`` per moving one (2 and ``2 +
-9·MULTIPLY_CYCLES`` before the state was in block RAM: LOAD is the clock more), ``35 +
-2·MULTIPLY_CYCLES`` more per starting segment.
+9·MULTIPLY_CYCLES`` before the state was in block RAM: LOAD is the clock more), ``34 +
+2·MULTIPLY_CYCLES`` more per starting segment (the division's 33 clocks, the two products of its
+rate, the second JOINT), and 2 for the update (paper-2r at rest: 8 clocks, measured).
 A ``start`` that comes while a segment is being checked (with its ``abort``) is kept and runs
 when the check is done (at most :data:`CHECK_CYCLES` clocks later).
 
