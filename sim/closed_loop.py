@@ -190,29 +190,32 @@ class ClosedLoop:
 
     def advance(self, out, observer=None) -> None:
         """Record the observer's output ``out``, run the controller and the plant to the next tick."""
-        k, t, period = self.k, self.k * self.period, self.period
-        if k >= len(self.columns["t_s"]):
+        k, period = self.k, self.period
+        t = k * period
+        columns = self.columns
+        if k >= len(columns["t_s"]):
             self._grow()
-        plant, columns, controller = self.plant, self.columns, self.controller
+        plant, controller = self.plant, self.controller
         residual = out.external_torque_nm
         q_meas, qd_est = out.position_rad, out.velocity_rad_s
         if out.stop and self.diagnose_at is None:
             controller.trigger(t, q_meas)
             self.diagnose_at = t + DIAGNOSIS_DELAY_S
-        if (observer is not None and hasattr(observer, "diagnose") and self.diagnose_at is not None
+        if (self.diagnose_at is not None and observer is not None and hasattr(observer, "diagnose")
                 and self.diagnose_at <= t <= self.diagnose_at + DIAGNOSIS_SPAN_S
                 and (self.diagnosis is None or self.diagnosis.kind == "none") and k % 10 == 0):
             self.diagnosis = observer.diagnose(contact_points=self.robot.contact_points, window_s=0.5)
         reference_now = self.scenario.reference.sample(t)
         command = controller.command_a(t, q_meas, qd_est, reference_now, residual, period)
+        state = plant.state_rows          # q, qd, current (rows 0-2), read before the plant moves on
         columns["t_s"][k] = t
-        columns["q_true_rad"][k] = plant.q
-        columns["qd_true_rad_s"][k] = plant.qd
+        columns["q_true_rad"][k] = state[0]
+        columns["qd_true_rad_s"][k] = state[1]
         columns["q_meas_rad"][k] = q_meas
         columns["qd_est_rad_s"][k] = qd_est
         columns["q_ref_rad"][k] = reference_now[0]
         columns["current_cmd_a"][k] = command
-        columns["current_true_a"][k] = plant.current_a
+        columns["current_true_a"][k] = state[2]
         columns["current_meas_a"][k] = self.decoder.current(self._codes)
         columns["tau_ext_true_nm"][k] = plant.tau_ext_nm
         columns["residual_nm"][k] = residual
@@ -227,9 +230,10 @@ class ClosedLoop:
             self.q_steps.extend(q_steps.tolist())
         # The Hall filter (80 kHz) and its noise are advanced exactly over the whole period:
         # with a 2 µs time constant the sampled value is the same as stepping at 10 kHz.
-        self.sensors.hall.zero_offset_v = plant.hall_voltage_offset_v()
-        self.sensors.advance(plant.current_a, plant.q, period)
-        self.k += 1
+        sensors = self.sensors
+        sensors.hall.zero_offset_v = plant.hall_voltage_offset_v()
+        sensors.advance(state[2], state[0], period)
+        self.k = k + 1
 
     def result(self) -> SimulationResult:
         columns = {key: value[: self.k] for key, value in self.columns.items()}

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from .dynamics import Dynamics
+from .kernels import jit
 from .robot import Robot
 
 __all__ = ["JointController", "REACTIONS", "CONTROL_LAWS"]
@@ -52,6 +53,7 @@ class JointController:
         self.admittance_gain = admittance_gain_rad_s_nm
         self._kt = robot.torque_per_amp()
         self._limit = np.array([j.current_limit_a for j in robot.joints])
+        self._gravity = np.empty(robot.n_dof)
         self.reacting = False
         self.reacted_at_s: float | None = None
         self._hold = None
@@ -85,12 +87,37 @@ class JointController:
                 q_d, qdd_d = self._hold, np.zeros_like(self._hold)
             else:
                 q_d, qd_d, qdd_d = reference_now
-            error, derror = q_d - q_meas, qd_d - qd_est
             if self.law == "pd":
+                if (type(q_meas) is np.ndarray and type(qd_est) is np.ndarray and type(q_d) is np.ndarray
+                        and type(qd_d) is np.ndarray and q_meas.dtype == np.float64 and qd_est.dtype == np.float64
+                        and q_d.dtype == np.float64 and qd_d.dtype == np.float64):
+                    # numpy's M(q_d)·q̈_d (its BLAS may fuse multiply-adds), the rest compiled
+                    dyn.gravity_into(np.ascontiguousarray(q_meas), self._gravity)
+                    feedforward = dyn.mass_matrix(q_d) @ qdd_d
+                    command = np.empty(self._gravity.shape[0])
+                    _pd_command(self._gravity, self.kp, self.kd, q_d, q_meas, qd_d, qd_est, feedforward, self._kt,
+                                self._limit, command)
+                    return command
+                error, derror = q_d - q_meas, qd_d - qd_est
                 mass_d = dyn.mass_matrix(q_d)
                 tau = dyn.gravity(q_meas) + self.kp * error + self.kd * derror + mass_d @ qdd_d
             else:
+                error, derror = q_d - q_meas, qd_d - qd_est
                 mass, bias = dyn.plant_terms(list(q_meas), list(qd_est))
                 tau = mass @ (qdd_d + self.kp * error + self.kd * derror) + bias
         # np.minimum/np.maximum: np.clip's own overhead is most of this line's cost
         return np.minimum(np.maximum(tau / self._kt, -self._limit), self._limit)
+
+
+@jit
+def _pd_command(gravity, kp, kd, q_d, q_meas, qd_d, qd_est, feedforward, kt, limit, out):
+    """The ``pd`` law's current command (A), clamped: ``g + Kp·e + Kd·ė + M(q_d)·q̈_d`` over
+    ``n·T_c``, numpy's element-wise operations of :meth:`JointController.command_a` in their order."""
+    for j in range(out.shape[0]):
+        tau = gravity[j] + kp[j] * (q_d[j] - q_meas[j]) + kd[j] * (qd_d[j] - qd_est[j]) + feedforward[j]
+        command = tau / kt[j]
+        if command < -limit[j]:          # np.maximum(…, −limit); a NaN stays NaN as there
+            command = -limit[j]
+        if command > limit[j]:           # np.minimum(…, limit)
+            command = limit[j]
+        out[j] = command

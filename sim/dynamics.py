@@ -225,6 +225,15 @@ class Dynamics:
         out = self._observer_terms(self._check(q, "q"), self._check(qd, "qd"))
         return out[: self.n], out[self.n:]
 
+    def observer_terms_into(self, q: np.ndarray, qd: np.ndarray, out: np.ndarray) -> None:
+        """(p, β) into ``out`` (2n,) for float64 contiguous ``q``, ``qd`` (n,): :meth:`observer_terms`
+        without its checks, for a caller that has checked them (the observer's update)."""
+        self._compiled().observer_terms(q, qd, out)
+
+    def gravity_into(self, q: np.ndarray, out: np.ndarray) -> None:
+        """:meth:`gravity` into ``out`` (n,) for a float64 contiguous ``q`` (n,), unchecked."""
+        self._compiled().gravity(q, out)
+
     def bias(self, q, qd) -> np.ndarray:
         """h = C q̇ + g (N·m)."""
         return self._plant_terms(self._check(q, "q"), self._check(qd, "qd"))[len(self._upper_index):]

@@ -84,9 +84,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .friction import FrictionModel
+from .friction import _KIND_CODES, FrictionModel, _friction_kernel
+from .kernels import jit
 from .observer_config import FRICTION_COMPENSATIONS, INTEGRATIONS, REST_FRICTIONS, ObserverConfig
-from .sensors import CurrentDecoder, EncoderQuantizer, VelocityEstimator
+from .sensors import CurrentDecoder, EncoderQuantizer, VelocityEstimator, _all_finite
 
 __all__ = ["ObserverOutput", "FaultDiagnosis", "MomentumObserver", "lag_weights", "motion_threshold_nm"]
 
@@ -196,7 +197,7 @@ def _finite_vector(value, n: int, what: str) -> np.ndarray:
     arr = np.array(value, dtype=float)          # a copy: callers may reuse their buffers
     if arr.shape != (n,):
         raise ValueError(f"{what}: shape {arr.shape}; expected ({n},)")
-    if not np.isfinite(arr).all():
+    if not _all_finite(arr):
         raise ValueError(f"{what} = {arr.tolist()}; expected finite numbers")
     return arr
 
@@ -209,6 +210,95 @@ def _per_joint_positive(value, n: int, what: str) -> np.ndarray:
     if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
         raise ValueError(f"{what} = {arr.tolist()}; expected finite values > 0")
     return arr
+
+
+_new_output = object.__new__
+
+# Rows of the observer's state (one (6, n) array per sample, ``MomentumObserver._rows``).
+_MOMENTUM, _SMOOTH, _FRICTION, _RESIDUAL, _LAGGED, _EXTERNAL = range(6)
+
+
+@jit
+def _smooth_terms(terms, velocity, tau_m, friction_mode, friction_table, rows):
+    """``_state_terms`` of :class:`MomentumObserver` into ``rows``: p (row _MOMENTUM), β − τ̂_f in the
+    integrand (_SMOOTH) and τ̂_f (_FRICTION) at one sample, from ``terms`` = (p, β) of
+    ``Dynamics.observer_terms``.
+
+    ``friction_mode`` (int64, 6): friction on, in the integrand, the stick branch (needs
+    ``tau_m``), then ``sim.friction``'s kernel kind, tanh rest and sigmoid viscous flags.
+    Returns False if the velocity is not finite (nothing useful written).
+    """
+    n = velocity.shape[0]
+    for j in range(n):
+        if not math.isfinite(velocity[j]):
+            return False
+    v = np.empty((1, n))
+    applied = np.empty((1, n))
+    friction = np.zeros((1, n))
+    stuck = np.zeros((1, n), dtype=np.bool_)
+    for j in range(n):
+        v[0, j] = velocity[j]
+        applied[0, j] = tau_m[j] + terms[n + j]
+    if friction_mode[0] != 0:
+        _friction_kernel(friction_mode[3], friction_mode[4] != 0, friction_mode[5] != 0, friction_mode[2] != 0,
+                         friction_table, v, applied if friction_mode[2] != 0 else v, friction, stuck)
+    for j in range(n):
+        rows[_MOMENTUM, j] = terms[j]
+        rows[_FRICTION, j] = friction[0, j]
+        # bias − τ̂_f, or bias − 0·τ̂_f ("comparison": the model enters at the comparison)
+        rows[_SMOOTH, j] = terms[n + j] - (friction[0, j] if friction_mode[1] != 0 else 0.0 * friction[0, j])
+    return True
+
+
+@jit
+def _lag_step(terms, tau_m, velocity, friction_mode, friction_table, previous, levels, period, trapezoid,
+              comparison, rows, previous_flags, flags, history_e, position):
+    """One sample of the residual recursion (``MomentumObserver._step``, module docstring) into
+    ``rows`` (the new state, rows as ``previous``) and ``flags`` (contact, collision now; then the
+    contact and collision latches: ``previous_flags``' latches or'ed with the flags now).
+    ``levels``: the lag weights (old, new) and the thresholds (contact, collision), (4, n).
+
+    When the result is finite, row ``position`` of ``history_e`` gets r + the lag of τ̂_f
+    (``MomentumObserver._history_push``'s ``e``).  Returns (status, isolated, stop): status 0
+    (ok), 1 (non-finite velocity) or 2 (non-finite residual: the latches and the history are
+    then not written); isolated the last joint with a contact flag, −1 for none; stop, any
+    collision latch set.  The operations are numpy's of the previous ``_step``, element by element in
+    the same order (no fused multiply-add: the results are the same bit for bit).
+    """
+    n = tau_m.shape[0]
+    if not _smooth_terms(terms, velocity, tau_m, friction_mode, friction_table, rows):
+        return 1, -1, False
+    finite = True
+    isolated = -1
+    for j in range(n):
+        smooth, friction = rows[_SMOOTH, j], rows[_FRICTION, j]
+        if trapezoid:
+            smooth_mean = 0.5 * (smooth + previous[_SMOOTH, j])
+            friction_mean = 0.5 * (friction + previous[_FRICTION, j])
+        else:
+            smooth_mean, friction_mean = smooth, friction
+        known_mean = tau_m[j] + smooth_mean
+        disturbance = (rows[_MOMENTUM, j] - previous[_MOMENTUM, j]) / period - known_mean
+        residual = levels[0, j] * previous[_RESIDUAL, j] + levels[1, j] * disturbance
+        finite = finite and math.isfinite(residual)
+        rows[_RESIDUAL, j] = residual
+        rows[_EXTERNAL, j] = residual + friction if comparison else residual
+        rows[_LAGGED, j] = (levels[0, j] * previous[_LAGGED, j] + levels[1, j] * friction_mean
+                            if comparison else previous[_LAGGED, j])
+        magnitude = abs(rows[_EXTERNAL, j])
+        flags[0, j] = magnitude > levels[2, j]
+        flags[1, j] = magnitude > levels[3, j]
+        if flags[0, j]:
+            isolated = j
+    if not finite:
+        return 2, -1, False
+    stop = False
+    for j in range(n):
+        flags[2, j] = previous_flags[2, j] or flags[0, j]
+        flags[3, j] = previous_flags[3, j] or flags[1, j]
+        stop = stop or flags[3, j]
+        history_e[position, j] = rows[_RESIDUAL, j] + rows[_LAGGED, j]
+    return 0, isolated, stop
 
 
 class MomentumObserver:
@@ -276,6 +366,7 @@ class MomentumObserver:
         if rest_friction not in REST_FRICTIONS:
             raise ValueError(f"rest_friction {rest_friction!r}; expected one of {REST_FRICTIONS}")
         self.rest_friction = rest_friction
+        self._friction_mode_cache: dict = {}
         self.current_decoder = current_decoder or CurrentDecoder.from_robot(robot)
         if self.current_decoder.n != n:
             raise ValueError(f"current decoder has {self.current_decoder.n} joints; the robot has {n}")
@@ -315,8 +406,10 @@ class MomentumObserver:
         the history it looks at.
         """
         gain = _per_joint_positive(gain_per_s, self.n, "gain_per_s")
+        gain.setflags(write=False)          # read-only: set_gain is the way to change it
         self.gain_per_s = gain
         self._weight_old, self._weight_new = lag_weights(gain, self.sample_period_s, self.discretization)
+        self._update_levels()
 
     def set_thresholds(self, contact_threshold_nm, collision_threshold_nm) -> None:
         """Set the two per-joint thresholds (N·m), ``0 < contact <= collision``."""
@@ -327,9 +420,18 @@ class MomentumObserver:
             raise ValueError(f"thresholds out of order on joint(s) {np.flatnonzero(bad).tolist()}: "
                              f"contact_threshold_nm {contact.tolist()} > collision_threshold_nm "
                              f"{collision.tolist()}; expected contact <= collision")
+        contact.setflags(write=False)       # read-only: _update_levels keeps a copy for the update
+        collision.setflags(write=False)
         self.contact_threshold_nm = contact
         self.collision_threshold_nm = collision
         self.motion_thresholds = None
+        self._update_levels()
+
+    def _update_levels(self) -> None:
+        """:func:`_lag_step`'s (4, n) lag weights and fixed thresholds, kept with the settings."""
+        if hasattr(self, "contact_threshold_nm"):
+            self._levels = np.array([self._weight_old, self._weight_new, self.contact_threshold_nm,
+                                     self.collision_threshold_nm], dtype=float)
 
     def set_motion_thresholds(self, contact_coefficients, collision_coefficients) -> None:
         """Thresholds that follow the motion (:func:`motion_threshold_nm`), replacing the fixed
@@ -356,26 +458,43 @@ class MomentumObserver:
     # ----------------------------------------------------------------- state
     def _clear_state(self, q: np.ndarray) -> None:
         n, h = self.n, self._history_len
-        self._residual = np.zeros(n)
-        self._momentum = np.zeros(n)
-        self._smooth = np.zeros(n)          # β − τ̂_f (integrand part) at the last sample
-        self._friction_prev = np.zeros(n)
+        # the last sample's p, β − τ̂_f (integrand part), τ̂_f, r, the lag of τ̂_f ("comparison"
+        # mode only, for diagnose) and τ̂_ext, rows _MOMENTUM … _EXTERNAL: a new array each sample
+        self._rows = np.zeros((6, n))
         self._q = q.copy()
         self._index = 0
-        self._contact_latched = np.zeros(n, dtype=bool)
-        self._collision_latched = np.zeros(n, dtype=bool)
+        # the last sample's contact and collision flags, then its contact and collision latches
+        self._flags = np.zeros((4, n), dtype=bool)
         self._last: ObserverOutput | None = None
-        self._lagged_friction = np.zeros(n)   # lag of τ̂_f ("comparison" mode only, for diagnose)
         self._hist = {key: np.zeros((h, n)) for key in ("e", "tm", "q")}
         self._hist_pos = 0        # next row to write
         self._hist_count = 0
 
-    def _history_push(self, **rows) -> None:
+    def _history_push(self, e, tm, q) -> None:
         pos = self._hist_pos
-        for key, row in rows.items():
-            self._hist[key][pos] = row
+        hist = self._hist
+        hist["e"][pos] = e
+        hist["tm"][pos] = tm
+        hist["q"][pos] = q
         self._hist_pos = (pos + 1) % self._history_len
         self._hist_count = min(self._hist_count + 1, self._history_len)
+
+    def _friction_mode(self, stiction: bool) -> tuple:
+        """``(mode, table)`` of :func:`_lag_step` for the present friction settings."""
+        friction = self.friction
+        cached = self._friction_mode_cache.get(stiction)
+        if (cached is not None and cached[0] is friction and cached[1] == self.friction_compensation
+                and cached[2] == self.rest_friction):
+            return cached[3]
+        if friction is None:
+            mode = (np.array([0, 1 if self.friction_compensation == "integrand" else 0, 0, 0, 0, 0]), np.zeros((9, self.n)))
+        else:
+            mode = (np.array([1, 1 if self.friction_compensation == "integrand" else 0,
+                              1 if stiction and self.rest_friction == "stiction" else 0, _KIND_CODES[friction.kind],
+                              1 if friction.rest == "tanh" else 0, 1 if friction.sigmoid_viscous else 0]),
+                    friction._table())
+        self._friction_mode_cache[stiction] = (friction, self.friction_compensation, self.rest_friction, mode)
+        return mode
 
     def _state_terms(self, q, qd, tau_m=None):
         """(p, β − τ̂_f in the integrand, τ̂_f) at one sample.
@@ -384,12 +503,14 @@ class MomentumObserver:
         velocity is inside the zero band gets the paper's eq. 16 stick branch: the friction
         balances what the observer knows acts on it, ``clip(τ_m + β, ±τ_s)``.
         """
-        momentum, bias = self.dynamics.observer_terms(q, qd)
-        if tau_m is not None and self.friction is not None and self.rest_friction == "stiction":
-            friction = self.friction.stiction_torque(qd, tau_m + bias)[0]
-        else:
-            friction = self._friction_model(qd)
-        return momentum, bias - self._integrand_friction(friction), friction
+        terms = np.empty(2 * self.n)
+        qd = np.ascontiguousarray(qd, dtype=float)
+        self.dynamics.observer_terms_into(np.ascontiguousarray(q, dtype=float), qd, terms)
+        mode, table = self._friction_mode(tau_m is not None)
+        rows = np.zeros((6, self.n))
+        if not _smooth_terms(terms, qd, np.zeros(self.n) if tau_m is None else tau_m, mode, table, rows):
+            raise ValueError(f"joint velocity contains non-finite values: {qd.tolist()}")
+        return rows[_MOMENTUM], rows[_SMOOTH], rows[_FRICTION]
 
     def reset(self, q0_counts) -> None:
         """Start at rest at the angle given by encoder counts, with r = 0.
@@ -423,9 +544,9 @@ class MomentumObserver:
         self._commit_initial(*terms)
 
     def _commit_initial(self, momentum, smooth, friction) -> None:
-        self._momentum = momentum
-        self._smooth = smooth
-        self._friction_prev = friction
+        self._rows[_MOMENTUM] = momentum
+        self._rows[_SMOOTH] = smooth
+        self._rows[_FRICTION] = friction
         zero = np.zeros(self.n)
         self._history_push(e=zero, tm=zero, q=self._q)
 
@@ -456,27 +577,20 @@ class MomentumObserver:
 
     def clear_latch(self) -> None:
         """Release the latched contact/collision flags (after the reaction is complete)."""
-        self._contact_latched[:] = False
-        self._collision_latched[:] = False
+        flags = self._flags.copy()          # the last output keeps its own latches
+        flags[2:] = False
+        self._flags = flags
 
     @property
     def residual_nm(self) -> np.ndarray:
         """Present residual r (N·m)."""
-        return self._residual.copy()
+        return self._rows[_RESIDUAL].copy()
 
     @property
     def last_output(self) -> ObserverOutput | None:
         return self._last
 
     # ----------------------------------------------------------------- update
-    def _friction_model(self, velocity: np.ndarray) -> np.ndarray:
-        if self.friction is None:
-            return np.zeros(self.n)
-        return self.friction.torque(velocity)
-
-    def _integrand_friction(self, friction: np.ndarray) -> np.ndarray:
-        return friction if self.friction_compensation == "integrand" else 0.0 * friction
-
     def update(self, current_codes, encoder_counts, velocity_rad_s=None) -> ObserverOutput:
         """One sample from what the FPGA sees.
 
@@ -508,6 +622,9 @@ class MomentumObserver:
         q = self.encoder.position(encoder_counts)
         if velocity_rad_s is None:
             velocity = self._velocity.peek(encoder_counts)
+        elif (type(velocity_rad_s) is np.ndarray and velocity_rad_s.dtype == np.float64
+              and velocity_rad_s.shape == (self.n,)):
+            velocity = velocity_rad_s.copy()        # a copy: callers may reuse their buffers; _step checks it
         else:
             velocity = _finite_vector(velocity_rad_s, self.n, "velocity_rad_s")
         out = self._step(self.torque_per_amp_nm_a * current, q, velocity, trapezoid=False)
@@ -571,61 +688,66 @@ class MomentumObserver:
 
     def _step(self, tau_m: np.ndarray, q: np.ndarray, velocity: np.ndarray, trapezoid: bool,
               interval_s: float | None = None) -> ObserverOutput:
-        # Everything is computed into locals first; state changes only at the end, so an error
-        # anywhere leaves the observer as it was.
-        if interval_s is None:
-            period, weight_old, weight_new = self.sample_period_s, self._weight_old, self._weight_new
-        else:
-            period = interval_s
-            weight_old, weight_new = lag_weights(self.gain_per_s, period, self.discretization)
-        momentum, smooth, friction = self._state_terms(q, velocity, tau_m)
+        # The recursion (:func:`_lag_step`) writes a new state array; the observer's state changes
+        # only once it returned finite values, so an error leaves the observer as it was.
         # Mean of the known torque over the sample (t_{k−1}, t_k]: the motor current sampled at
         # t_k is the one held over the sample; the smooth terms are taken at the sample's middle,
         # which is the trapezoid of exact point samples, or the newest value when the velocity is
         # an encoder difference (already the sample's mean).
-        if trapezoid:
-            smooth_mean = 0.5 * (smooth + self._smooth)
-            friction_mean = 0.5 * (friction + self._friction_prev)
+        n = self.n
+        if interval_s is None and self.motion_thresholds is None:
+            period, levels = self.sample_period_s, self._levels
         else:
-            smooth_mean, friction_mean = smooth, friction
-        known_mean = tau_m + smooth_mean
-        disturbance = (momentum - self._momentum) / period - known_mean
-        residual = weight_old * self._residual + weight_new * disturbance
-        if not np.isfinite(residual).all():
-            raise ValueError(f"residual became non-finite ({residual.tolist()}); the inputs or the gain "
-                             f"(discrete pole {weight_old.tolist()}) are out of range")
+            if interval_s is None:
+                period, weight_old, weight_new = self.sample_period_s, self._weight_old, self._weight_new
+            else:
+                period = interval_s
+                weight_old, weight_new = lag_weights(self.gain_per_s, period, self.discretization)
+            if self.motion_thresholds is None:
+                contact_level, collision_level = self.contact_threshold_nm, self.collision_threshold_nm
+            else:
+                contact_level = motion_threshold_nm(self.motion_thresholds[0], velocity, tau_m)
+                collision_level = motion_threshold_nm(self.motion_thresholds[1], velocity, tau_m)
+            levels = np.array([np.broadcast_to(weight_old, (n,)), np.broadcast_to(weight_new, (n,)),
+                               contact_level, collision_level], dtype=float)
+        terms = np.empty(2 * n)
+        self.dynamics.observer_terms_into(q, velocity, terms)
+        mode, table = self._friction_mode(True)
         comparison = self.friction is not None and self.friction_compensation == "comparison"
-        external = residual + friction if comparison else residual
-        lagged_friction = (weight_old * self._lagged_friction + weight_new * friction_mean
-                           if comparison else self._lagged_friction)
-        magnitude = np.abs(external)
-        if self.motion_thresholds is None:
-            contact = magnitude > self.contact_threshold_nm
-            collision = magnitude > self.collision_threshold_nm
-        else:
-            contact = magnitude > motion_threshold_nm(self.motion_thresholds[0], velocity, tau_m)
-            collision = magnitude > motion_threshold_nm(self.motion_thresholds[1], velocity, tau_m)
-        flagged = np.flatnonzero(contact)
+        rows = np.empty((6, n))
+        flags = np.empty((4, n), dtype=np.bool_)
+        hist, position = self._hist, self._hist_pos
+        status, isolated, stop = _lag_step(terms, tau_m, velocity, mode, table, self._rows, levels, period, trapezoid,
+                                           comparison, rows, self._flags, flags, hist["e"], position)
+        if status == 1:         # as _finite_vector says it
+            raise ValueError(f"velocity_rad_s = {np.asarray(velocity).tolist()}; expected finite numbers")
+        if status == 2:
+            raise ValueError(f"residual became non-finite ({rows[_RESIDUAL].tolist()}); the inputs or the gain "
+                             f"(discrete pole {levels[0].tolist()}) are out of range")
         # commit
-        self._residual = residual
-        self._momentum = momentum
-        self._smooth = smooth
-        self._friction_prev = friction
+        self._rows = rows
+        self._flags = flags
         self._q = q
         self._index += 1
-        self._contact_latched |= contact
-        self._collision_latched |= collision
-        self._lagged_friction = lagged_friction
-        # e: the residual the observer would have with the friction model in the integrand, i.e.
-        # the lag of (τ_ext + model error) whatever the mode; diagnose() fits hypotheses to it.
-        self._history_push(e=residual + lagged_friction, tm=tau_m, q=q)
-        out = ObserverOutput(
-            sample_index=self._index, residual_nm=residual, external_torque_nm=external,
-            friction_torque_nm=friction, motor_torque_nm=tau_m, momentum_nms=momentum, position_rad=q,
-            velocity_rad_s=np.array(velocity, dtype=float), contact=contact, collision=collision,
-            contact_latched=self._contact_latched.copy(), collision_latched=self._collision_latched.copy(),
-            stop=bool(self._collision_latched.any()),
-            isolated_link=int(flagged[-1]) if flagged.size else None)
+        residual = rows[_RESIDUAL]
+        # e (written by _lag_step): the residual the observer would have with the friction model
+        # in the integrand, i.e. the lag of (τ_ext + model error) whatever the mode; diagnose()
+        # fits hypotheses to it.
+        hist["tm"][position] = tau_m
+        hist["q"][position] = q
+        self._hist_pos = (position + 1) % self._history_len
+        if self._hist_count < self._history_len:
+            self._hist_count += 1
+        # ObserverOutput is frozen: its __init__ sets each field through object.__setattr__
+        # (about 2 µs a sample); the fields go into the new instance's __dict__ at once instead
+        # (tests/test_observer.py checks that every field is there)
+        out = _new_output(ObserverOutput)
+        out.__dict__.update(
+            sample_index=self._index, residual_nm=residual, external_torque_nm=rows[_EXTERNAL] if comparison else residual,
+            friction_torque_nm=rows[_FRICTION], motor_torque_nm=tau_m, momentum_nms=rows[_MOMENTUM], position_rad=q,
+            velocity_rad_s=velocity, contact=flags[0], collision=flags[1],
+            contact_latched=flags[2], collision_latched=flags[3], stop=stop,
+            isolated_link=isolated if isolated >= 0 else None)
         self._last = out
         return out
 

@@ -204,7 +204,7 @@ class Plant:
         # rows: q (rad), qd (rad/s), motor current (A), [t (s), 0...]: the kernel's state
         self._state = np.zeros((4, n))
         self._state[0] = [float(x) for x in q0]
-        self.tau_ext_nm = np.zeros(n)
+        self.tau_ext_nm = self._no_torque_out = np.zeros(n)     # a new zero array after each contact
         self.contact_force_n = 0.0
         self.contact = contact
         self.faults = tuple(faults)
@@ -222,6 +222,7 @@ class Plant:
                                          fr.viscous_nm_s_rad], dtype=float)
         self._kt = robot.torque_per_amp().astype(float)
         self._limit = np.array([j.current_limit_a for j in robot.joints], dtype=float)
+        self._negative_limit = -self._limit
         losses = [f for f in self.faults if isinstance(f, TorqueLoss)]
         self._faults = np.array([[f.joint, 1.0 - f.alpha, f.onset_s] for f in losses], dtype=float).reshape(-1, 3)
         self._contact = np.zeros(7)
@@ -236,6 +237,12 @@ class Plant:
     @property
     def t_s(self) -> float:
         return float(self._state[3, 0])
+
+    @property
+    def state_rows(self) -> np.ndarray:
+        """The integrator's state, shape (4, n): q (rad), q̇ (rad/s), motor current (A), [t (s), 0…]
+        — the array the plant advances in place (for recording without copies; do not write it)."""
+        return self._state
 
     @property
     def q(self) -> list:
@@ -288,9 +295,18 @@ class Plant:
         after each step, shape ``(steps,)`` (s).
         """
         n, dt = self.n, self.config.step_s
-        command = np.minimum(np.maximum(np.asarray(current_command_a, dtype=float), -self._limit), self._limit)
+        command = np.minimum(np.maximum(np.asarray(current_command_a, dtype=float), self._negative_limit), self._limit)
         q_steps, t_steps = np.empty((steps, n)), np.empty(steps)
         contact = self.contact
+        if contact is None:           # no contact model: the kernel runs the whole period
+            self._contact[0] = 0.0
+            if self._kernel.integrate(self._state, command, self._no_torque, steps, dt, self._alpha, self._kt,
+                                      self._friction_table, self._faults, self._contact, q_steps, t_steps,
+                                      self._scratch, self._lower):
+                if self.contact_force_n or self.tau_ext_nm is not self._no_torque_out:
+                    self.tau_ext_nm = self._no_torque_out = np.zeros(n)
+                    self.contact_force_n = 0.0
+            return q_steps, t_steps
         done = 0
         while done < steps:
             # "free": the kernel runs to the end (no contact, or a torn sheet: it pushes no more);
@@ -306,8 +322,8 @@ class Plant:
                 ran = self._kernel.integrate(self._state, command, self._no_torque, steps - done, dt, self._alpha,
                                              self._kt, self._friction_table, self._faults, self._contact,
                                              q_steps[done:], t_steps[done:], self._scratch, self._lower)
-                if ran:
-                    self.tau_ext_nm = np.zeros(n)
+                if ran and (self.contact_force_n or self.tau_ext_nm is not self._no_torque_out):
+                    self.tau_ext_nm = self._no_torque_out = np.zeros(n)
                     self.contact_force_n = 0.0
                 done += ran
                 if done == steps:

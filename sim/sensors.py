@@ -66,7 +66,7 @@ def _vector(value, n: int, what: str) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.shape != (n,):
         raise ValueError(f"{what}: shape {arr.shape}; expected ({n},)")
-    if not np.isfinite(arr).all():
+    if not _all_finite(arr):
         raise ValueError(f"{what} = {arr.tolist()}; expected finite numbers")
     return arr
 
@@ -131,6 +131,9 @@ class HallCurrentSensor:
         self.bandwidth_hz = _per_joint(bandwidth_hz, n, "Hall bandwidth_hz", positive=True)
         self.zero_offset_v = _per_joint(zero_offset_v, n, "Hall zero_offset_v")
         self.sensitivity_scale = _per_joint(sensitivity_scale, n, "Hall sensitivity_scale", positive=True)
+        # read-only: JointSensors.read keeps their product (build a new sensor to change them)
+        self.sensitivity_v_a.setflags(write=False)
+        self.sensitivity_scale.setflags(write=False)
         self._time_constant_s = 1.0 / (2.0 * math.pi * self.bandwidth_hz)
         self._step_terms: dict = {}
         self._rng = make_rng(seed)
@@ -158,15 +161,20 @@ class HallCurrentSensor:
     def advance(self, current_a, dt_s: float) -> None:
         """Advance filter and noise by ``dt_s`` (s) with ``current_a`` (A) held over the step."""
         current = _vector(current_a, self.n, "motor current (A)")
-        dt = _period(dt_s)
-        step = self._step_terms.get(dt)
+        step = self._step_terms.get(dt_s) if type(dt_s) is float else None     # only checked steps are kept
+        dt = dt_s
+        if step is None:
+            dt = _period(dt_s)
+            step = self._step_terms.get(dt)
         if step is None:
             # (decay, noise scale) of a step; the same step repeats every sample
             decay = np.exp(-dt / self._time_constant_s)
             step = self._step_terms[dt] = (decay, self.noise_v_rms * np.sqrt(1.0 - decay * decay))
         decay, noise_scale = step
-        self.filtered_current_a = current + (self.filtered_current_a - current) * decay
-        self._noise_v = self._noise_v * decay + noise_scale * self._rng.standard_normal(self.n)
+        filtered, noise = np.empty(self.n), np.empty(self.n)
+        _hall_step(current, self.filtered_current_a, self._noise_v, decay, noise_scale,
+                   self._rng.standard_normal(self.n), filtered, noise)
+        self.filtered_current_a, self._noise_v = filtered, noise
 
     def sample(self, current_a, dt_s: float) -> np.ndarray:
         """:meth:`advance`, then the output voltage (V), shape (n,)."""
@@ -243,6 +251,9 @@ class CurrentDecoder:
         self.max_code = _per_joint(max_code, n, "max_code", positive=True).astype(np.int64)
         self.gain = _per_joint(gain, n, "gain", positive=True)
         self.offset_a = _per_joint(offset_a, n, "offset_a")
+        # read-only: current() keeps their product (calibrated() makes a new decoder)
+        self.amps_per_code.setflags(write=False)
+        self.gain.setflags(write=False)
 
     @classmethod
     def from_robot(cls, robot) -> "CurrentDecoder":
@@ -266,7 +277,10 @@ class CurrentDecoder:
         """Motor currents (A, shape (n,)) for ADC codes."""
         if isinstance(codes, np.ndarray) and codes.dtype == np.int64 and codes.shape == (self.n,):
             out = np.empty(self.n)
-            if _decode_codes(codes, self.max_code, self.gain * self.amps_per_code, self.zero_code, self.offset_a, out):
+            scale = self.__dict__.get("_scale")
+            if scale is None or scale[0] is not self.gain or scale[1] is not self.amps_per_code:
+                scale = self._scale = (self.gain, self.amps_per_code, self.gain * self.amps_per_code)
+            if _decode_codes(codes, self.max_code, scale[2], self.zero_code, self.offset_a, out):
                 return out
         arr = self.check_codes(codes)          # other types, or a bad code: the checked path (and its error)
         return self.gain * self.amps_per_code * (arr - self.zero_code) - self.offset_a
@@ -339,6 +353,8 @@ class EncoderQuantizer:
 
     def position(self, counts) -> np.ndarray:
         """Joint angles (rad, shape (n,)) for integer counts."""
+        if type(counts) is np.ndarray and counts.dtype == np.int64 and counts.shape == (self.n,):
+            return counts * self.rad_per_count
         return _integer_vector(counts, self.n, "encoder counts") * self.rad_per_count
 
 
@@ -395,16 +411,19 @@ class VelocityEstimator:
 
     def peek(self, counts) -> np.ndarray:
         """The estimate :meth:`update` would return for ``counts``, without changing the state."""
-        counts = _integer_vector(counts, self.n, "encoder counts")
+        return self._estimate(_integer_vector(counts, self.n, "encoder counts"))
+
+    def _estimate(self, counts: np.ndarray) -> np.ndarray:
         if self._previous_counts is None:
             raise RuntimeError("velocity estimator used before reset(counts)")
-        raw = (counts - self._previous_counts) * self._scale
-        return self._smoothing * self.velocity_rad_s + (1.0 - self._smoothing) * raw
+        out = np.empty(self.n)
+        _difference_velocity(counts, self._previous_counts, self._scale, self._smoothing, self.velocity_rad_s, out)
+        return out
 
     def update(self, counts) -> np.ndarray:
         """Consume one sample of counts; return the velocity estimate (rad/s, shape (n,))."""
         counts = _integer_vector(counts, self.n, "encoder counts")      # a new int64 array
-        estimate = self.peek(counts)
+        estimate = self._estimate(counts)
         self._previous_counts = counts
         self.velocity_rad_s = estimate
         return estimate.copy()
@@ -456,8 +475,12 @@ class JointSensors:
         """(current ADC codes, encoder counts), both int64 (n,), as the FPGA samples them now."""
         hall, codes, counts = self.hall, np.empty(self.n, dtype=np.int64), np.empty(self.n, dtype=np.int64)
         offset = np.asarray(hall.zero_offset_v, dtype=float)
+        gain = self.__dict__.get("_volts_per_amp")
+        if gain is None or gain[0] is not hall.sensitivity_v_a or gain[1] is not hall.sensitivity_scale:
+            gain = self._volts_per_amp = (hall.sensitivity_v_a, hall.sensitivity_scale,
+                                          hall.sensitivity_v_a * hall.sensitivity_scale)
         if offset.shape == (self.n,) and _read_codes_and_counts(
-                hall.zero_current_v, offset, hall.sensitivity_v_a * hall.sensitivity_scale, hall.filtered_current_a,
+                hall.zero_current_v, offset, gain[2], hall.filtered_current_a,
                 hall._noise_v, self.adc.lsb_v, self.adc.max_code, self._q, self.encoder._counts_per_rad, codes, counts):
             return codes, counts
         return self.adc.codes(hall.voltage_v), self.encoder.counts(self._q)   # non-finite: the checked path
@@ -514,10 +537,11 @@ class EdgeTimedVelocity:
         self._t = np.array([float(t_s)])
         self._edge_count = self._count.astype(float)                # position of the last edge, counts
         self._edge_t = np.full(self.n, float(t_s))
-        self._sample_count = self._edge_count.tolist()
-        self._sample_t = [float(t_s)] * self.n
+        self._sample_count = self._edge_count.copy()                # edge position and time at the last sample
+        self._sample_t = np.full(self.n, float(t_s))
         self.velocity_rad_s = np.zeros(self.n)
         self._cpr_array = np.array(self._cpr)
+        self._rad_array = np.array(self._rad)
 
     def track(self, q_rad: list, t_s: float) -> None:
         """The plant reached ``q_rad`` (list of floats, rad) at ``t_s`` (s)."""
@@ -531,19 +555,8 @@ class EdgeTimedVelocity:
     def sample(self, t_s: float) -> np.ndarray:
         """The estimate at sample time ``t_s`` (rad/s, shape (n,))."""
         out = self.velocity_rad_s.copy()
-        edge_t, edge_count = self._edge_t.tolist(), self._edge_count.tolist()
-        for j in range(self.n):
-            if edge_t[j] > self._sample_t[j]:
-                dt = edge_t[j] - self._sample_t[j]
-                out[j] = (edge_count[j] - self._sample_count[j]) * self._rad[j] / dt
-                self._sample_t[j], self._sample_count[j] = edge_t[j], edge_count[j]
-            else:
-                since = t_s - edge_t[j]
-                bound = self._rad[j] / since if since > 0 else abs(out[j])
-                if since >= self.rest_after_s:
-                    out[j] = 0.0
-                elif abs(out[j]) > bound:
-                    out[j] = math.copysign(bound, out[j])
+        _sample_edges(float(t_s), self.rest_after_s, self._rad_array, self._edge_t, self._edge_count, self._sample_t,
+                      self._sample_count, out)
         self.velocity_rad_s = out
         return out.copy()
 
@@ -573,6 +586,50 @@ def _track_edges(q_steps, t_steps, counts_per_rad, tick_s, x_state, count_state,
                 count_state[j] = count
             x_state[j] = x
         t_state[0] = t_s
+
+
+@jit
+def _sample_edges(t_s, rest_after_s, rad_per_count, edge_t, edge_count, sample_t, sample_count, out):
+    """EdgeTimedVelocity.sample on its state arrays: ``out`` holds the previous estimate and
+    gets the new one; the last sample's edge (``sample_t``, ``sample_count``) moves on."""
+    for j in range(out.shape[0]):
+        if edge_t[j] > sample_t[j]:
+            dt = edge_t[j] - sample_t[j]
+            out[j] = (edge_count[j] - sample_count[j]) * rad_per_count[j] / dt
+            sample_t[j], sample_count[j] = edge_t[j], edge_count[j]
+        else:
+            since = t_s - edge_t[j]
+            bound = rad_per_count[j] / since if since > 0 else abs(out[j])
+            if since >= rest_after_s:
+                out[j] = 0.0
+            elif abs(out[j]) > bound:
+                out[j] = math.copysign(bound, out[j])
+
+
+@jit
+def _difference_velocity(counts, previous_counts, scale, smoothing, velocity, out):
+    """VelocityEstimator's ``smoothing·v + (1 − smoothing)·(c − c_prev)·scale`` (rad/s), numpy's
+    operations in their order."""
+    for j in range(out.shape[0]):
+        raw = (counts[j] - previous_counts[j]) * scale[j]
+        out[j] = smoothing[j] * velocity[j] + (1.0 - smoothing[j]) * raw
+
+
+@jit
+def _all_finite(values):
+    """``np.isfinite(values).all()`` for a 1-D array, without numpy's per-call overhead."""
+    for x in values:
+        if not math.isfinite(x):
+            return False
+    return True
+
+
+@jit
+def _hall_step(current, filtered, noise, decay, noise_scale, normals, filtered_out, noise_out):
+    """HallCurrentSensor.advance's filter and noise update (numpy's operations, in their order)."""
+    for j in range(current.shape[0]):
+        filtered_out[j] = current[j] + (filtered[j] - current[j]) * decay[j]
+        noise_out[j] = noise[j] * decay[j] + noise_scale[j] * normals[j]
 
 
 @jit

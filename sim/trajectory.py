@@ -110,7 +110,9 @@ class RandomExcitation:
             s = t / self.ramp_s
             w, dw, ddw = s ** 3 * (10 - 15 * s + 6 * s * s), 30 * s * s * (1 - s) ** 2 / self.ramp_s, \
                 60 * s * (1 - s) * (1 - 2 * s) / self.ramp_s ** 2
-            pos, vel, acc = w * pos, w * vel + dw * pos, w * acc + 2 * dw * vel + ddw * pos
+            out_pos, out_vel, out_acc = np.empty(n), np.empty(n), np.empty(n)
+            _ramp(self.centre, w, dw, 2 * dw, ddw, pos, vel, acc, out_pos, out_vel, out_acc)
+            return out_pos, out_vel, out_acc
         return self.centre + pos, vel, acc
 
 
@@ -129,3 +131,14 @@ def _harmonics(t, omega, phase, amp, amp_omega, amp_omega2, offset, pos, vel, ac
         pos[j] = p - offset[j]
         vel[j] = v
         acc[j] = -a
+
+
+@jit
+def _ramp(centre, w, dw, two_dw, ddw, pos, vel, acc, out_pos, out_vel, out_acc):
+    """RandomExcitation's blend from rest: ``centre + w·p``, ``w·v + ẇ·p``, ``w·a + 2ẇ·v + ẅ·p``
+    (numpy's element-wise operations in their order; ``two_dw`` = 2·ẇ)."""
+    for j in range(pos.shape[0]):
+        p, v, a = pos[j], vel[j], acc[j]
+        out_pos[j] = centre[j] + w * p
+        out_vel[j] = w * v + dw * p
+        out_acc[j] = w * a + two_dw * v + ddw * p
