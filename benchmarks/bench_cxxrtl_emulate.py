@@ -1,13 +1,14 @@
 """``emulate --fpga hdl``: the whole FPGA (top + CAN node) on CXXRTL behind the bus, against ``--fpga model``.
 
-Run: ``python benchmarks/bench_cxxrtl_emulate.py [--robot paper-2r] [--syncs N]``.
+Run: ``python benchmarks/bench_cxxrtl_emulate.py [--robot paper-2r] [--syncs N] [--fpga hdl model]``.
 
 In one process, lockstep, frames handed to the emulator directly (the master script of
 ``tests/test_emulator.py``: SDO bring-up, NMT, CiA 402, one segment per joint, then SYNCs): for
 ``--fpga hdl`` and ``--fpga model``, the start-up (building the device; for hdl elaborating,
 the CXXRTL cache look-up or compilation and the measured clock rate the emulator logs), the
 simulated seconds per wall second and per CPU second of the timed SYNCs (their updates and
-frames), the simulated clocks per second of the gateware, and whether the two runs' frames.log and time series are identical.
+frames), the simulated clocks per second of the gateware, and whether the two runs' frames.log and time series are identical (with both kinds: ``--fpga`` chooses, e.g. ``--fpga model``
+alone for the bit-exact models' own speed without the CXXRTL build).
 """
 
 from __future__ import annotations
@@ -53,11 +54,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--robot", default="paper-2r")
     parser.add_argument("--syncs", type=int, default=40, help="timed SYNCs after the bring-up (default 40)")
+    parser.add_argument("--fpga", nargs="+", choices=("hdl", "model"), default=["hdl", "model"],
+                        help="which FPGA kinds to run (default both, then compared)")
     args = parser.parse_args()
     logging.basicConfig(format="  log: %(message)s", level=logging.INFO)
     with tempfile.TemporaryDirectory() as tmp:
         results = {fpga: run(fpga, args.robot, args.syncs, pathlib.Path(tmp) / f"{fpga}.log")
-                   for fpga in ("hdl", "model")}
+                   for fpga in dict.fromkeys(args.fpga)}
     print(f"emulate --lockstep, {args.robot}, free, bring-up + {args.syncs} SYNCs")
     for fpga, r in results.items():
         s = r["summary"]
@@ -67,6 +70,8 @@ def main() -> None:
         if r["cycles"]:
             line += f"; {r['cycles']:,} clocks, {r['cycles'] / r['wall']:,.0f} clocks/s"
         print(line)
+    if len(results) < 2:
+        return
     hdl, model = results["hdl"], results["model"]
     same_columns = all(np.array_equal(model["columns"][k], hdl["columns"][k],
                                       equal_nan=model["columns"][k].dtype.kind == "f") for k in model["columns"])

@@ -184,6 +184,10 @@ class BitExactObserver:
         self.reg_error = False
         self.reg_status = REG_OK
         self.updates = 0
+        # the input formats' ranges, and the flag words' tuples (they repeat: looked up, not rebuilt)
+        self._input_ranges = tuple((what, fmt, fmt.min_int, fmt.max_int) for what, fmt in
+                                   (("current", CURRENT_A), ("position", POSITION_COUNTS), ("velocity", VELOCITY_CPS)))
+        self._flag_tuples: dict = {}
 
     # ----------------------------------------------------------------- control
     def restart(self) -> None:
@@ -226,11 +230,10 @@ class BitExactObserver:
         vel = [int(c) for c in velocity_codes]
         if len(cur) != n or len(pos) != n or len(vel) != n:
             raise ValueError(f"expected {n} currents, positions and velocities; got {len(cur)}, {len(pos)}, {len(vel)}")
-        for what, fmt, codes in (("current", CURRENT_A, cur), ("position", POSITION_COUNTS, pos),
-                                 ("velocity", VELOCITY_CPS, vel)):
+        for (what, fmt, low, high), codes in zip(self._input_ranges, (cur, pos, vel)):
             for c in codes:
-                if not fmt.min_int <= c <= fmt.max_int:
-                    raise FixedPointRangeError(f"{what} code {c} outside {fmt} [{fmt.min_int}, {fmt.max_int}]")
+                if not low <= c <= high:
+                    raise FixedPointRangeError(f"{what} code {c} outside {fmt} [{low}, {high}]")
         return cur + pos + vel
 
     def update(self, current_codes, position_counts, velocity_codes) -> ObserverOutputs:
@@ -256,15 +259,24 @@ class BitExactObserver:
         lsb = self.program.residual_format.lsb
         g_lsb = self.program.gravity_format.lsb if self.program.gravity_format is not None else 0.0
         out = out[:n]
-        flags = self.flags
+        contact_now, collision_now, _ = self._flag_bits(now)
+        contact, collision, torque_enable = self._flag_bits(self.flags)
         return ObserverOutputs(
             residual_codes=tuple(out), residual_nm=tuple(c * lsb for c in out),
-            contact_now=tuple(bool(now >> (2 * i) & 1) for i in range(n)),
-            collision_now=tuple(bool(now >> (2 * i + 1) & 1) for i in range(n)),
-            contact=tuple(bool(flags >> (2 * i) & 1) for i in range(n)),
-            collision=tuple(bool(flags >> (2 * i + 1) & 1) for i in range(n)),
-            torque_enable=not any(flags >> (2 * i + 1) & 1 for i in range(n)),
+            contact_now=contact_now, collision_now=collision_now, contact=contact, collision=collision,
+            torque_enable=torque_enable,
             gravity_codes=tuple(self.gravity_codes), gravity_nm=tuple(c * g_lsb for c in self.gravity_codes))
+
+    def _flag_bits(self, flags: int) -> tuple:
+        """(contact bits, collision bits, no collision bit) of a flag word (bit 2i contact, 2i + 1
+        collision of joint i)."""
+        bits = self._flag_tuples.get(flags)
+        if bits is None:
+            n = self.n
+            bits = self._flag_tuples[flags] = (
+                tuple(bool(flags >> (2 * i) & 1) for i in range(n)), tuple(bool(flags >> (2 * i + 1) & 1) for i in range(n)),
+                not any(flags >> (2 * i + 1) & 1 for i in range(n)))
+        return bits
 
     def update_checked(self, current_codes, position_counts, velocity_codes, trace: list | None = None
                        ) -> ObserverOutputs:

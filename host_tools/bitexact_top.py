@@ -70,6 +70,8 @@ class BitExactTop:
         n = self.n
         self.sample = {"position": [0] * n, "velocity": [0] * n, "current": [0] * n, "sensor_flags": [0] * n}
         self.cycles = 0
+        self._readers: dict = {}            # address -> (register, its value's reader): the routes are static
+        self._mask_cache = (None, (0, 0))   # (engine flags, their masks)
 
     # ----------------------------------------------------------------- bus
     def write(self, address: int, word: int) -> Status:
@@ -104,45 +106,57 @@ class BitExactTop:
 
     def read(self, address: int) -> tuple[Status, int]:
         """A bus read: ``(status, 32-bit word)``; a ``wo`` register reads 0."""
-        reg = self.map.at(address)
-        if reg is None:
-            return Status.BAD_ADDRESS, 0
-        if not reg.readable:
+        route = self._readers.get(address)
+        if route is None:
+            reg = self.map.at(address)
+            if reg is None:
+                return Status.BAD_ADDRESS, 0
+            route = self._readers[address] = (reg, self._reader(reg) if reg.readable else None)
+        reg, reader = route
+        if reader is None:
             return Status.OK, 0
-        return Status.OK, reg.word_of(self._value(reg))
+        return Status.OK, reg.word_of(reader())
 
-    def _value(self, reg) -> int:
+    def _reader(self, reg):
+        """A function of no argument giving ``reg``'s present code: where a register's value
+        comes from depends on the register only, so :meth:`read` keeps one per address."""
         key, j = (reg.name, reg.joint), reg.joint
         obs, ctl = self.observer, self.control
         if key in self.held:
-            return self.held[key]
+            return lambda: self.held[key]
         if reg.group == "observer":
-            return obs.params[self._params[key]]
+            address = self._params[key]
+            return lambda: obs.params[address]
         if reg.group == "control":
-            return ctl.read_register(self.config.register_address(*key))
+            address = self.config.register_address(*key)
+            return lambda: ctl.read_register(address)
         if reg.name in self.sample:
-            return self.sample[reg.name][j]
-        masks = self._masks()
+            return lambda: self.sample[reg.name][j]
         values = {
             "residual": lambda: obs.residual_codes[j] >> self._shift,
             "gravity": lambda: obs.gravity_codes[j] >> self._shift,
             "current_command": lambda: ctl.current_command[j],
             "segment_status": lambda: ctl.trajectory.status,
-            "contact_mask": lambda: masks[0], "collision_mask": lambda: masks[1],
+            "contact_mask": lambda: self._masks()[0], "collision_mask": lambda: self._masks()[1],
             "reaction": lambda: ctl.reaction, "reaction_level": lambda: ctl.reaction_level,
             "drive_enable": lambda: int(self.drive_enable), "cycles_per_update": lambda: self.cycles,
             "timestamp": lambda: self.timestamp,
         }
         if reg.name in values:
-            return values[reg.name]()
+            return values[reg.name]
         if reg.access == "ro":
-            return reg.reset_code                       # the constants: program hash, joints, device id
+            code = reg.reset_code                       # the constants: program hash, joints, device id
+            return lambda: code
         raise AssertionError(f"register {reg.name}: no read route")
 
     def _masks(self) -> tuple[int, int]:
         flags = self.observer.flags
+        cached = self._mask_cache
+        if cached[0] == flags:
+            return cached[1]
         contact = sum(((flags >> (2 * i)) & 1) << i for i in range(self.n))
         collision = sum(((flags >> (2 * i + 1)) & 1) << i for i in range(self.n))
+        self._mask_cache = (flags, (contact, collision))
         return contact, collision
 
     @property

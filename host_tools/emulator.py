@@ -189,6 +189,11 @@ class Emulator:
         self._front_end = FrontEndCodes(robot)
         self._lsb = self.device.program.residual_format.lsb
         self._zero = np.zeros(robot.n_dof)
+        self._counts_per_rad = robot.counts_per_rad()           # Robot.to_rad's divisor, computed once
+        # row m: joint j's bit of the flag mask m (read-only rows the loop copies into its columns)
+        masks = np.arange(1 << robot.n_dof)
+        self._mask_bits = (masks[:, None] >> np.arange(robot.n_dof)[None, :] & 1).astype(bool)
+        self._mask_bits.setflags(write=False)
         self._fault_pose = self._planned_fault_pose()
         self.bus_config = bus_config
         self.bus = None
@@ -324,19 +329,19 @@ class Emulator:
         codes, counts, velocity = loop.sample()
         currents, velocities = self._front_end(codes, velocity)
         node.advance(self.cycles_per_update)           # update k comes at clock (k + 1)·P (module docstring)
-        out = node.update(currents, [int(c) for c in counts], velocities)
+        out = node.update(currents, counts.tolist() if isinstance(counts, np.ndarray) else [int(c) for c in counts],
+                          velocities)
         self.commands.current_a = np.array(out.current_command, dtype=float) * CURRENT_A.lsb
-        n = self.robot.n_dof
         record = LoopOutput(
             external_torque_nm=np.array(out.residual_codes, dtype=float) * self._lsb,
-            position_rad=self.robot.to_rad(counts), velocity_rad_s=np.asarray(velocity, dtype=float),
-            friction_torque_nm=self._zero, contact=np.array([bool(out.contact >> j & 1) for j in range(n)]),
-            collision=np.array([bool(out.collision >> j & 1) for j in range(n)]), stop=out.reaction != 0)
+            position_rad=np.asarray(counts, dtype=float) / self._counts_per_rad,       # Robot.to_rad
+            velocity_rad_s=np.asarray(velocity, dtype=float), friction_torque_nm=self._zero,
+            contact=self._mask_bits[out.contact], collision=self._mask_bits[out.collision], stop=out.reaction != 0)
         k = loop.k
         loop.advance(record)
         position = self.node.setpoints() if self.top is None else self.top.control.trajectory.position
         setpoints = [p / (1 << _FRAC_SETPOINT) for p in position]
-        loop.columns["q_ref_rad"][k] = self.robot.to_rad(setpoints)
+        loop.columns["q_ref_rad"][k] = np.asarray(setpoints, dtype=float) / self._counts_per_rad
         self.stats["updates"] += 1
         self._send_pending()
 

@@ -460,3 +460,106 @@ def test_bad_inputs_leave_the_state_unchanged(arm):
     with pytest.raises(ValueError, match="qd_rad_s"):
         phys.update_physical([0.1, 0.1], [0.1, 0.2], [0.0])
     np.testing.assert_array_equal(phys.residual_nm, state)
+
+
+def _numpy_step(observer, state, tau_m, q, velocity, trapezoid, interval_s=None):
+    """The observer's recursion as numpy array operations (its form before the compiled
+    ``_lag_step``): the reference the kernel must reproduce bit for bit.  ``state``: dict of the
+    previous sample's momentum, smooth, friction, residual, lagged friction and latches."""
+    from jointguard.sim.observer import lag_weights, motion_threshold_nm
+    if interval_s is None:
+        period, old, new = observer.sample_period_s, observer._weight_old, observer._weight_new
+    else:
+        period = interval_s
+        old, new = lag_weights(observer.gain_per_s, period, observer.discretization)
+    momentum, bias = observer.dynamics.observer_terms(q, velocity)
+    model = observer.friction
+    if model is not None and observer.rest_friction == "stiction":
+        friction = model.stiction_torque(velocity, tau_m + bias)[0]
+    else:
+        friction = np.zeros(observer.n) if model is None else model.torque(velocity)
+    smooth = bias - (friction if observer.friction_compensation == "integrand" else 0.0 * friction)
+    if trapezoid:
+        smooth_mean, friction_mean = 0.5 * (smooth + state["smooth"]), 0.5 * (friction + state["friction"])
+    else:
+        smooth_mean, friction_mean = smooth, friction
+    disturbance = (momentum - state["momentum"]) / period - (tau_m + smooth_mean)
+    residual = old * state["residual"] + new * disturbance
+    comparison = model is not None and observer.friction_compensation == "comparison"
+    external = residual + friction if comparison else residual
+    lagged = old * state["lagged"] + new * friction_mean if comparison else state["lagged"]
+    if observer.motion_thresholds is None:
+        contact_level, collision_level = observer.contact_threshold_nm, observer.collision_threshold_nm
+    else:
+        contact_level = motion_threshold_nm(observer.motion_thresholds[0], velocity, tau_m)
+        collision_level = motion_threshold_nm(observer.motion_thresholds[1], velocity, tau_m)
+    contact, collision = np.abs(external) > contact_level, np.abs(external) > collision_level
+    state.update(momentum=momentum, smooth=smooth, friction=friction, residual=residual, lagged=lagged,
+                 contact_latched=state["contact_latched"] | contact, collision_latched=state["collision_latched"] | collision)
+    return {"residual_nm": residual, "external_torque_nm": external, "friction_torque_nm": friction,
+            "momentum_nms": momentum, "contact": contact, "collision": collision,
+            "contact_latched": state["contact_latched"], "collision_latched": state["collision_latched"],
+            "stop": bool(state["collision_latched"].any()),
+            "isolated_link": int(np.flatnonzero(contact)[-1]) if contact.any() else None,
+            "history_e": residual + lagged}
+
+
+@pytest.mark.parametrize("options", [
+    {}, {"friction_compensation": "comparison"}, {"rest_friction": "stiction"}, {"friction": None},
+    {"discretization": "euler"}, {"motion": True}, {"kind": "sigmoid"}, {"mode": "physical"}, {"mode": "logged"},
+], ids=lambda options: "-".join(f"{k}={v}" for k, v in options.items()) or "default")
+def test_update_is_the_numpy_recursion_bit_for_bit(arm, options):
+    """The compiled update (``_lag_step``: friction, the lag, thresholds, latches in one kernel)
+    gives the numpy recursion's numbers exactly, in every mode: the same operations element by
+    element, with no fused multiply-add; and every ObserverOutput field is set."""
+    from dataclasses import fields
+
+    from jointguard.sim.observer import ObserverOutput
+    robot, dyn = arm
+    kind = options.get("kind", "stribeck")
+    friction = None if "friction" in options else FrictionModel.from_robot(robot, kind)
+    obs = MomentumObserver(robot, dyn, T, 10.0, 0.2, 0.4, friction=friction,
+                           discretization=options.get("discretization", "exact"),
+                           friction_compensation=options.get("friction_compensation", "integrand"),
+                           rest_friction=options.get("rest_friction", "model"))
+    if options.get("motion"):
+        obs.set_motion_thresholds([[0.2, 0.1, 0.05]] * 2, [[0.4, 0.2, 0.1]] * 2)
+    mode = options.get("mode", "counts")
+    rng = np.random.default_rng(5)
+    sensors = JointSensors(robot, seed=3)
+    q0, _, _ = swing(0.0)
+    if mode == "counts":
+        sensors.reset(np.zeros(2), q0)
+        obs.reset(sensors.read()[1])
+    else:
+        obs.reset_physical(q0)
+    state = {"momentum": obs._rows[0].copy(), "smooth": obs._rows[1].copy(), "friction": obs._rows[2].copy(),
+             "residual": np.zeros(2), "lagged": np.zeros(2), "contact_latched": np.zeros(2, bool),
+             "collision_latched": np.zeros(2, bool)}
+    names = [f.name for f in fields(ObserverOutput)]
+    for k in range(1, 400):
+        q, qd, _ = swing(k * T)
+        current = rng.normal(0.0, 0.8, 2) + (1.5 if k > 250 else 0.0)        # a push: the flags rise
+        velocity = qd + rng.normal(0.0, 0.02, 2) * (k % 7 == 0)               # sometimes inside the zero band
+        velocity[k % 2] = 0.0 if k % 11 == 0 else velocity[k % 2]
+        tau_m = obs.torque_per_amp_nm_a * current
+        if mode == "counts":
+            sensors.advance(current, q, T)
+            codes, counts = sensors.read()
+            out = obs.update(codes, counts, velocity)
+            tau_m = obs.torque_per_amp_nm_a * obs.current_decoder.current(codes)
+            position = obs.encoder.position(counts)
+            want = _numpy_step(obs, state, tau_m, position, velocity, trapezoid=False)
+        elif mode == "physical":
+            out = obs.update_physical(current, q, velocity)
+            want = _numpy_step(obs, state, tau_m, q, velocity, trapezoid=True)
+        else:
+            interval = T * (1.0 + 0.3 * math.sin(k))
+            out = obs.update_logged(tau_m, q, velocity, interval)
+            want = _numpy_step(obs, state, tau_m, q, velocity, trapezoid=True, interval_s=interval)
+        assert set(out.__dict__) == set(names)
+        history_e = obs._hist["e"][(obs._hist_pos - 1) % obs._history_len]
+        for name, value in want.items():
+            got = history_e if name == "history_e" else getattr(out, name)
+            assert np.array_equal(got, value), (k, name, got, value)
+    assert out.contact_latched.any()                  # the comparison covered raised flags

@@ -241,3 +241,50 @@ def test_edge_timed_velocity_reads_zero_at_rest(robot):
         velocity.track_steps(np.tile(still, (10, 1)), (k - 1) * 1e-3 + times)
         out = velocity.sample(k * 1e-3)
     np.testing.assert_array_equal(out, [0.0, 0.0])                    # rest_after_s = 50 ms
+
+
+def test_compiled_sensor_steps_are_the_numpy_formulas(robot):
+    """The Hall sensor's step, the difference velocity and the edge-timed sample (compiled) give
+    the numbers of their numpy / Python forms bit for bit."""
+    hall = HallCurrentSensor.from_robot(robot, seed=7)
+    twin = np.random.default_rng(7)
+    twin.standard_normal(2)                                   # the draw of reset()
+    filtered, noise = hall.filtered_current_a.copy(), hall._noise_v.copy()
+    estimator = VelocityEstimator.from_robot(robot, 1e-3, cutoff_hz=40.0)
+    estimator.reset([0, 0])
+    previous, velocity = np.zeros(2, dtype=np.int64), np.zeros(2)
+    edges = EdgeTimedVelocity.from_robot(robot)
+    edges.reset([0.1, -0.2], 0.0)
+    rad = edges._quantizer.rad_per_count.tolist()
+    sample_t, sample_count, out = [0.0, 0.0], edges._edge_count.tolist(), np.zeros(2)
+    rng = np.random.default_rng(1)
+    for k in range(1, 300):
+        current = rng.normal(0.0, 2.0, 2)
+        hall.advance(current, 1e-3)
+        decay, scale = hall._step_terms[1e-3]
+        filtered = current + (filtered - current) * decay
+        noise = noise * decay + scale * twin.standard_normal(2)
+        assert np.array_equal(hall.filtered_current_a, filtered) and np.array_equal(hall._noise_v, noise)
+        counts = previous + rng.integers(-40, 40, 2)
+        got = estimator.update(counts)
+        velocity = estimator._smoothing * velocity + (1.0 - estimator._smoothing) * ((counts - previous) * estimator._scale)
+        previous = counts
+        assert np.array_equal(got, velocity)
+        t = k * 1e-3
+        q = np.array([0.1, -0.2]) + 0.3 * np.sin(np.array([3.0, 5.0]) * t) * (k < 200)
+        edges.track_steps(np.linspace(q - 1e-5, q, 10), np.linspace(t - 0.9e-3, t, 10))
+        got = edges.sample(t)
+        edge_t, edge_count = edges._edge_t.tolist(), edges._edge_count.tolist()
+        for j in range(2):            # EdgeTimedVelocity.sample's Python loop (before its kernel)
+            if edge_t[j] > sample_t[j]:
+                out[j] = (edge_count[j] - sample_count[j]) * rad[j] / (edge_t[j] - sample_t[j])
+                sample_t[j], sample_count[j] = edge_t[j], edge_count[j]
+            else:
+                since = t - edge_t[j]
+                bound = rad[j] / since if since > 0 else abs(out[j])
+                if since >= edges.rest_after_s:
+                    out[j] = 0.0
+                elif abs(out[j]) > bound:
+                    out[j] = math.copysign(bound, out[j])
+        assert np.array_equal(got, out), k
+    assert (out == 0.0).all()                 # the rest branch was reached too

@@ -50,3 +50,23 @@ def test_random_excitation_is_its_sum_of_sinusoids():
         np.testing.assert_allclose(got[0], pos, rtol=1e-13, atol=1e-15)
         np.testing.assert_allclose(got[1], vel, rtol=1e-13, atol=1e-15)
         np.testing.assert_allclose(got[2], acc, rtol=1e-13, atol=1e-15)
+
+
+def test_random_excitation_ramp_is_the_numpy_blend():
+    """Inside the ramp the compiled blend (``_ramp``) equals the numpy expressions of the smoothstep
+    blend from rest, bit for bit: w·p + centre, w·v + ẇ·p, w·a + 2ẇ·v + ẅ·p."""
+    from jointguard.sim.trajectory import _harmonics
+    robot = load_robot("paper-2r")
+    motion = RandomExcitation(robot, np.array([0.3, -0.2]), seed=2, ramp_s=1.0)
+    for t in np.linspace(0.0, 0.999, 97):
+        n = motion.amp.shape[0]
+        pos, vel, acc = np.empty(n), np.empty(n), np.empty(n)
+        _harmonics(float(t), motion.omega, motion.phase, motion.amp, motion._amp_omega, motion._amp_omega2,
+                   motion._offset, pos, vel, acc)
+        s = t / motion.ramp_s
+        w = s ** 3 * (10 - 15 * s + 6 * s * s)
+        dw = 30 * s * s * (1 - s) ** 2 / motion.ramp_s
+        ddw = 60 * s * (1 - s) * (1 - 2 * s) / motion.ramp_s ** 2
+        want = (motion.centre + w * pos, w * vel + dw * pos, w * acc + 2 * dw * vel + ddw * pos)
+        for got, expected in zip(motion.sample(t), want):
+            assert np.array_equal(got, expected), t
