@@ -7,7 +7,7 @@ the faults (``sim.contact``, ``sim.batch_faults``) — for a batch of runs, in o
 that loops over the batch dimension and, per run, over the ticks.  Nothing is written twice:
 the dynamics are the traced Lagrangian's generated functions (``sim.dynamics``), the step loop
 is the plant's own ``_INTEGRATOR_SOURCE`` (with the contact point chosen per run among the
-robot file's ``[contact_points]``), and friction, sensor reads, edge tracking and the
+robot file's ``[contact_points]``), and friction, sensor reads, the encoder edges' tracking and sampling, and the
 excitation's harmonics are the compiled helpers of ``sim.friction``, ``sim.sensors``,
 ``sim.plant`` and ``sim.trajectory``.  Every constant (lag weights, thresholds, gains,
 filter decays) is taken from the objects the single-run path builds, and the sensors' noise is
@@ -276,19 +276,7 @@ def run_batch(ticks, q0, start_current, kp, kd, ref_kind, ref_a, ref_b, ref_s, h
                     codes[fj] = int(sensor_fault[b, 5]) if sensor_fault[b, 3] != 0.0 else 0
                 else:
                     counts[fj] -= int(sensor_fault[b, 3])
-            for j in range(n):
-                if edge_t[j] > sample_t[j]:
-                    span = edge_t[j] - sample_t[j]
-                    velocity[j] = (edge_count[j] - sample_count[j]) * rad_per_count[j] / span
-                    sample_t[j] = edge_t[j]
-                    sample_count[j] = edge_count[j]
-                else:
-                    since = t - edge_t[j]
-                    bound = rad_per_count[j] / since if since > 0 else abs(velocity[j])
-                    if since >= rest_after_s:
-                        velocity[j] = 0.0
-                    elif abs(velocity[j]) > bound:
-                        velocity[j] = math.copysign(bound, velocity[j])
+            _sample_edges(t, rest_after_s, rad_per_count, edge_t, edge_count, sample_t, sample_count, velocity)
             # -- observer update (MomentumObserver.update -> _step, friction in the integrand)
             for j in range(n):
                 current[j] = apc_gain[j] * (codes[j] - zero_code[j]) - 0.0
@@ -465,7 +453,7 @@ def _module(dynamics: Dynamics, points: list):
               f"from {dyn_module.__name__} import gravity, mass_matrix, observer_terms, plant_terms\n"
               "from jointguard.sim.friction import _friction_kernel\n"
               "from jointguard.sim.plant import _joint_friction, _solve_mass\n"
-              "from jointguard.sim.sensors import _read_codes_and_counts, _track_edges\n"
+              "from jointguard.sim.sensors import _read_codes_and_counts, _sample_edges, _track_edges\n"
               "from jointguard.sim.trajectory import _harmonics\n\n"
               "_sin, _cos = math.sin, math.cos\n\n\n" + "\n\n".join(parts) + "\n\n" + "\n".join(dispatch)
               + "\n\n" + integrator + "\n" + _RUN_SOURCE)

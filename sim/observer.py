@@ -214,15 +214,16 @@ def _per_joint_positive(value, n: int, what: str) -> np.ndarray:
 
 _new_output = object.__new__
 
-# Rows of the observer's state (one (6, n) array per sample, ``MomentumObserver._rows``).
-_MOMENTUM, _SMOOTH, _FRICTION, _RESIDUAL, _LAGGED, _EXTERNAL = range(6)
+# Rows of the observer's state (one (7, n) array per sample, ``MomentumObserver._rows``); the
+# first two are ``Dynamics.observer_terms``' output (p, β), written there directly.
+_MOMENTUM, _BIAS, _SMOOTH, _FRICTION, _RESIDUAL, _LAGGED, _EXTERNAL = range(7)
+_ROWS = 7
 
 
 @jit
-def _smooth_terms(terms, velocity, tau_m, friction_mode, friction_table, rows):
-    """``_state_terms`` of :class:`MomentumObserver` into ``rows``: p (row _MOMENTUM), β − τ̂_f in the
-    integrand (_SMOOTH) and τ̂_f (_FRICTION) at one sample, from ``terms`` = (p, β) of
-    ``Dynamics.observer_terms``.
+def _smooth_terms(velocity, tau_m, friction_mode, friction_table, rows):
+    """``_state_terms`` of :class:`MomentumObserver` into ``rows``: β − τ̂_f in the integrand
+    (_SMOOTH) and τ̂_f (_FRICTION) at one sample, from p (_MOMENTUM) and β (_BIAS) there.
 
     ``friction_mode`` (int64, 6): friction on, in the integrand, the stick branch (needs
     ``tau_m``), then ``sim.friction``'s kernel kind, tanh rest and sigmoid viscous flags.
@@ -238,23 +239,22 @@ def _smooth_terms(terms, velocity, tau_m, friction_mode, friction_table, rows):
     stuck = np.zeros((1, n), dtype=np.bool_)
     for j in range(n):
         v[0, j] = velocity[j]
-        applied[0, j] = tau_m[j] + terms[n + j]
+        applied[0, j] = tau_m[j] + rows[_BIAS, j]
     if friction_mode[0] != 0:
         _friction_kernel(friction_mode[3], friction_mode[4] != 0, friction_mode[5] != 0, friction_mode[2] != 0,
                          friction_table, v, applied if friction_mode[2] != 0 else v, friction, stuck)
     for j in range(n):
-        rows[_MOMENTUM, j] = terms[j]
         rows[_FRICTION, j] = friction[0, j]
         # bias − τ̂_f, or bias − 0·τ̂_f ("comparison": the model enters at the comparison)
-        rows[_SMOOTH, j] = terms[n + j] - (friction[0, j] if friction_mode[1] != 0 else 0.0 * friction[0, j])
+        rows[_SMOOTH, j] = rows[_BIAS, j] - (friction[0, j] if friction_mode[1] != 0 else 0.0 * friction[0, j])
     return True
 
 
 @jit
-def _lag_step(terms, tau_m, velocity, friction_mode, friction_table, previous, levels, period, trapezoid,
-              comparison, rows, previous_flags, flags, history_e, position):
+def _lag_step(tau_m, velocity, friction_mode, friction_table, previous, levels, period, trapezoid, comparison, rows,
+              previous_flags, flags, history_e, position):
     """One sample of the residual recursion (``MomentumObserver._step``, module docstring) into
-    ``rows`` (the new state, rows as ``previous``) and ``flags`` (contact, collision now; then the
+    ``rows`` (the new state, rows as ``previous``; p and β already there) and ``flags`` (contact, collision now; then the
     contact and collision latches: ``previous_flags``' latches or'ed with the flags now).
     ``levels``: the lag weights (old, new) and the thresholds (contact, collision), (4, n).
 
@@ -262,11 +262,12 @@ def _lag_step(terms, tau_m, velocity, friction_mode, friction_table, previous, l
     (``MomentumObserver._history_push``'s ``e``).  Returns (status, isolated, stop): status 0
     (ok), 1 (non-finite velocity) or 2 (non-finite residual: the latches and the history are
     then not written); isolated the last joint with a contact flag, −1 for none; stop, any
-    collision latch set.  The operations are numpy's of the previous ``_step``, element by element in
-    the same order (no fused multiply-add: the results are the same bit for bit).
+    collision latch set.  The operations are numpy's element-wise ones written out per joint, in
+    the same order and with no fused multiply-add, so the results equal the numpy form's bit for
+    bit (tests/test_observer.py).
     """
     n = tau_m.shape[0]
-    if not _smooth_terms(terms, velocity, tau_m, friction_mode, friction_table, rows):
+    if not _smooth_terms(velocity, tau_m, friction_mode, friction_table, rows):
         return 1, -1, False
     finite = True
     isolated = -1
@@ -458,9 +459,9 @@ class MomentumObserver:
     # ----------------------------------------------------------------- state
     def _clear_state(self, q: np.ndarray) -> None:
         n, h = self.n, self._history_len
-        # the last sample's p, β − τ̂_f (integrand part), τ̂_f, r, the lag of τ̂_f ("comparison"
+        # the last sample's p, β, β − τ̂_f (integrand part), τ̂_f, r, the lag of τ̂_f ("comparison"
         # mode only, for diagnose) and τ̂_ext, rows _MOMENTUM … _EXTERNAL: a new array each sample
-        self._rows = np.zeros((6, n))
+        self._rows = np.zeros((_ROWS, n))
         self._q = q.copy()
         self._index = 0
         # the last sample's contact and collision flags, then its contact and collision latches
@@ -503,12 +504,12 @@ class MomentumObserver:
         velocity is inside the zero band gets the paper's eq. 16 stick branch: the friction
         balances what the observer knows acts on it, ``clip(τ_m + β, ±τ_s)``.
         """
-        terms = np.empty(2 * self.n)
+        flat = np.zeros(_ROWS * self.n)
         qd = np.ascontiguousarray(qd, dtype=float)
-        self.dynamics.observer_terms_into(np.ascontiguousarray(q, dtype=float), qd, terms)
+        self.dynamics.observer_terms_into(np.ascontiguousarray(q, dtype=float), qd, flat)
         mode, table = self._friction_mode(tau_m is not None)
-        rows = np.zeros((6, self.n))
-        if not _smooth_terms(terms, qd, np.zeros(self.n) if tau_m is None else tau_m, mode, table, rows):
+        rows = flat.reshape(_ROWS, self.n)
+        if not _smooth_terms(qd, np.zeros(self.n) if tau_m is None else tau_m, mode, table, rows):
             raise ValueError(f"joint velocity contains non-finite values: {qd.tolist()}")
         return rows[_MOMENTUM], rows[_SMOOTH], rows[_FRICTION]
 
@@ -628,7 +629,7 @@ class MomentumObserver:
         else:
             velocity = _finite_vector(velocity_rad_s, self.n, "velocity_rad_s")
         out = self._step(self.torque_per_amp_nm_a * current, q, velocity, trapezoid=False)
-        self._velocity.update(encoder_counts)
+        self._velocity._consume(encoder_counts)
         return out
 
     def update_currents(self, i_motor_a, encoder_counts, velocity_rad_s) -> ObserverOutput:
@@ -640,7 +641,7 @@ class MomentumObserver:
         q = self.encoder.position(encoder_counts)
         velocity = _finite_vector(velocity_rad_s, self.n, "velocity_rad_s")
         out = self._step(self.torque_per_amp_nm_a * current, q, velocity, trapezoid=False)
-        self._velocity.update(encoder_counts)
+        self._velocity._consume(encoder_counts)
         return out
 
     def update_physical(self, i_motor_a, q_rad, qd_rad_s) -> ObserverOutput:
@@ -710,14 +711,14 @@ class MomentumObserver:
                 collision_level = motion_threshold_nm(self.motion_thresholds[1], velocity, tau_m)
             levels = np.array([np.broadcast_to(weight_old, (n,)), np.broadcast_to(weight_new, (n,)),
                                contact_level, collision_level], dtype=float)
-        terms = np.empty(2 * n)
-        self.dynamics.observer_terms_into(q, velocity, terms)
+        flat = np.empty(_ROWS * n)
+        self.dynamics.observer_terms_into(q, velocity, flat)        # p, β: rows _MOMENTUM, _BIAS
+        rows = flat.reshape(_ROWS, n)
         mode, table = self._friction_mode(True)
         comparison = self.friction is not None and self.friction_compensation == "comparison"
-        rows = np.empty((6, n))
         flags = np.empty((4, n), dtype=np.bool_)
         hist, position = self._hist, self._hist_pos
-        status, isolated, stop = _lag_step(terms, tau_m, velocity, mode, table, self._rows, levels, period, trapezoid,
+        status, isolated, stop = _lag_step(tau_m, velocity, mode, table, self._rows, levels, period, trapezoid,
                                            comparison, rows, self._flags, flags, hist["e"], position)
         if status == 1:         # as _finite_vector says it
             raise ValueError(f"velocity_rad_s = {np.asarray(velocity).tolist()}; expected finite numbers")

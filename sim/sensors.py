@@ -422,11 +422,19 @@ class VelocityEstimator:
 
     def update(self, counts) -> np.ndarray:
         """Consume one sample of counts; return the velocity estimate (rad/s, shape (n,))."""
-        counts = _integer_vector(counts, self.n, "encoder counts")      # a new int64 array
+        return self._consume(counts).copy()
+
+    def _consume(self, counts) -> np.ndarray:
+        """:meth:`update` returning the estimate itself (:attr:`velocity_rad_s`, not a copy: a
+        caller that keeps it must copy it)."""
+        if type(counts) is np.ndarray and counts.dtype == np.int64 and counts.shape == (self.n,):
+            counts = counts.copy()                  # our own: the caller may reuse its buffer
+        else:
+            counts = _integer_vector(counts, self.n, "encoder counts")      # a new int64 array
         estimate = self._estimate(counts)
         self._previous_counts = counts
         self.velocity_rad_s = estimate
-        return estimate.copy()
+        return estimate
 
 
 # ----------------------------------------------------------------------------- chain

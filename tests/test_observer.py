@@ -514,7 +514,7 @@ def test_update_is_the_numpy_recursion_bit_for_bit(arm, options):
     element, with no fused multiply-add; and every ObserverOutput field is set."""
     from dataclasses import fields
 
-    from jointguard.sim.observer import ObserverOutput
+    from jointguard.sim.observer import _FRICTION, _MOMENTUM, _SMOOTH, ObserverOutput
     robot, dyn = arm
     kind = options.get("kind", "stribeck")
     friction = None if "friction" in options else FrictionModel.from_robot(robot, kind)
@@ -533,7 +533,8 @@ def test_update_is_the_numpy_recursion_bit_for_bit(arm, options):
         obs.reset(sensors.read()[1])
     else:
         obs.reset_physical(q0)
-    state = {"momentum": obs._rows[0].copy(), "smooth": obs._rows[1].copy(), "friction": obs._rows[2].copy(),
+    state = {"momentum": obs._rows[_MOMENTUM].copy(), "smooth": obs._rows[_SMOOTH].copy(),
+             "friction": obs._rows[_FRICTION].copy(),
              "residual": np.zeros(2), "lagged": np.zeros(2), "contact_latched": np.zeros(2, bool),
              "collision_latched": np.zeros(2, bool)}
     names = [f.name for f in fields(ObserverOutput)]
