@@ -1,6 +1,6 @@
 """``emulate --fpga hdl``: the whole FPGA (top + CAN node) on CXXRTL behind the bus, against ``--fpga model``.
 
-Run: ``python benchmarks/bench_cxxrtl_emulate.py [--robot paper-2r] [--syncs N] [--fpga hdl model]``.
+Run: ``python benchmarks/bench_cxxrtl_emulate.py [--robot paper-2r] [--syncs N] [--fpga hdl model] [--move]``.
 
 In one process, lockstep, frames handed to the emulator directly (the master script of
 ``tests/test_emulator.py``: SDO bring-up, NMT, CiA 402, one segment per joint, then SYNCs): for
@@ -8,7 +8,9 @@ In one process, lockstep, frames handed to the emulator directly (the master scr
 the CXXRTL cache look-up or compilation and the measured clock rate the emulator logs), the
 simulated seconds per wall second and per CPU second of the timed SYNCs (their updates and
 frames), the simulated clocks per second of the gateware, and whether the two runs' frames.log and time series are identical (with both kinds: ``--fpga`` chooses, e.g. ``--fpga model``
-alone for the bit-exact models' own speed without the CXXRTL build).
+alone for the bit-exact models' own speed without the CXXRTL build).  The timed SYNCs follow a short
+move (the arm then rests), or with ``--move`` one segment of 0.4 rad per joint that lasts all of
+them (the arm moving: no repeated positions or velocities).
 """
 
 from __future__ import annotations
@@ -28,15 +30,18 @@ sys.path.insert(0, str(ROOT / "tests"))
 from test_emulator import _Direct  # noqa: E402
 
 
-def run(fpga: str, robot: str, syncs: int, log_path) -> dict:
+def run(fpga: str, robot: str, syncs: int, log_path, moving: bool = False) -> dict:
     start = time.perf_counter()
     direct = _Direct("free", robot=robot, fpga=fpga, frames_log=log_path)
     start_up = time.perf_counter() - start
     direct.bring_up()
     direct.syncs(2)
     home = np.asarray(direct.dev.robot.home_rad, dtype=float)
-    direct.move(home + 0.05, 40)
     emu = direct.emu
+    if moving:
+        direct.move(home + 0.4, syncs * emu.sync_period_updates)
+    else:
+        direct.move(home + 0.05, 40)
     cycles_before = emu.node.sim.cycles if fpga == "hdl" else 0
     begun, begun_cpu = time.perf_counter(), time.process_time()
     direct.syncs(syncs)
@@ -56,12 +61,14 @@ def main() -> None:
     parser.add_argument("--syncs", type=int, default=40, help="timed SYNCs after the bring-up (default 40)")
     parser.add_argument("--fpga", nargs="+", choices=("hdl", "model"), default=["hdl", "model"],
                         help="which FPGA kinds to run (default both, then compared)")
+    parser.add_argument("--move", action="store_true", help="time the SYNCs while the arm moves")
     args = parser.parse_args()
     logging.basicConfig(format="  log: %(message)s", level=logging.INFO)
     with tempfile.TemporaryDirectory() as tmp:
-        results = {fpga: run(fpga, args.robot, args.syncs, pathlib.Path(tmp) / f"{fpga}.log")
+        results = {fpga: run(fpga, args.robot, args.syncs, pathlib.Path(tmp) / f"{fpga}.log", args.move)
                    for fpga in dict.fromkeys(args.fpga)}
-    print(f"emulate --lockstep, {args.robot}, free, bring-up + {args.syncs} SYNCs")
+    print(f"emulate --lockstep, {args.robot}, free, bring-up + {args.syncs} SYNCs"
+          + (", the arm moving" if args.move else ", the arm at rest after its move"))
     for fpga, r in results.items():
         s = r["summary"]
         line = (f"  --fpga {fpga:5s} start-up {r['start_up']:6.1f} s; {s['updates']} updates; the SYNCs' "

@@ -26,6 +26,7 @@ It must not change the program, and it holds no format of its own.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -174,7 +175,9 @@ class BitExactObserver:
         self.n = program.n_dof
         self._step, self.source = _generate(program)
         cordic = program.cordic
-        self._sincos = lambda phase: cordic_sincos(phase, cordic)
+        # a pure function of the phase code: kept for the phases seen last (a joint at rest
+        # repeats its phase every update)
+        self._sincos = functools.lru_cache(maxsize=4096)(lambda phase: cordic_sincos(phase, cordic))
         self.registers = list(program.register_init)
         self.params = program.initial_params()
         self.flags = 0

@@ -10,6 +10,7 @@ run the HDL (``host_tools.hdl_loop``).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,13 +44,17 @@ class FrontEndCodes:
     def __init__(self, robot):
         self.calibration = [sensor_calibration(joint.current_sensor) for joint in robot.joints]
         self.counts_per_rad = np.asarray(robot.counts_per_rad(), dtype=float)
+        # a pure function of the velocity: kept for the values seen last (a joint at rest reads
+        # 0 every update)
+        self._velocity_code = functools.lru_cache(maxsize=4096)(
+            lambda v: VELOCITY_CPS.to_int(v, saturate=True, what="velocity (counts/s)"))
 
     def __call__(self, current_codes, velocity_rad_s) -> tuple[list[int], list[int]]:
         shift = ADC_CODE.frac_bits
         currents = [adc_current(int(code) << shift, offset, gain)
                     for (offset, gain), code in zip(self.calibration, current_codes)]
         cps = self.counts_per_rad * np.asarray(velocity_rad_s, dtype=float)
-        velocities = [VELOCITY_CPS.to_int(float(v), saturate=True, what="velocity (counts/s)") for v in cps]
+        velocities = [self._velocity_code(v) for v in cps.tolist()]
         return currents, velocities
 
 

@@ -303,9 +303,7 @@ class Plant:
             if self._kernel.integrate(self._state, command, self._no_torque, steps, dt, self._alpha, self._kt,
                                       self._friction_table, self._faults, self._contact, q_steps, t_steps,
                                       self._scratch, self._lower):
-                if self.contact_force_n or self.tau_ext_nm is not self._no_torque_out:
-                    self.tau_ext_nm = self._no_torque_out = np.zeros(n)
-                    self.contact_force_n = 0.0
+                self._no_contact_force()
             return q_steps, t_steps
         done = 0
         while done < steps:
@@ -322,15 +320,21 @@ class Plant:
                 ran = self._kernel.integrate(self._state, command, self._no_torque, steps - done, dt, self._alpha,
                                              self._kt, self._friction_table, self._faults, self._contact,
                                              q_steps[done:], t_steps[done:], self._scratch, self._lower)
-                if ran and (self.contact_force_n or self.tau_ext_nm is not self._no_torque_out):
-                    self.tau_ext_nm = self._no_torque_out = np.zeros(n)
-                    self.contact_force_n = 0.0
+                if ran:
+                    self._no_contact_force()
                 done += ran
                 if done == steps:
                     break
             self._contact_step(command, q_steps[done:done + 1], t_steps[done:done + 1])
             done += 1
         return q_steps, t_steps
+
+    def _no_contact_force(self) -> None:
+        """The last step had no contact force: τ_ext = 0 (a new zero array only after a contact,
+        the same one while none acts)."""
+        if self.contact_force_n or self.tau_ext_nm is not self._no_torque_out:
+            self.tau_ext_nm = self._no_torque_out = np.zeros(self.n)
+            self.contact_force_n = 0.0
 
     def _contact_step(self, command: np.ndarray, q_steps: np.ndarray, t_steps: np.ndarray) -> None:
         """One step with the contact model in Python (it keeps its own state)."""
