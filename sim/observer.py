@@ -747,7 +747,7 @@ class MomentumObserver:
             sample_index=self._index, residual_nm=residual, external_torque_nm=rows[_EXTERNAL] if comparison else residual,
             friction_torque_nm=rows[_FRICTION], motor_torque_nm=tau_m, momentum_nms=rows[_MOMENTUM], position_rad=q,
             velocity_rad_s=velocity, contact=flags[0], collision=flags[1],
-            contact_latched=flags[2], collision_latched=flags[3], stop=stop,
+            contact_latched=flags[2], collision_latched=flags[3], stop=bool(stop),
             isolated_link=isolated if isolated >= 0 else None)
         self._last = out
         return out
