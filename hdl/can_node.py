@@ -36,6 +36,8 @@ frame time at 1 Mbit/s (>= 55 µs = 2,750 clocks at 50 MHz).
 
 from __future__ import annotations
 
+import dataclasses
+import enum
 import itertools
 
 from amaranth.hdl import Cat, Const, Module, Mux, Signal, signed, unsigned
@@ -178,8 +180,9 @@ class CanNode(wiring.Component):
         # 0x1006 (µs): the load check's period in bit times at 1 Mbit/s, kept when 0x3000 is written
         cycle_period = Signal(32, init=p.sync_period_us())
 
-        def local_value(key):
-            """The 32-bit raw value of a local object (zero-extended or sign-extended as stored)."""
+        def local_value(key, rom_part=False):
+            """The 32-bit raw value of a local object (zero-extended or sign-extended as stored);
+            ``rom_part``: without the fixed bits of a COB-ID (in the dictionary ROM's constant)."""
             if key == "error_register":
                 return error_register
             if key == "cycle_period_us":
@@ -189,7 +192,7 @@ class CanNode(wiring.Component):
             if key == "mode_display":
                 return store["mode"]
             if key.endswith("_cob_id"):
-                fixed = p.objects[_key_object(p, key)].default & ~COB_ID_INVALID
+                fixed = 0 if rom_part else p.objects[_key_object(p, key)].default & ~COB_ID_INVALID
                 return Const(fixed, 32) | (~store[key] << 31)
             if key.endswith("_transmission"):
                 return Const(1, 8) << store[key]
@@ -288,10 +291,6 @@ class CanNode(wiring.Component):
         rom_read = rom.read_port()
         lo, hi, mid = (Signal(range(len(rom_entries) + 1), name=name) for name in ("search_lo", "search_hi", "search_mid"))
         entry_word = rom_read.data
-        with m.Switch(index):
-            for i in sorted({e.index for e in objects}):
-                with m.Case(i):
-                    m.d.comb += known.eq(1)
         # registered lookup results
         r_where, r_address, r_size = Signal(2), Signal(16), Signal(3)
         r_signed, r_local, r_const = Signal(), Signal.like(o_local), Signal(32)
@@ -307,7 +306,7 @@ class CanNode(wiring.Component):
         with m.Switch(r_local):
             for key, k in local_id_of.items():
                 with m.Case(k):
-                    m.d.comb += lv.eq(local_value(key))
+                    m.d.comb += lv.eq(local_value(key, rom_part=True))
 
         # ---------------------------------------------------------------- TX FIFO writer
         out_id, out_dlc, out_data = Signal(11), Signal(4), Signal(64)
@@ -319,25 +318,45 @@ class CanNode(wiring.Component):
         m.d.comb += [bus.address.eq(bus_address), bus.write_data.eq(bus_data)]
         bus_status, bus_read = Signal(3), Signal(32)
 
-        # load check proposal
+        # the load check, incremental: ``load_scaled`` is Σ 128 · bits / divider of the cyclic frames
+        # as stored (protocol.busload.cyclic_load_fits); a write of one of its objects replaces that
+        # object's PDO's term (``chk_*``, set in SDO_LOCAL) and the period (µs = bit times) is
+        # ``cycle_period`` unless 0x3000 itself is written
         t_sync = [t for t in p.tpdos if t.synchronous]
-        prop = {key: Signal.like(store[key], name="prop_" + key) for key in
-                ["sync_period_updates"] + [f"tpdo{t.number}_transmission" for t in t_sync]
-                + [f"tpdo{t.number}_cob_id" for t in t_sync] + [f"rpdo{r.number}_cob_id" for r in p.csp_rpdos]}
-        scaled = 0
+        checked = {"sync_period_updates": (0, None, None)}
         for t in t_sync:
-            cost = Const(classical_frame_bits(t.dlc) * 128, 16)
-            scaled = scaled + Mux(prop[f"tpdo{t.number}_cob_id"], cost >> prop[f"tpdo{t.number}_transmission"], 0)
+            cost = (classical_frame_bits(t.dlc) * 128, f"tpdo{t.number}_cob_id", f"tpdo{t.number}_transmission")
+            checked[f"tpdo{t.number}_cob_id"] = checked[f"tpdo{t.number}_transmission"] = cost
         for r in p.csp_rpdos:
-            scaled = scaled + Mux(prop[f"rpdo{r.number}_cob_id"], classical_frame_bits(r.dlc) * 128, 0)
-        scaled = scaled + classical_frame_bits(0) * 128
+            checked[f"rpdo{r.number}_cob_id"] = (classical_frame_bits(r.dlc) * 128, f"rpdo{r.number}_cob_id", None)
+        default_scaled = classical_frame_bits(0) * 128 + sum(
+            base >> (defaults[log2] if log2 else 0) for key, (base, valid, log2) in checked.items()
+            if valid == key and defaults[valid])
+        max_scaled = classical_frame_bits(0) * 128 + sum(base for key, (base, valid, _) in checked.items() if valid == key)
+        load_scaled = Signal(range(max_scaled + 1), init=default_scaled)
+        chk_base = Signal(range(max(2, max(base for base, _, _ in checked.values()) + 1)))
+        chk_old_on, chk_new_on, chk_period = Signal(), Signal(), Signal()
+        chk_old_log2, chk_new_log2 = Signal(3), Signal(3)
+        chk_value = Signal(16)             # the value to store when the load fits
+        chk = {"base": chk_base, "old_on": chk_old_on, "new_on": chk_new_on, "old_log2": chk_old_log2,
+               "new_log2": chk_new_log2, "period": chk_period, "value": chk_value}
+        old_cost = Mux(chk_old_on, chk_base >> chk_old_log2, 0)
+        new_cost = Mux(chk_new_on, chk_base >> chk_new_log2, 0)
         # constant products as shift-and-add: the top needs every MULT18X18D it can get
         # (registered in LOAD_SUM, compared in LOAD_CHECK: two short paths instead of one long one)
-        period_bits = _times(prop["sync_period_updates"], CLASSICAL_BIT_RATE // p.update_hz)
-        scaled_sum, period_sum = Signal(32), Signal(40)
+        scaled_sum, period_sum = Signal.like(load_scaled), Signal(32)
         fits = Signal()
         m.d.comb += fits.eq(_times(scaled_sum, 10) <= _times(period_sum, LOAD_LIMIT_PERCENT // 10 * 128))
         pending_key = Signal.like(r_local)   # the local object of a load-checked write
+        # a download's transmission type: its bit number, and whether it is a power of two
+        raw_log2, raw_pow2 = Signal(3), Signal()
+        for b in range(8):
+            with m.If(raw[b]):
+                m.d.comb += raw_log2.eq(b)
+        m.d.comb += raw_pow2.eq((raw[:8] & (raw[:8] - 1)) == 0)
+        # a download's COB-ID: the fixed part (bits 0-30) as the object's, from the dictionary ROM
+        cob_fixed = Signal()
+        m.d.comb += cob_fixed.eq(raw[:31] == r_const[:31])
         pdo_data = Signal(64)
 
         # CiA 402 transition table: (state, controlword bits 0-3 and 7, previous bit 7)
@@ -374,6 +393,51 @@ class CanNode(wiring.Component):
                     m.next = after
 
         csp_ok = (store["mode"] == MODE_CSP) & (cia == Cia402State.OPERATION_ENABLED)
+
+        # the PDO program (module docstring): a ROM walked by ``pc``; ``pc_next`` is its address, so
+        # that the registered word ``op`` is always the instruction at ``pc``
+        program = _pdo_program(p)
+        m.submodules.pdo_program = program_rom = Memory(shape=program.layout, depth=len(program.words),
+                                                        init=program.words)
+        program_read = program_rom.read_port()
+        pc = Signal(range(len(program.words)))
+        pc_next = Signal.like(pc)
+        m.d.comb += [pc_next.eq(pc), program_read.addr.eq(pc_next)]
+        m.d.sync += pc.eq(pc_next)
+        op = program_read.data
+        # the SYNC's due TPDOs in program order, shifted out at each HEAD
+        # (every 2^l-th SYNC: the count's l low bits are 0)
+        every = Signal(8)
+        m.d.comb += every.eq(Cat(*((sync_count & ((1 << b) - 1)) == 0 for b in range(8))))
+        due = [store[f"tpdo{t.number}_cob_id"] & every.bit_select(store[f"tpdo{t.number}_transmission"], 1)
+               for t in t_sync]
+        tpdo_due = Signal(max(1, len(t_sync)))
+        # the node's values a PDO instruction reads (SOURCE, WRITE_SOURCE), as 32 bits
+        source_value = Signal(32)
+        with m.Switch(op.link):
+            for k, key in enumerate(program.sources):
+                with m.Case(k):
+                    if isinstance(key, tuple):                         # ("constant", value)
+                        m.d.comb += source_value.eq(key[1] & 0xFFFF_FFFF)
+                    else:
+                        m.d.comb += source_value.eq(local_value(key))
+        # a WRITE_FRAME's value: the received frame's bytes offset .. offset + size, zero-extended
+        frame_value = Signal(32)
+        with m.Switch(Cat(op.offset, op.size)):
+            for offset, size in sorted({(w["offset"], w["size"]) for w in program.words
+                                        if w["kind"] == _Op.WRITE_FRAME}):
+                with m.Case(offset | size << len(op.offset)):
+                    m.d.comb += frame_value.eq(Cat(*byte[offset:offset + size]))
+        op_write_data = Signal(32)
+        m.d.comb += op_write_data.eq(Mux(op.kind == _Op.WRITE_SOURCE, source_value, frame_value))
+        # one lane select into pdo_data: byte k takes byte k - offset of the value
+        lane_write, lane_value = Signal(), Signal(32)
+        with m.If(lane_write):
+            with m.Switch(Cat(op.offset, op.size)):
+                for offset, size in sorted({(w["offset"], w["size"]) for w in program.words
+                                            if w["kind"] in (_Op.READ, _Op.SOURCE)}):
+                    with m.Case(offset | size << len(op.offset)):
+                        m.d.sync += pdo_data[8 * offset:8 * (offset + size)].eq(lane_value[:8 * size])
 
         with m.FSM(name="node"):
             with m.State("BOOT"):
@@ -447,11 +511,12 @@ class CanNode(wiring.Component):
                                 m.d.sync += store[p.entry(i, s).key].eq(Cat(*byte[offset:offset + size]))
                         else:
                             with m.If((cia == Cia402State.OPERATION_ENABLED) & (store["mode"] == MODE_SEGMENTS)):
-                                m.next = f"RPDO{r.number}_0"
+                                m.d.comb += pc_next.eq(program.start[f"rpdo{r.number}"])
+                                m.next = "RUN"
             with m.State("RESET"):
                 for key, sig in store.items():
                     m.d.sync += sig.eq(defaults[key])
-                m.d.sync += cycle_period.eq(p.sync_period_us())
+                m.d.sync += [cycle_period.eq(p.sync_period_us()), load_scaled.eq(default_scaled)]
                 m.d.sync += [nmt.eq(NmtState.PRE_OPERATIONAL), cia.eq(Cia402State.SWITCH_ON_DISABLED), lost.eq(0),
                              monitoring.eq(0), hb_count.eq(0), consumer_count.eq(0), sync_count.eq(0), hb_due.eq(0)]
                 m.d.sync += [s.eq(0) for s in pending.values()] + [s.eq(0) for s in reported]
@@ -459,7 +524,7 @@ class CanNode(wiring.Component):
 
             # ------------------------------------------------------------ SDO
             with m.State("SDO_SEARCH_START"):
-                m.d.sync += [lo.eq(0), hi.eq(len(rom_entries)), found.eq(0)]
+                m.d.sync += [lo.eq(0), hi.eq(len(rom_entries)), found.eq(0), known.eq(0)]
                 m.next = "SDO_SEARCH"
             with m.State("SDO_SEARCH"):
                 with m.If(lo < hi):
@@ -471,6 +536,10 @@ class CanNode(wiring.Component):
                     m.next = "SDO"
             with m.State("SDO_COMPARE"):
                 entry_key = entry_word[0:24]
+                # the index exists iff an entry compared has it (the sub-indices of an index are
+                # contiguous: the search ends next to them, having compared its neighbours)
+                with m.If(entry_key[8:] == index):
+                    m.d.sync += known.eq(1)
                 with m.If(entry_key == Cat(sub, index)):
                     w = entry_word
                     m.d.sync += [found.eq(1), o_where.eq(w[24:26]), o_address.eq(w[26:42]), o_size.eq(w[42:45]),
@@ -516,7 +585,7 @@ class CanNode(wiring.Component):
             bus_op("SDO_READ", r_address, None, "SDO_UPLOAD",
                    lambda: m.d.sync.__iadd__(answer.eq(bus.read_data)))
             with m.State("SDO_UPLOAD_LOCAL"):
-                m.d.sync += answer.eq(Mux(r_where == 2, r_const, lv))
+                m.d.sync += answer.eq(r_const | Mux(r_where == 2, 0, lv))
                 m.next = "SDO_UPLOAD"
             with m.State("SDO_UPLOAD"):
                 masked = Signal(32)
@@ -552,19 +621,20 @@ class CanNode(wiring.Component):
                         if key not in writable_locals:
                             continue
                         with m.Case(k):
-                            self._local_write(m, p, key, store, prop, raw, cw_next, cia, lost, hb_count, monitoring,
-                                              consumer_count, abort_code)
+                            self._local_write(m, key, store, checked, chk, raw, raw_log2, raw_pow2, cob_fixed,
+                                              cw_next, cia, lost, hb_count, monitoring, consumer_count, abort_code)
             with m.State("LOAD_SUM"):
-                m.d.sync += [scaled_sum.eq(scaled), period_sum.eq(period_bits)]
+                m.d.sync += [scaled_sum.eq(load_scaled - old_cost + new_cost),
+                             period_sum.eq(Mux(chk_period, _times(chk_value, CLASSICAL_BIT_RATE // p.update_hz),
+                                               cycle_period))]
                 m.next = "LOAD_CHECK"
             with m.State("LOAD_CHECK"):
                 with m.If(fits):
+                    m.d.sync += [load_scaled.eq(scaled_sum), cycle_period.eq(period_sum)]
                     with m.Switch(pending_key):
-                        for key in prop:
+                        for key in checked:
                             with m.Case(local_id_of[key]):
-                                m.d.sync += store[key].eq(prop[key])
-                                if key == "sync_period_updates":
-                                    m.d.sync += cycle_period.eq(period_sum)
+                                m.d.sync += store[key].eq(chk_value)
                     m.next = "SDO_OK"
                 with m.Else():
                     m.d.sync += abort_code.eq(SdoAbort.VALUE_RANGE)
@@ -576,91 +646,97 @@ class CanNode(wiring.Component):
                 push("IDLE", SDO_TX_BASE + node_id, 8, Cat(Const(0x80, 8), byte[1], byte[2], byte[3], abort_code))
 
             # ------------------------------------------------------------ SYNC: CSP segments, then the TPDOs
-            first_tpdo = f"TPDO{t_sync[0].number}" if t_sync else "IDLE"
             with m.State("SYNC"):
-                with m.If(csp_ok):
-                    m.next = "CSP0_T"
-                with m.Else():
-                    m.next = first_tpdo
-            for j in range(n):
-                nxt = f"CSP{j + 1}_T" if j + 1 < n else first_tpdo
-                bus_op(f"CSP{j}_T", rmap["segment_target", j].address, store[f"csp_target{j}"].as_unsigned(),
-                       f"CSP{j}_D")
-                bus_op(f"CSP{j}_D", rmap["segment_duration", j].address, store["sync_period_updates"], nxt)
-            for k, t in enumerate(t_sync):
-                after = f"TPDO{t_sync[k + 1].number}" if k + 1 < len(t_sync) else "IDLE"
-                name = f"TPDO{t.number}"
-                divider_mask = (Const(1, 8) << store[f"tpdo{t.number}_transmission"]) - 1
-                with m.State(name):
-                    m.d.sync += pdo_data.eq(0)
-                    with m.If(store[f"tpdo{t.number}_cob_id"] & ((sync_count & divider_mask[:7]) == 0)):
-                        m.next = f"{name}_E0"
+                m.d.sync += tpdo_due.eq(Cat(*due))
+                if program.start["csp"] is not None and program.start["tpdo"] is not None:
+                    m.d.comb += pc_next.eq(Mux(csp_ok, program.start["csp"], program.start["tpdo"]))
+                    m.next = "RUN"
+                elif program.start["tpdo"] is not None:
+                    m.d.comb += pc_next.eq(program.start["tpdo"])
+                    m.next = "RUN"
+                elif program.start["csp"] is not None:
+                    m.d.comb += pc_next.eq(program.start["csp"])
+                    with m.If(csp_ok):
+                        m.next = "RUN"
                     with m.Else():
-                        m.next = after
-                for e, ((i, s), offset, size) in enumerate(zip(t.entries, t.offsets(), t.sizes)):
-                    entry = p.entry(i, s)
-                    target = pdo_data[8 * offset:8 * (offset + size)]
-                    nxt = f"{name}_E{e + 1}" if e + 1 < len(t.entries) else f"{name}_PUSH"
-                    if entry.where == REGISTER:
-                        bus_op(f"{name}_E{e}", entry.address, None, nxt,
-                               lambda target=target: m.d.sync.__iadd__(target.eq(bus.read_data)))
-                    else:
-                        with m.State(f"{name}_E{e}"):
-                            value = local_value(entry.key) if entry.where == LOCAL else Const(entry.default, 32)
-                            m.d.sync += target.eq(value)
-                            m.next = nxt
-                with m.State(f"{name}_PUSH"):
-                    push(after, t.cob_id, t.dlc, pdo_data)
+                        m.next = "IDLE"
+                else:
+                    m.next = "IDLE"
 
-            # ------------------------------------------------------------ segment RPDOs
-            for r in p.rpdos:
-                if r.synchronous:
-                    continue
-                for e, ((i, s), offset, size) in enumerate(zip(r.entries, r.offsets(), r.sizes)):
-                    entry = p.entry(i, s)
-                    value = Cat(*byte[offset:offset + size])
-                    value = value.as_signed() if entry.signed else value
-                    nxt = f"RPDO{r.number}_{e + 1}" if e + 1 < len(r.entries) else "IDLE"
-                    bus_op(f"RPDO{r.number}_{e}", entry.address, value.as_unsigned() if entry.signed else value, nxt)
+            # ------------------------------------------------------------ the PDO program (module docstring)
+            def step():
+                """The next instruction, or IDLE after the last one of a sequence."""
+                m.d.comb += pc_next.eq(pc + 1)
+                with m.If(op.last):
+                    m.next = "IDLE"
+                with m.Else():
+                    m.next = "RUN"
+
+            with m.State("RUN"):
+                with m.Switch(op.kind):
+                    with m.Case(_Op.HEAD):
+                        m.d.sync += [pdo_data.eq(0), tpdo_due.eq(tpdo_due >> 1)]
+                        with m.If(tpdo_due[0]):
+                            m.d.comb += pc_next.eq(pc + 1)
+                        with m.Else():
+                            m.d.comb += pc_next.eq(op.link)
+                            with m.If(op.last):
+                                m.next = "IDLE"
+                    with m.Case(_Op.READ):
+                        m.d.comb += [bus_address.eq(op.address), bus.read.eq(1)]
+                        m.next = "RUN_WAIT"
+                    with m.Case(_Op.WRITE_SOURCE, _Op.WRITE_FRAME):
+                        m.d.comb += [bus_address.eq(op.address), bus_data.eq(op_write_data), bus.write.eq(1)]
+                        m.next = "RUN_WAIT"
+                    with m.Case(_Op.SOURCE):
+                        m.d.comb += [lane_write.eq(1), lane_value.eq(source_value)]
+                        step()
+                    with m.Case(_Op.PUSH):
+                        m.d.comb += [out_id.eq(op.address), out_dlc.eq(op.offset), out_data.eq(pdo_data),
+                                     tx_fifo.w_en.eq(1)]
+                        with m.If(tx_fifo.w_rdy):
+                            step()
+            with m.State("RUN_WAIT"):
+                m.d.comb += [bus_address.eq(op.address), bus_data.eq(op_write_data)]
+                with m.If(bus.ack):
+                    m.d.sync += [bus_status.eq(bus.status), bus_read.eq(bus.read_data)]
+                    m.d.comb += [lane_write.eq(op.kind == _Op.READ), lane_value.eq(bus.read_data)]
+                    step()
         return m
 
-    def _local_write(self, m, p, key, store, prop, raw, cw_next, cia, lost, hb_count, monitoring, consumer_count,
-                     abort_code):
+    @staticmethod
+    def _checked_write(m, key, store, checked, chk, raw, raw_log2):
+        """A valid download of ``key``: to the load check (its PDO's term old and new), or for
+        a COB-ID outside it (event TPDO, segment RPDOs) stored at once."""
+        if key not in checked:
+            m.d.sync += store[key].eq(~raw[31])
+            return
+        base, valid, log2 = checked[key]
+        old_on = store[valid] if valid else 0
+        old_log2 = store[log2] if log2 else 0
+        new_on, new_log2, value = old_on, old_log2, raw[:16]
+        if key.endswith("_cob_id"):
+            new_on = value = ~raw[31]
+        elif key.endswith("_transmission"):
+            new_log2 = value = raw_log2
+        m.d.sync += [chk["base"].eq(base), chk["old_on"].eq(old_on), chk["old_log2"].eq(old_log2),
+                     chk["new_on"].eq(new_on), chk["new_log2"].eq(new_log2), chk["value"].eq(value),
+                     chk["period"].eq(key == "sync_period_updates")]
+        m.next = "LOAD_SUM"
+
+    def _local_write(self, m, key, store, checked, chk, raw, raw_log2, raw_pow2, cob_fixed, cw_next, cia, lost,
+                     hb_count, monitoring, consumer_count, abort_code):
         """SDO_LOCAL for the object ``key`` (range already checked): store it, or go to the
         load check / the fault reset write."""
-        if key in prop:
-            for other, sig in prop.items():
-                m.d.sync += sig.eq(store[other])
-            if key.endswith("_cob_id"):
-                fixed = p.objects[_key_object(p, key)].default & ~COB_ID_INVALID
-                with m.If((raw[:32] & ~COB_ID_INVALID) != fixed):
-                    m.d.sync += abort_code.eq(SdoAbort.VALUE_RANGE)
-                    m.next = "SDO_ABORT"
-                with m.Else():
-                    m.d.sync += prop[key].eq(~raw[31])
-                    m.next = "LOAD_SUM"
-            elif key.endswith("_transmission"):
-                with m.If((raw[:8] & (raw[:8] - 1)) != 0):
-                    m.d.sync += abort_code.eq(SdoAbort.VALUE_RANGE)
-                    m.next = "SDO_ABORT"
-                with m.Else():
-                    log2 = Signal(3, name=f"{key}_new_log2")
-                    for b in range(8):
-                        with m.If(raw[b]):
-                            m.d.comb += log2.eq(b)
-                    m.d.sync += prop[key].eq(log2)
-                    m.next = "LOAD_SUM"
-            else:
-                m.d.sync += prop[key].eq(raw)
-                m.next = "LOAD_SUM"
-            return
-        if key.endswith("_cob_id"):                      # event TPDO, segment RPDOs: no load check
-            fixed = p.objects[_key_object(p, key)].default & ~COB_ID_INVALID
-            with m.If((raw[:32] & ~COB_ID_INVALID) != fixed):
+        if key.endswith("_cob_id") or (key in checked and key.endswith("_transmission")):
+            with m.If(~(cob_fixed if key.endswith("_cob_id") else raw_pow2)):
                 m.d.sync += abort_code.eq(SdoAbort.VALUE_RANGE)
                 m.next = "SDO_ABORT"
             with m.Else():
-                m.d.sync += store[key].eq(~raw[31])
+                self._checked_write(m, key, store, checked, chk, raw, raw_log2)
+            return
+        if key in checked:
+            self._checked_write(m, key, store, checked, chk, raw, raw_log2)
             return
         if key == "controlword":
             m.d.sync += store[key].eq(raw)
@@ -678,13 +754,97 @@ class CanNode(wiring.Component):
             m.d.sync += [monitoring.eq(0), consumer_count.eq(0)]
 
 
+class _Op(enum.IntEnum):
+    """Instructions of the PDO program (module docstring)."""
+    HEAD = 0           #: a SYNC TPDO: clear pdo_data; if not due, jump to ``link`` (the next HEAD)
+    READ = 1           #: read the register ``address`` into pdo_data at ``offset``, ``size`` bytes
+    SOURCE = 2         #: the node's value ``link`` (a source) into pdo_data at ``offset``, ``size``
+    PUSH = 3           #: queue pdo_data as the frame ``address`` (COB-ID), DLC ``offset``
+    WRITE_SOURCE = 4   #: write the node's value ``link`` to the register ``address``
+    WRITE_FRAME = 5    #: write the received frame's bytes ``offset`` .. + ``size`` to ``address``
+
+
+@dataclasses.dataclass(frozen=True)
+class _PdoProgram:
+    """The PDO program of a profile: ``words`` (dicts of ``layout``'s fields), ``start`` (the first
+    instruction of "csp", "tpdo" and each "rpdo<number>" of a segment RPDO; None: absent) and
+    ``sources`` (local keys or ("constant", value), indexed by ``link``)."""
+    layout: data.StructLayout
+    words: list
+    start: dict
+    sources: list
+
+
+def _pdo_program(p: DeviceProfile) -> _PdoProgram:
+    """The SYNC sequence (CSP writes, then the SYNC TPDOs) and the segment RPDOs' writes as one program.
+
+    Each sequence ends with an instruction whose ``last`` is set (then IDLE); a HEAD's ``last``
+    ends the program when that TPDO is not due."""
+    rmap = p.register_map
+    words, start, sources = [], {}, []
+
+    def source(key):
+        if key not in sources:
+            sources.append(key)
+        return sources.index(key)
+
+    def emit(kind, address=0, offset=0, size=0, link=0, last=False):
+        words.append({"kind": kind, "last": int(last), "address": address, "offset": offset, "size": size,
+                      "link": link})
+
+    start["csp"] = 0
+    for j in range(p.n_joints):
+        emit(_Op.WRITE_SOURCE, address=rmap["segment_target", j].address, link=source(f"csp_target{j}"))
+        emit(_Op.WRITE_SOURCE, address=rmap["segment_duration", j].address, link=source("sync_period_updates"))
+    t_sync = [t for t in p.tpdos if t.synchronous]
+    if not t_sync:
+        words[-1]["last"] = 1
+    start["tpdo"] = len(words) if t_sync else None
+    heads = []
+    for k, t in enumerate(t_sync):
+        heads.append(len(words))
+        emit(_Op.HEAD, last=k == len(t_sync) - 1)
+        for (i, s), offset, size in zip(t.entries, t.offsets(), t.sizes):
+            entry = p.entry(i, s)
+            if entry.where == REGISTER:
+                emit(_Op.READ, address=entry.address, offset=offset, size=size)
+            else:
+                key = entry.key if entry.where == LOCAL else ("constant", entry.default)
+                emit(_Op.SOURCE, offset=offset, size=size, link=source(key))
+        emit(_Op.PUSH, address=t.cob_id, offset=t.dlc, last=k == len(t_sync) - 1)
+    for here, after in zip(heads, heads[1:]):
+        words[here]["link"] = after
+    for r in p.rpdos:
+        if r.synchronous:
+            continue
+        start[f"rpdo{r.number}"] = len(words)
+        for e, ((i, s), offset, size) in enumerate(zip(r.entries, r.offsets(), r.sizes)):
+            emit(_Op.WRITE_FRAME, address=p.entry(i, s).address, offset=offset, size=size,
+                 last=e == len(r.entries) - 1)
+    layout = data.StructLayout({
+        "kind": 3, "last": 1,
+        "address": max(1, max(w["address"] for w in words).bit_length()),
+        "offset": 4, "size": 3,
+        "link": max(1, (max(len(words), len(sources)) - 1).bit_length())})
+    return _PdoProgram(layout, words, start, sources)
+
+
 def _times(value, constant: int):
-    """``value · constant`` as a sum of shifted copies: no multiplier block for a constant."""
+    """``value · constant`` (unsigned) as a sum and difference of shifted copies, the constant's
+    non-adjacent form (1000 = 1024 - 32 + 8: two adders): no multiplier block for a constant."""
+    digits, rest = [], constant
+    while rest:
+        digit = (2 - rest % 4) if rest & 1 else 0
+        digits.append(digit)
+        rest = (rest - digit) >> 1
+    plus = [bit for bit, d in enumerate(digits) if d == 1]
+    minus = [bit for bit, d in enumerate(digits) if d == -1]
     total = Const(0, 1)
-    for bit in range(constant.bit_length()):
-        if constant >> bit & 1:
-            total = total + (value << bit)
-    return total
+    for bit in plus:
+        total = total + (value << bit)
+    for bit in minus:
+        total = total - (value << bit)
+    return total.as_unsigned()[:len(value) + constant.bit_length()]
 
 
 #: Bits of a dictionary ROM word (:func:`_rom_word`).
@@ -694,18 +854,25 @@ _ROM_BITS = 156
 def _rom_word(e, local_id_of) -> int:
     """One object as a ROM word: key (index << 8 | subindex) 24, where 2 (0 register, 1 local,
     2 constant), bus address 16, size 3 (bytes), signed, readable, writable, low 34, high 34
-    (two's complement), local id 8, constant 32."""
+    (two's complement), local id 8, constant 32 (:func:`_rom_constant`)."""
     where = {REGISTER: 0, LOCAL: 1}.get(e.where, 2)
     fields = ((e.index << 8 | e.subindex, 24), (where, 2), (e.address or 0, 16), (e.size, 3), (int(e.signed), 1),
               (int(e.readable), 1), (int(e.writable), 1), (e.low, 34), (e.high, 34),
               (local_id_of.get(e.key, 0) if e.where == LOCAL else 0, 8),
-              (e.default if e.where not in (REGISTER, LOCAL) else 0, 32))
+              (_rom_constant(e), 32))
     word, at = 0, 0
     for value, bits in fields:
         word |= (value & ((1 << bits) - 1)) << at
         at += bits
     assert at == _ROM_BITS
     return word
+
+
+def _rom_constant(e) -> int:
+    """The ROM word's constant: a constant object's value, the fixed bits of a local COB-ID, else 0."""
+    if e.where == LOCAL:
+        return e.default & ~COB_ID_INVALID if e.key.endswith("_cob_id") else 0
+    return 0 if e.where == REGISTER else e.default
 
 
 def _key_object(profile, key):
