@@ -423,21 +423,25 @@ class CanNode(wiring.Component):
                         m.d.comb += source_value.eq(local_value(key))
         # a WRITE_FRAME's value: the received frame's bytes offset .. offset + size, zero-extended
         frame_value = Signal(32)
-        with m.Switch(Cat(op.offset, op.size)):
-            for offset, size in sorted({(w["offset"], w["size"]) for w in program.words
-                                        if w["kind"] == _Op.WRITE_FRAME}):
-                with m.Case(offset | size << len(op.offset)):
-                    m.d.comb += frame_value.eq(Cat(*byte[offset:offset + size]))
+        with m.Switch(Cat(op.offset, op.lanes)):
+            for offset, lanes in sorted({(w["offset"], w["lanes"]) for w in program.words
+                                         if w["kind"] == _Op.WRITE_FRAME}):
+                with m.Case(offset | lanes << len(op.offset)):
+                    m.d.comb += frame_value.eq(Cat(*byte[offset:offset + lanes.bit_length() - offset]))
         op_write_data = Signal(32)
         m.d.comb += op_write_data.eq(Mux(op.kind == _Op.WRITE_SOURCE, source_value, frame_value))
         # one lane select into pdo_data: byte k takes byte k - offset of the value
         lane_write, lane_value = Signal(), Signal(32)
-        with m.If(lane_write):
-            with m.Switch(Cat(op.offset, op.size)):
-                for offset, size in sorted({(w["offset"], w["size"]) for w in program.words
-                                            if w["kind"] in (_Op.READ, _Op.SOURCE)}):
-                    with m.Case(offset | size << len(op.offset)):
-                        m.d.sync += pdo_data[8 * offset:8 * (offset + size)].eq(lane_value[:8 * size])
+        for k in range(8):
+            by_byte = {}                            # the value's byte for pdo_data byte k, by offset
+            for w in program.words:
+                if w["kind"] in (_Op.READ, _Op.SOURCE) and w["lanes"] >> k & 1:
+                    by_byte.setdefault(k - w["offset"], set()).add(w["offset"])
+            with m.If(lane_write & op.lanes[k]):
+                with m.Switch(op.offset):
+                    for b, offsets in sorted(by_byte.items()):
+                        with m.Case(*sorted(offsets)):
+                            m.d.sync += pdo_data[8 * k:8 * k + 8].eq(lane_value[8 * b:8 * b + 8])
 
         with m.FSM(name="node"):
             with m.State("BOOT"):
@@ -757,11 +761,11 @@ class CanNode(wiring.Component):
 class _Op(enum.IntEnum):
     """Instructions of the PDO program (module docstring)."""
     HEAD = 0           #: a SYNC TPDO: clear pdo_data; if not due, jump to ``link`` (the next HEAD)
-    READ = 1           #: read the register ``address`` into pdo_data at ``offset``, ``size`` bytes
-    SOURCE = 2         #: the node's value ``link`` (a source) into pdo_data at ``offset``, ``size``
+    READ = 1           #: read the register ``address`` into pdo_data's bytes ``lanes`` (from ``offset``)
+    SOURCE = 2         #: the node's value ``link`` (a source) into pdo_data's bytes ``lanes``
     PUSH = 3           #: queue pdo_data as the frame ``address`` (COB-ID), DLC ``offset``
     WRITE_SOURCE = 4   #: write the node's value ``link`` to the register ``address``
-    WRITE_FRAME = 5    #: write the received frame's bytes ``offset`` .. + ``size`` to ``address``
+    WRITE_FRAME = 5    #: write the received frame's bytes ``lanes`` (from ``offset``) to ``address``
 
 
 @dataclasses.dataclass(frozen=True)
@@ -789,8 +793,8 @@ def _pdo_program(p: DeviceProfile) -> _PdoProgram:
         return sources.index(key)
 
     def emit(kind, address=0, offset=0, size=0, link=0, last=False):
-        words.append({"kind": kind, "last": int(last), "address": address, "offset": offset, "size": size,
-                      "link": link})
+        words.append({"kind": kind, "last": int(last), "address": address, "offset": offset,
+                      "lanes": ((1 << size) - 1) << offset, "link": link})
 
     start["csp"] = 0
     for j in range(p.n_joints):
@@ -824,7 +828,7 @@ def _pdo_program(p: DeviceProfile) -> _PdoProgram:
     layout = data.StructLayout({
         "kind": 3, "last": 1,
         "address": max(1, max(w["address"] for w in words).bit_length()),
-        "offset": 4, "size": 3,
+        "offset": 4, "lanes": 8,
         "link": max(1, (max(len(words), len(sources)) - 1).bit_length())})
     return _PdoProgram(layout, words, start, sources)
 
