@@ -302,8 +302,9 @@ class CanNode(wiring.Component):
                     bits = Cat(*byte[4:4 + size])
                     m.d.comb += raw_ext.eq(Mux(o_signed, bits.as_signed(), bits.as_unsigned()))
         # local value mux
-        lv = Signal(32)
-        with m.Switch(r_local):
+        # (shared with the PDO program: SOURCE, WRITE_SOURCE read the local object ``link``)
+        lv, local_sel = Signal(32), Signal.like(r_local)
+        with m.Switch(local_sel):
             for key, k in local_id_of.items():
                 with m.Case(k):
                     m.d.comb += lv.eq(local_value(key, rom_part=True))
@@ -396,7 +397,7 @@ class CanNode(wiring.Component):
 
         # the PDO program (module docstring): a ROM walked by ``pc``; ``pc_next`` is its address, so
         # that the registered word ``op`` is always the instruction at ``pc``
-        program = _pdo_program(p)
+        program = _pdo_program(p, local_id_of)
         m.submodules.pdo_program = program_rom = Memory(shape=program.layout, depth=len(program.words),
                                                         init=program.words)
         program_read = program_rom.read_port()
@@ -412,15 +413,12 @@ class CanNode(wiring.Component):
         due = [store[f"tpdo{t.number}_cob_id"] & every.bit_select(store[f"tpdo{t.number}_transmission"], 1)
                for t in t_sync]
         tpdo_due = Signal(max(1, len(t_sync)))
-        # the node's values a PDO instruction reads (SOURCE, WRITE_SOURCE), as 32 bits
-        source_value = Signal(32)
+        m.d.comb += local_sel.eq(op.link)
+        constant_value = Signal(32)                # a CONSTANT's value (a TPDO mapping a constant object)
         with m.Switch(op.link):
-            for k, key in enumerate(program.sources):
+            for k, value in enumerate(program.constants):
                 with m.Case(k):
-                    if isinstance(key, tuple):                         # ("constant", value)
-                        m.d.comb += source_value.eq(key[1] & 0xFFFF_FFFF)
-                    else:
-                        m.d.comb += source_value.eq(local_value(key))
+                    m.d.comb += constant_value.eq(value & 0xFFFF_FFFF)
         # a WRITE_FRAME's value: the received frame's bytes offset .. offset + size, zero-extended
         frame_value = Signal(32)
         with m.Switch(Cat(op.offset, op.lanes)):
@@ -429,13 +427,13 @@ class CanNode(wiring.Component):
                 with m.Case(offset | lanes << len(op.offset)):
                     m.d.comb += frame_value.eq(Cat(*byte[offset:offset + lanes.bit_length() - offset]))
         op_write_data = Signal(32)
-        m.d.comb += op_write_data.eq(Mux(op.kind == _Op.WRITE_SOURCE, source_value, frame_value))
+        m.d.comb += op_write_data.eq(Mux(op.kind == _Op.WRITE_SOURCE, lv, frame_value))
         # one lane select into pdo_data: byte k takes byte k - offset of the value
         lane_write, lane_value = Signal(), Signal(32)
         for k in range(8):
             by_byte = {}                            # the value's byte for pdo_data byte k, by offset
             for w in program.words:
-                if w["kind"] in (_Op.READ, _Op.SOURCE) and w["lanes"] >> k & 1:
+                if w["kind"] in (_Op.READ, _Op.SOURCE, _Op.CONSTANT) and w["lanes"] >> k & 1:
                     by_byte.setdefault(k - w["offset"], set()).add(w["offset"])
             with m.If(lane_write & op.lanes[k]):
                 with m.Switch(op.offset):
@@ -589,6 +587,7 @@ class CanNode(wiring.Component):
             bus_op("SDO_READ", r_address, None, "SDO_UPLOAD",
                    lambda: m.d.sync.__iadd__(answer.eq(bus.read_data)))
             with m.State("SDO_UPLOAD_LOCAL"):
+                m.d.comb += local_sel.eq(r_local)
                 m.d.sync += answer.eq(r_const | Mux(r_where == 2, 0, lv))
                 m.next = "SDO_UPLOAD"
             with m.State("SDO_UPLOAD"):
@@ -693,7 +692,10 @@ class CanNode(wiring.Component):
                         m.d.comb += [bus_address.eq(op.address), bus_data.eq(op_write_data), bus.write.eq(1)]
                         m.next = "RUN_WAIT"
                     with m.Case(_Op.SOURCE):
-                        m.d.comb += [lane_write.eq(1), lane_value.eq(source_value)]
+                        m.d.comb += [lane_write.eq(1), lane_value.eq(lv)]
+                        step()
+                    with m.Case(_Op.CONSTANT):
+                        m.d.comb += [lane_write.eq(1), lane_value.eq(constant_value)]
                         step()
                     with m.Case(_Op.PUSH):
                         m.d.comb += [out_id.eq(op.address), out_dlc.eq(op.offset), out_data.eq(pdo_data),
@@ -762,35 +764,36 @@ class _Op(enum.IntEnum):
     """Instructions of the PDO program (module docstring)."""
     HEAD = 0           #: a SYNC TPDO: clear pdo_data; if not due, jump to ``link`` (the next HEAD)
     READ = 1           #: read the register ``address`` into pdo_data's bytes ``lanes`` (from ``offset``)
-    SOURCE = 2         #: the node's value ``link`` (a source) into pdo_data's bytes ``lanes``
+    SOURCE = 2         #: the local object ``link`` (its local id) into pdo_data's bytes ``lanes``
     PUSH = 3           #: queue pdo_data as the frame ``address`` (COB-ID), DLC ``offset``
-    WRITE_SOURCE = 4   #: write the node's value ``link`` to the register ``address``
+    WRITE_SOURCE = 4   #: write the local object ``link`` to the register ``address``
     WRITE_FRAME = 5    #: write the received frame's bytes ``lanes`` (from ``offset``) to ``address``
+    CONSTANT = 6       #: the program's constant ``link`` into pdo_data's bytes ``lanes``
 
 
 @dataclasses.dataclass(frozen=True)
 class _PdoProgram:
     """The PDO program of a profile: ``words`` (dicts of ``layout``'s fields), ``start`` (the first
     instruction of "csp", "tpdo" and each "rpdo<number>" of a segment RPDO; None: absent) and
-    ``sources`` (local keys or ("constant", value), indexed by ``link``)."""
+    ``constants`` (the values of constant objects a TPDO maps, indexed by a CONSTANT's ``link``)."""
     layout: data.StructLayout
     words: list
     start: dict
-    sources: list
+    constants: list
 
 
-def _pdo_program(p: DeviceProfile) -> _PdoProgram:
+def _pdo_program(p: DeviceProfile, local_id_of: dict) -> _PdoProgram:
     """The SYNC sequence (CSP writes, then the SYNC TPDOs) and the segment RPDOs' writes as one program.
 
     Each sequence ends with an instruction whose ``last`` is set (then IDLE); a HEAD's ``last``
     ends the program when that TPDO is not due."""
     rmap = p.register_map
-    words, start, sources = [], {}, []
+    words, start, constants = [], {}, []
 
     def source(key):
-        if key not in sources:
-            sources.append(key)
-        return sources.index(key)
+        if key.endswith("_cob_id"):                 # the local read leaves its fixed bits to the dictionary ROM
+            raise ValueError(f"a PDO maps {key}; expected no COB-ID object in a PDO")
+        return local_id_of[key]
 
     def emit(kind, address=0, offset=0, size=0, link=0, last=False):
         words.append({"kind": kind, "last": int(last), "address": address, "offset": offset,
@@ -812,9 +815,12 @@ def _pdo_program(p: DeviceProfile) -> _PdoProgram:
             entry = p.entry(i, s)
             if entry.where == REGISTER:
                 emit(_Op.READ, address=entry.address, offset=offset, size=size)
+            elif entry.where == LOCAL:
+                emit(_Op.SOURCE, offset=offset, size=size, link=source(entry.key))
             else:
-                key = entry.key if entry.where == LOCAL else ("constant", entry.default)
-                emit(_Op.SOURCE, offset=offset, size=size, link=source(key))
+                if entry.default not in constants:
+                    constants.append(entry.default)
+                emit(_Op.CONSTANT, offset=offset, size=size, link=constants.index(entry.default))
         emit(_Op.PUSH, address=t.cob_id, offset=t.dlc, last=k == len(t_sync) - 1)
     for here, after in zip(heads, heads[1:]):
         words[here]["link"] = after
@@ -829,8 +835,8 @@ def _pdo_program(p: DeviceProfile) -> _PdoProgram:
         "kind": 3, "last": 1,
         "address": max(1, max(w["address"] for w in words).bit_length()),
         "offset": 4, "lanes": 8,
-        "link": max(1, (max(len(words), len(sources)) - 1).bit_length())})
-    return _PdoProgram(layout, words, start, sources)
+        "link": max(1, (max(len(words), len(local_id_of), len(constants)) - 1).bit_length())})
+    return _PdoProgram(layout, words, start, constants)
 
 
 def _times(value, constant: int):
