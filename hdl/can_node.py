@@ -427,7 +427,7 @@ class CanNode(wiring.Component):
                 with m.Case(offset | lanes << len(op.offset)):
                     m.d.comb += frame_value.eq(Cat(*byte[offset:offset + lanes.bit_length() - offset]))
         op_write_data = Signal(32)
-        m.d.comb += op_write_data.eq(Mux(op.kind == _Op.WRITE_SOURCE, lv, frame_value))
+        m.d.comb += op_write_data.eq(Mux(op.kind == _Op.WRITE_SOURCE, answer, frame_value))
         # one lane select into pdo_data: byte k takes byte k - offset of the value
         lane_write, lane_value = Signal(), Signal(32)
         for k in range(8):
@@ -688,12 +688,14 @@ class CanNode(wiring.Component):
                     with m.Case(_Op.READ):
                         m.d.comb += [bus_address.eq(op.address), bus.read.eq(1)]
                         m.next = "RUN_WAIT"
-                    with m.Case(_Op.WRITE_SOURCE, _Op.WRITE_FRAME):
+                    with m.Case(_Op.WRITE_FRAME):
                         m.d.comb += [bus_address.eq(op.address), bus_data.eq(op_write_data), bus.write.eq(1)]
                         m.next = "RUN_WAIT"
-                    with m.Case(_Op.SOURCE):
-                        m.d.comb += [lane_write.eq(1), lane_value.eq(lv)]
-                        step()
+                    with m.Case(_Op.SOURCE, _Op.WRITE_SOURCE):
+                        # the local object into ``answer`` first: the local multiplexer ends in
+                        # one register (no copy of it in pdo_data's or the bus's logic)
+                        m.d.sync += answer.eq(lv)
+                        m.next = "RUN_LOCAL"
                     with m.Case(_Op.CONSTANT):
                         m.d.comb += [lane_write.eq(1), lane_value.eq(constant_value)]
                         step()
@@ -702,6 +704,13 @@ class CanNode(wiring.Component):
                                      tx_fifo.w_en.eq(1)]
                         with m.If(tx_fifo.w_rdy):
                             step()
+            with m.State("RUN_LOCAL"):
+                with m.If(op.kind == _Op.SOURCE):
+                    m.d.comb += [lane_write.eq(1), lane_value.eq(answer)]
+                    step()
+                with m.Else():
+                    m.d.comb += [bus_address.eq(op.address), bus_data.eq(op_write_data), bus.write.eq(1)]
+                    m.next = "RUN_WAIT"
             with m.State("RUN_WAIT"):
                 m.d.comb += [bus_address.eq(op.address), bus_data.eq(op_write_data)]
                 with m.If(bus.ack):
