@@ -177,8 +177,9 @@ class CanNode(wiring.Component):
                                   | (self.contact.any() << STATUSWORD_BITS["warning"])
                                   | ((self.reaction != 0) << STATUSWORD_BITS["reaction_active"])
                                   | (self.reaction_level << STATUSWORD_BITS["reaction_level"]))
-        # 0x1006 (µs): the load check's period in bit times at 1 Mbit/s, kept when 0x3000 is written
-        cycle_period = Signal(32, init=p.sync_period_us())
+        # 0x1006 (µs): the SYNC period in updates times the update's µs (a constant product)
+        cycle_period = Signal(32)
+        m.d.comb += cycle_period.eq(_times(store["sync_period_updates"], 1_000_000 // p.update_hz))
 
         def local_value(key, rom_part=False):
             """The 32-bit raw value of a local object (zero-extended or sign-extended as stored);
@@ -319,22 +320,25 @@ class CanNode(wiring.Component):
         m.d.comb += [bus.address.eq(bus_address), bus.write_data.eq(bus_data)]
         bus_status, bus_read = Signal(3), Signal(32)
 
-        # the load check, incremental: ``load_scaled`` is Σ 128 · bits / divider of the cyclic frames
-        # as stored (protocol.busload.cyclic_load_fits); a write of one of its objects replaces that
-        # object's PDO's term (``chk_*``, set in SDO_LOCAL) and the period (µs = bit times) is
-        # ``cycle_period`` unless 0x3000 itself is written
+        # the load check (protocol.busload.cyclic_load_fits: 10 · Σ 128 · bits / divider <= 7 · 128 ·
+        # period in bit times), incremental: ``load10`` is the left side for the objects as stored;
+        # a write of one of them replaces its PDO's term (``chk_*``, set in SDO_LOCAL; exact: 128 ·
+        # bits is a multiple of every divider).  The right side is 7 · 128 · bits_per_update · P for
+        # the SYNC period P (updates): a table for the few P that can be too short, any longer fits
         t_sync = [t for t in p.tpdos if t.synchronous]
         checked = {"sync_period_updates": (0, None, None)}
         for t in t_sync:
-            cost = (classical_frame_bits(t.dlc) * 128, f"tpdo{t.number}_cob_id", f"tpdo{t.number}_transmission")
+            cost = (10 * classical_frame_bits(t.dlc) * 128, f"tpdo{t.number}_cob_id", f"tpdo{t.number}_transmission")
             checked[f"tpdo{t.number}_cob_id"] = checked[f"tpdo{t.number}_transmission"] = cost
         for r in p.csp_rpdos:
-            checked[f"rpdo{r.number}_cob_id"] = (classical_frame_bits(r.dlc) * 128, f"rpdo{r.number}_cob_id", None)
-        default_scaled = classical_frame_bits(0) * 128 + sum(
-            base >> (defaults[log2] if log2 else 0) for key, (base, valid, log2) in checked.items()
-            if valid == key and defaults[valid])
-        max_scaled = classical_frame_bits(0) * 128 + sum(base for key, (base, valid, _) in checked.items() if valid == key)
-        load_scaled = Signal(range(max_scaled + 1), init=default_scaled)
+            checked[f"rpdo{r.number}_cob_id"] = (10 * classical_frame_bits(r.dlc) * 128, f"rpdo{r.number}_cob_id", None)
+        sync_term = 10 * classical_frame_bits(0) * 128
+        default10 = sync_term + sum(base >> (defaults[log2] if log2 else 0)
+                                    for key, (base, valid, log2) in checked.items() if valid == key and defaults[valid])
+        max10 = sync_term + sum(base for key, (base, valid, _) in checked.items() if valid == key)
+        per_update = LOAD_LIMIT_PERCENT // 10 * 128 * (CLASSICAL_BIT_RATE // p.update_hz)
+        long_period = -(-max10 // per_update)             # from this period on, any configuration fits
+        load10 = Signal(range(max10 + 1), init=default10)
         chk_base = Signal(range(max(2, max(base for base, _, _ in checked.values()) + 1)))
         chk_old_on, chk_new_on, chk_period = Signal(), Signal(), Signal()
         chk_old_log2, chk_new_log2 = Signal(3), Signal(3)
@@ -343,11 +347,16 @@ class CanNode(wiring.Component):
                "new_log2": chk_new_log2, "period": chk_period, "value": chk_value}
         old_cost = Mux(chk_old_on, chk_base >> chk_old_log2, 0)
         new_cost = Mux(chk_new_on, chk_base >> chk_new_log2, 0)
-        # constant products as shift-and-add: the top needs every MULT18X18D it can get
-        # (registered in LOAD_SUM, compared in LOAD_CHECK: two short paths instead of one long one)
-        scaled_sum, period_sum = Signal.like(load_scaled), Signal(32)
+        new_period = Mux(chk_period, chk_value, store["sync_period_updates"])
+        # registered in LOAD_SUM, compared in LOAD_CHECK: two short paths instead of one long one
+        sum10, limit, any_fits = Signal.like(load10), Signal(range(max(2, per_update * long_period))), Signal()
+        limit_of_period = Signal.like(limit)
+        with m.Switch(new_period):
+            for period in range(long_period):
+                with m.Case(period):
+                    m.d.comb += limit_of_period.eq(per_update * period)
         fits = Signal()
-        m.d.comb += fits.eq(_times(scaled_sum, 10) <= _times(period_sum, LOAD_LIMIT_PERCENT // 10 * 128))
+        m.d.comb += fits.eq(any_fits | (sum10 <= limit))
         pending_key = Signal.like(r_local)   # the local object of a load-checked write
         # a download's transmission type: its bit number, and whether it is a power of two
         raw_log2, raw_pow2 = Signal(3), Signal()
@@ -518,7 +527,7 @@ class CanNode(wiring.Component):
             with m.State("RESET"):
                 for key, sig in store.items():
                     m.d.sync += sig.eq(defaults[key])
-                m.d.sync += [cycle_period.eq(p.sync_period_us()), load_scaled.eq(default_scaled)]
+                m.d.sync += load10.eq(default10)
                 m.d.sync += [nmt.eq(NmtState.PRE_OPERATIONAL), cia.eq(Cia402State.SWITCH_ON_DISABLED), lost.eq(0),
                              monitoring.eq(0), hb_count.eq(0), consumer_count.eq(0), sync_count.eq(0), hb_due.eq(0)]
                 m.d.sync += [s.eq(0) for s in pending.values()] + [s.eq(0) for s in reported]
@@ -627,13 +636,12 @@ class CanNode(wiring.Component):
                             self._local_write(m, key, store, checked, chk, raw, raw_log2, raw_pow2, cob_fixed,
                                               cw_next, cia, lost, hb_count, monitoring, consumer_count, abort_code)
             with m.State("LOAD_SUM"):
-                m.d.sync += [scaled_sum.eq(load_scaled - old_cost + new_cost),
-                             period_sum.eq(Mux(chk_period, _times(chk_value, CLASSICAL_BIT_RATE // p.update_hz),
-                                               cycle_period))]
+                m.d.sync += [sum10.eq(load10 - old_cost + new_cost), limit.eq(limit_of_period),
+                             any_fits.eq(new_period >= long_period)]
                 m.next = "LOAD_CHECK"
             with m.State("LOAD_CHECK"):
                 with m.If(fits):
-                    m.d.sync += [load_scaled.eq(scaled_sum), cycle_period.eq(period_sum)]
+                    m.d.sync += load10.eq(sum10)
                     with m.Switch(pending_key):
                         for key in checked:
                             with m.Case(local_id_of[key]):
