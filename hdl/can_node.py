@@ -407,8 +407,9 @@ class CanNode(wiring.Component):
         # the PDO program (module docstring): a ROM walked by ``pc``; ``pc_next`` is its address, so
         # that the registered word ``op`` is always the instruction at ``pc``
         program = _pdo_program(p, local_id_of)
+        # (in block RAM also when it is small: as logic it would cost more LUTs than it saves)
         m.submodules.pdo_program = program_rom = Memory(shape=program.layout, depth=len(program.words),
-                                                        init=program.words)
+                                                        init=program.words, attrs={"rom_style": "block"})
         program_read = program_rom.read_port()
         pc = Signal(range(len(program.words)))
         pc_next = Signal.like(pc)
