@@ -201,6 +201,46 @@ def test_ur5_sync_stream():
     assert mismatches == 0 and len(hdl.frames) > 4 * 14
 
 
+def test_load_check_over_periods_and_pdo_settings():
+    """Bus-load checked writes (0x3000, TPDO valid bits and transmission types, a CSP RPDO's valid
+    bit) around the shortest SYNC periods: the gateware's incremental sum and its table of short
+    periods refuse and accept exactly as the model (protocol.busload.cyclic_load_fits), and 0x1006
+    follows 0x3000."""
+    p = device("paper-2r").profile
+    where = {e.key: (i, sub) for (i, sub), e in p.objects.items() if e.key}
+    script = Script()
+    slots = _slots(step=40)
+
+    def write(key, raw, size):
+        script.frame(next(slots), 0x601, sdo_download(*where[key], raw, size))
+        script.frame(next(slots), 0x601, sdo_upload(0x1006, 0))
+
+    def cob(key, valid):
+        return p.objects[where[key]].default & ~COB_ID_INVALID | (0 if valid else COB_ID_INVALID)
+    t2, t3, t4 = (f"tpdo{t.number}" for t in p.tpdos[1:4])
+    rpdo = f"rpdo{p.csp_rpdos[0].number}_cob_id"
+    for period in (1, 2, 3):
+        write("sync_period_updates", period, 2)
+    write(f"{t2}_cob_id", cob(f"{t2}_cob_id", False), 4)
+    write(f"{t3}_cob_id", cob(f"{t3}_cob_id", False), 4)
+    write("sync_period_updates", 1, 2)
+    write(f"{t4}_transmission", 4, 1)
+    write(rpdo, cob(rpdo, False), 4)
+    write("sync_period_updates", 1, 2)
+    write(f"{t2}_cob_id", cob(f"{t2}_cob_id", True), 4)
+    write(f"{t4}_transmission", 1, 1)
+    write(rpdo, cob(rpdo, True), 4)
+    write("sync_period_updates", 3, 2)
+    write(f"{t2}_cob_id", cob(f"{t2}_cob_id", True), 4)
+    write(f"{t4}_transmission", 1, 1)
+    hdl, model, mismatches = _compare("paper-2r", script, tail_cycles=200)
+    assert mismatches == 0
+    answers = [d for i, d in hdl.frames if i == 0x581 and d[0] in (0x60, 0x80)]
+    refused = [d for d in answers if d[0] == 0x80]
+    assert refused and all(d[4:] == (0x06090030).to_bytes(4, "little") for d in refused)
+    assert len(answers) - len(refused) >= 6
+
+
 @settings(max_examples=4, deadline=None)
 @given(st.lists(st.tuples(st.sampled_from([0x000, 0x080, 0x601, 0x77F, 0x201, 0x202, 0x203, 0x301, 0x123]),
                           st.binary(min_size=0, max_size=8)), min_size=5, max_size=25))
