@@ -688,20 +688,15 @@ class CanNode(wiring.Component):
             # ------------------------------------------------------------ SYNC: CSP segments, then the TPDOs
             with m.State("SYNC"):
                 m.d.sync += tpdo_due.eq(Cat(*due))
-                if program.start["csp"] is not None and program.start["tpdo"] is not None:
+                if program.start["tpdo"] is not None:
                     m.d.comb += pc_next.eq(Mux(csp_ok, program.start["csp"], program.start["tpdo"]))
                     m.next = "RUN"
-                elif program.start["tpdo"] is not None:
-                    m.d.comb += pc_next.eq(program.start["tpdo"])
-                    m.next = "RUN"
-                elif program.start["csp"] is not None:
+                else:
                     m.d.comb += pc_next.eq(program.start["csp"])
                     with m.If(csp_ok):
                         m.next = "RUN"
                     with m.Else():
                         m.next = "IDLE"
-                else:
-                    m.next = "IDLE"
 
             # ------------------------------------------------------------ the PDO program (module docstring)
             def step():
@@ -820,7 +815,7 @@ class _Op(enum.IntEnum):
 @dataclasses.dataclass(frozen=True)
 class _PdoProgram:
     """The PDO program of a profile: ``words`` (dicts of ``layout``'s fields), ``start`` (the first
-    instruction of "csp", "tpdo" and each "rpdo<number>" of a segment RPDO; None: absent) and
+    instruction of "csp", "tpdo" (None: no SYNC TPDO) and each "rpdo<number>" of a segment RPDO) and
     ``constants`` (the values of constant objects a TPDO maps, indexed by a CONSTANT's ``link``)."""
     layout: data.StructLayout
     words: list
