@@ -73,21 +73,24 @@ def test_quintic_matches_float_and_model():
 
 
 def test_refusals_leave_the_running_motion_undisturbed():
-    lims = limits()
-    first = {0: [(0, 30000, 400), (1, -20000, 400)]}
-    queued = {**first, 50: [(0, 10000, 400)]}
+    # segments of 150 updates at the speeds of 400-update ones (targets scaled by 150/400), so
+    # 2.7x the acceleration: the limit raised from 20 to 80 rad/s² for them to pass
+    lims = JointLimits.from_robot(load_robot("paper-2r"), acceleration_limit_rad_s2=80.0)
+    n = 150
+    first = {0: [(0, 11250, n), (1, -7500, n)]}
+    queued = {**first, 50: [(0, 3750, n)]}
     refused = {**queued,
                60: [(0, 20000, 100),                     # queue full
                     (1, lims[1].position_max + 1, 300),  # beyond the position limit
                     (1, 0, 1),                           # far too fast
                     ]}
-    base_hdl, base_model, _, _ = run(lims, queued, 820)
-    hdl, model, status, model_status = run(lims, refused, 820)
+    base_hdl, base_model, _, _ = run(lims, queued, 2 * n + 20)
+    hdl, model, status, model_status = run(lims, refused, 2 * n + 20)
     assert hdl == model and status == model_status
     assert status == [REFUSE_NONE, REFUSE_NONE, REFUSE_NONE, REFUSE_QUEUE_FULL, REFUSE_POSITION, REFUSE_VELOCITY]
     assert hdl == base_hdl                             # not one setpoint changed
     # the queued segment starts on the update after the first one ends, from its target
-    assert hdl[399][0][0] == 30000 << 16 and hdl[400][0][0] < 30000 << 16 and hdl[799][0][0] == 10000 << 16
+    assert hdl[n - 1][0][0] == 11250 << 16 and hdl[n][0][0] < 11250 << 16 and hdl[2 * n - 1][0][0] == 3750 << 16
 
 
 def test_acceleration_refusal():
