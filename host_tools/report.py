@@ -55,10 +55,12 @@ CLOCK_PINS = {("25k", "CABGA256"): "P6"}
 CLOCK_PORT = "clk"
 #: Target clock of the design (``jointguard.board``).
 TARGET_CLOCK_HZ = FPGA_CLOCK_HZ
-#: nextpnr's router.  router2 routed the UR5 pipeline in 8 min where router1 took 58 min (both
-#: with another simulation sharing the machine); router1's result was about 8 % faster (39.6
-#: against 36.7 MHz).  Use router1 for a timing sign-off.
-DEFAULT_ROUTER = "router2"
+#: nextpnr's router.  router1: in session 4 router2 stopped converging on both robots' whole
+#: FPGA (paper-2r top + node: overuse down to 4 wires at iteration 118, then growing; the UR5's:
+#: 3,014 at iteration 13, then growing), where router1 routed paper-2r's in about 6 minutes at
+#: 64.5 MHz.  Earlier router2 routed the UR5 pipeline in 8 min where router1 took 58 min, with
+#: a result about 8 % slower (36.7 against 39.6 MHz): ``--router router2`` where it converges.
+DEFAULT_ROUTER = "router1"
 ROUTERS = ("router1", "router2")
 #: nextpnr's wall-time limit (s).  router2 has no iteration cap and can oscillate without
 #: converging (seen once on the UR5 pipeline: 600 overused wires after 800 iterations, where the
@@ -274,8 +276,8 @@ def hdl_report(robot: Robot | str | pathlib.Path, device: str = "25k", *, clock_
     work_dir : where the Verilog, netlist, logs and report go (default a temporary directory,
         removed afterwards).
     seed : nextpnr's placement seed.
-    router : nextpnr's router, "router2" (default, fast) or "router1" (slower, often faster
-        results).
+    router : nextpnr's router, "router1" (default: converges where router2 did not) or
+        "router2" (faster where it converges, often slower results).
     pnr_timeout_s : nextpnr's wall-time limit (s; None: none), see :data:`DEFAULT_PNR_TIMEOUT_S`.
 
     Returns

@@ -255,8 +255,8 @@ def _parser() -> argparse.ArgumentParser:
     _add_observer_options(report)
     report.add_argument("--device", help="ECP5 device: 25k (default, LFE5U-25F), 45k or 85k")
     report.add_argument("--seed", type=int, help="nextpnr placement seed (default 1)")
-    report.add_argument("--router", help="nextpnr router: router2 (default, fast) or router1 (slower, often a "
-                                         "little faster result)")
+    report.add_argument("--router", help="nextpnr router: router1 (default) or router2 (faster where it "
+                                         "converges, often a slower result)")
     report.add_argument("--pnr-timeout", type=float,
                         help="stop nextpnr after this many seconds (default 1800; router2 can fail to converge)")
     report.add_argument("--work-dir", default=None,
