@@ -62,10 +62,11 @@ TARGET_CLOCK_HZ = FPGA_CLOCK_HZ
 #: a result about 8 % slower (36.7 against 39.6 MHz): ``--router router2`` where it converges.
 DEFAULT_ROUTER = "router1"
 ROUTERS = ("router1", "router2")
-#: nextpnr's wall-time limit (s).  router2 has no iteration cap and can oscillate without
-#: converging (seen once on the UR5 pipeline: 600 overused wires after 800 iterations, where the
-#: same netlist with another seed routed in 88); a normal run here takes 1.5-4 minutes.
-DEFAULT_PNR_TIMEOUT_S = 1800.0
+#: nextpnr's wall-time limit (s).  router1 routed the UR5's whole FPGA in 45 min with seed 1
+#: (8 min with seed 2) after 5-8 min of placement, on this 2-core machine under load; router2
+#: has no iteration cap and can oscillate without converging (seen on both robots' whole FPGA
+#: in session 4).
+DEFAULT_PNR_TIMEOUT_S = 5400.0
 
 
 class ReportError(RuntimeError):

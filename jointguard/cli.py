@@ -258,7 +258,7 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument("--router", help="nextpnr router: router1 (default) or router2 (faster where it "
                                          "converges, often a slower result)")
     report.add_argument("--pnr-timeout", type=float,
-                        help="stop nextpnr after this many seconds (default 1800; router2 can fail to converge)")
+                        help="stop nextpnr after this many seconds (default 5400; router1 took 53 min on the UR5 with seed 1)")
     report.add_argument("--work-dir", default=None,
                         help="keep the RTLIL, Verilog, netlist, logs and nextpnr's report here (default: a temporary directory)")
     report.add_argument("--no-node", action="store_true", help="the top alone, without the CAN node")

@@ -186,8 +186,8 @@ def test_unknown_device_router_or_seed():
 @pytest.mark.parametrize("name", ["paper-2r", "ur5"])
 def test_hdl_report_fits_and_meets_50_mhz(tmp_path, name):
     """The whole FPGA (top + CAN node) of the 2R arm and of the 6-DOF UR5 fits the LFE5U-25F and
-    closes timing at 50 MHz (router1, seed 1: paper-2r about 15 minutes; the UR5 does not close
-    yet, README "The whole FPGA")."""
+    closes timing at 50 MHz (router1, seed 1: paper-2r about 15 minutes, the UR5 about an hour on
+    this 2-core machine)."""
     report = hdl_report(name, work_dir=tmp_path)
     print({key: value for key, value in report.items() if key != "yosys_cells"})
     for key in ("luts", "ffs", "multipliers", "brams", "fmax_mhz", "cycles_per_update", "update_rate_hz", "device"):
