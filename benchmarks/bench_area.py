@@ -27,12 +27,10 @@ import sys
 import tempfile
 import time
 
-from amaranth.back import rtlil
-
 from jointguard.hdl.board import BoardTop, FpgaBoard
-from jointguard.host_tools.export import component_ports, module_name
+from jointguard.host_tools.export import module_name
 from jointguard.host_tools.protocol_export import robot_device
-from jointguard.host_tools.report import _run_tool
+from jointguard.host_tools.report import _run_tool, write_rtlil
 
 KINDS = ("TRELLIS_FF", "LUT4", "CCU2C", "MULT18X18D", "DP16KD")
 
@@ -42,8 +40,7 @@ def write_design(robot: str, with_node: bool, work: pathlib.Path) -> tuple[str, 
     built = robot_device(robot)
     board = FpgaBoard(built.fpga()) if with_node else BoardTop(built.design.top())
     top = module_name("board", robot)
-    text = rtlil.convert(board, name=top, ports=component_ports(board))
-    (work / "design.il").write_text(text)
+    text = write_rtlil(board, work / "design.il", top).read_text()
     return top, re.findall(r"^module \\(\S+)", text, flags=re.M)
 
 
