@@ -43,7 +43,7 @@ from jointguard.protocol.messages import (COB_ID_INVALID, EMCY_BASE, EMCY_ORDER,
                                           SYNC_COB_ID, Cia402State, EmcyCode,
                                           NmtCommand, NmtState, SdoAbort, abort_of_status, cia402_transition,
                                           decode_controlword, statusword_of)
-from jointguard.protocol.registers import Status
+from jointguard.protocol.registers import DATA_BITS, Status
 
 from .bitexact_top import BitExactTop, TopOutputs
 
@@ -81,6 +81,13 @@ class BitExactNode:
             self._by_index.setdefault(index, {})[sub] = entry
         self._rx = {p.cob_id: p for p in profile.rpdos}
         self._flag_order = [ins.flag for ins in top.program.instructions if ins.op == Opcode.CMP]
+        # per PDO, its entries' (value of no argument, bit mask, bytes): the objects a PDO maps
+        # are fixed, so is where each value comes from (:meth:`_value_of`)
+        self._packers = {pdo.number: tuple((self._value_of(entry), (1 << entry.bits) - 1, entry.size)
+                                           for entry in (profile.entry(i, s) for i, s in pdo.entries))
+                         for pdo in (*profile.tpdos, profile.event_tpdo)}
+        self._sync_tpdos = tuple((pdo, f"tpdo{pdo.number}_cob_id", f"tpdo{pdo.number}_transmission")
+                                 for pdo in profile.tpdos if pdo.synchronous)
         self.outbox: list = []
         self.cycle = 0
         self._reset()
@@ -160,7 +167,7 @@ class BitExactNode:
         return bits | int(bits != 0)
 
     def _flush_emcy(self) -> None:
-        if self.nmt == NmtState.STOPPED:
+        if self.nmt == NmtState.STOPPED or not any(self.pending.values()):
             return
         for name in EMCY_ORDER:
             if not self.pending[name]:
@@ -189,20 +196,22 @@ class BitExactNode:
         before = top.observer.flags
         out = top.update(current_codes, position_counts, velocity_codes, sensor_flags)
         risen = top.observer.flags & ~before
-        flags = before
-        for f in self._flag_order:
-            if risen >> f & 1 and not flags >> f & 1:
-                flags |= 1 << f
-                self._event(f, flags)
+        if risen:
+            flags = before
+            for f in self._flag_order:
+                if risen >> f & 1 and not flags >> f & 1:
+                    flags |= 1 << f
+                    self._event(f, flags)
         if self.cia402 == Cia402State.FAULT_REACTION_ACTIVE:
             self.cia402 = Cia402State.FAULT
-        n = self.profile.n_joints
         sample = top.sample["sensor_flags"]
-        for k in range(len(SENSOR_EMCY)):
-            mask = sum(((sample[j] >> k) & 1) << j for j in range(n))
-            if mask & ~self.reported[k]:
-                self.reported[k] |= mask
-                self.pending[f"sensor{k}"] = True
+        if any(sample):
+            n = self.profile.n_joints
+            for k in range(len(SENSOR_EMCY)):
+                mask = sum(((sample[j] >> k) & 1) << j for j in range(n))
+                if mask & ~self.reported[k]:
+                    self.reported[k] |= mask
+                    self.pending[f"sensor{k}"] = True
         self._flush_emcy()
         return out
 
@@ -257,9 +266,6 @@ class BitExactNode:
             self._reset()
 
     # ----------------------------------------------------------------- SYNC, PDOs
-    def _divider(self, pdo) -> int:
-        return self.store[f"tpdo{pdo.number}_transmission"]
-
     def _sync(self) -> None:
         self.sync_count = (self.sync_count + 1) & 0x7F
         rmap = self.profile.register_map
@@ -267,18 +273,26 @@ class BitExactNode:
             for j in range(self.profile.n_joints):
                 self.top.write(rmap["segment_target", j].address, self.store[f"csp_target{j}"] & 0xFFFFFFFF)
                 self.top.write(rmap["segment_duration", j].address, self.store["sync_period_updates"])
-        for pdo in self.profile.tpdos:
-            if not pdo.synchronous or self.store[f"tpdo{pdo.number}_cob_id"] & COB_ID_INVALID:
-                continue
-            if self.sync_count & (self._divider(pdo) - 1) == 0:
+        store, count = self.store, self.sync_count
+        for pdo, cob_key, divider_key in self._sync_tpdos:
+            if not store[cob_key] & COB_ID_INVALID and count & (store[divider_key] - 1) == 0:
                 self._send(pdo.cob_id, self._pdo_payload(pdo))
 
     def _pdo_payload(self, pdo) -> bytes:
-        out = b""
-        for index, sub in pdo.entries:
-            entry = self.profile.entry(index, sub)
-            out += entry.bytes_of(self._read(entry))
-        return out
+        """The PDO's mapped objects as :meth:`_read` gives them, packed as ``entry.bytes_of``."""
+        return b"".join((value() & mask).to_bytes(size, "little") for value, mask, size in self._packers[pdo.number])
+
+    def _value_of(self, entry):
+        """A function of no argument giving :meth:`_read`'s value of ``entry`` (low ``entry.bits``
+        bits: a register's code through the top's reader, as its bus word carries it)."""
+        if entry.where == CONSTANT:
+            value = entry.default
+            return lambda: value
+        if entry.where == REGISTER and entry.bits <= DATA_BITS:
+            # the bus word is the code's low 32 bits and ``code_of`` only sign-extends it back:
+            # the low ``entry.bits`` bits are the code's own
+            return self.top.code_reader(entry.address)
+        return lambda: self._read(entry)
 
     def _rpdo(self, pdo, data: bytes) -> None:
         if self.store[f"rpdo{pdo.number}_cob_id"] & COB_ID_INVALID or len(data) < pdo.dlc:

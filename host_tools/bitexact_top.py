@@ -72,6 +72,8 @@ class BitExactTop:
         self.cycles = 0
         self._readers: dict = {}            # address -> (register, its value's reader): the routes are static
         self._mask_cache = (None, (0, 0))   # (engine flags, their masks)
+        self._home_keys = [("home_offset", j) for j in range(n)]
+        self._cycles = program.cycles_per_update()
 
     # ----------------------------------------------------------------- bus
     def write(self, address: int, word: int) -> Status:
@@ -106,16 +108,32 @@ class BitExactTop:
 
     def read(self, address: int) -> tuple[Status, int]:
         """A bus read: ``(status, 32-bit word)``; a ``wo`` register reads 0."""
-        route = self._readers.get(address)
+        route = self._route(address)
         if route is None:
-            reg = self.map.at(address)
-            if reg is None:
-                return Status.BAD_ADDRESS, 0
-            route = self._readers[address] = (reg, self._reader(reg) if reg.readable else None)
+            return Status.BAD_ADDRESS, 0
         reg, reader = route
         if reader is None:
             return Status.OK, 0
         return Status.OK, reg.word_of(reader())
+
+    def code_reader(self, address: int):
+        """A function of no argument giving the present code of the register at ``address``
+        (what :meth:`read` carries in its word; 0 for a ``wo`` register): for a reader that
+        reads the same register again and again (the CAN node's PDOs)."""
+        route = self._route(address)
+        if route is None:
+            raise ValueError(f"address 0x{address:X}: no register there")
+        return route[1] or (lambda: 0)
+
+    def _route(self, address: int):
+        """(register, its value's reader or None if not readable), or None for no register."""
+        route = self._readers.get(address)
+        if route is None:
+            reg = self.map.at(address)
+            if reg is None:
+                return None
+            route = self._readers[address] = (reg, self._reader(reg) if reg.readable else None)
+        return route
 
     def _reader(self, reg):
         """A function of no argument giving ``reg``'s present code: where a register's value
@@ -168,17 +186,16 @@ class BitExactTop:
         """One update from a front-end sample: currents (CURRENT_A), encoder positions (counts,
         before the homing offset), velocities (VELOCITY_CPS), sensor flags (4-bit codes); the
         ``fault`` attribute is the fault input's level."""
-        n = self.n
-        homed = [POSITION_COUNTS.wrap(int(q) + self.held["home_offset", j]) for j, q in enumerate(position_counts)]
+        n, held, wrap = self.n, self.held, POSITION_COUNTS.wrap
+        homed = [wrap(int(q) + held[key]) for q, key in zip(position_counts, self._home_keys)]
         current, velocity = [int(c) for c in current_codes], [int(v) for v in velocity_codes]
         self.sample = {"position": homed, "velocity": velocity, "current": current,
-                       "sensor_flags": [int(f) for f in (sensor_flags if sensor_flags is not None else [0] * n)]}
+                       "sensor_flags": [int(f) for f in sensor_flags] if sensor_flags is not None else [0] * n}
         out = self.observer.update(current, homed, velocity)
         contact, collision = self._masks()
-        commands = self.control.update(homed, velocity, list(out.gravity_codes), list(out.residual_codes), contact,
-                                       collision, self.fault)
-        self.cycles = self.program.cycles_per_update()
-        return TopOutputs(current_command=tuple(commands), contact=contact, collision=collision,
-                          reaction=self.control.reaction, reaction_level=self.control.reaction_level,
-                          drive_enable=self.drive_enable, residual_codes=tuple(out.residual_codes),
-                          gravity_codes=tuple(out.gravity_codes))
+        control = self.control
+        commands = control.update(homed, velocity, out.gravity_codes, out.residual_codes, contact, collision, self.fault)
+        self.cycles = self._cycles
+        return TopOutputs(tuple(commands), contact, collision, control.reaction, control.reaction_level,
+                          control.drive_enable(contact, collision, self.fault), out.residual_codes,
+                          out.gravity_codes)

@@ -23,7 +23,8 @@ Time
   for byte.  The node's millisecond timers (heartbeat producer, consumer timeout) run in
   simulated time too: in lockstep a master must send its heartbeats per simulated time (every
   so many SYNCs), not per wall clock.
-- ``realtime``: update 0 runs at start (it loads the compiled kernels), then the clock starts:
+- ``realtime``: update 0 runs at start (it loads the compiled kernels; then what is loaded is
+  frozen out of the garbage collector's full collections, which over it take some 200 ms), then the clock starts:
   update k is due at wall time t0 + (k-1)·T_update; frames act when received (before the next
   update).  An update that starts later than ``late_threshold_s`` after its due time
   (default one SYNC period) puts the emulator "behind": a log line and an EMCY frame
@@ -47,6 +48,7 @@ millisecond timers have run that period at update 0, in both FPGAs.
 from __future__ import annotations
 
 import array
+import gc
 import logging
 import math
 import queue
@@ -376,11 +378,19 @@ class Emulator:
         cpu_start = time.process_time()
         if self.loop.k == 0 and not self._finished:
             self._update()                                # update 0, before the clock starts
+        # Everything allocated so far (the libraries, the models, the compiled kernels: some 10^5
+        # objects) out of the garbage collector's sight: a full collection over them takes
+        # some 200 ms here, which in real time is that long an update late.
+        gc.collect()
+        gc.freeze()
         self._wall_start = time.monotonic()
-        if self.settings.timing == "lockstep":
-            self._run_lockstep()
-        else:
-            self._run_realtime()
+        try:
+            if self.settings.timing == "lockstep":
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+        finally:
+            gc.unfreeze()                                 # collectable again (a caller that runs many)
         self._wall_s = time.monotonic() - self._wall_start
         self._process_cpu_s = time.process_time() - cpu_start
 

@@ -48,11 +48,14 @@ class FrontEndCodes:
         # 0 every update)
         self._velocity_code = functools.lru_cache(maxsize=4096)(
             lambda v: VELOCITY_CPS.to_int(v, saturate=True, what="velocity (counts/s)"))
+        # per joint, a pure function of the ADC code (at most 2^bits of them)
+        shift = ADC_CODE.frac_bits
+        self._current_code = [functools.lru_cache(maxsize=None)(
+            lambda code, offset=offset, gain=gain: adc_current(code << shift, offset, gain))
+            for offset, gain in self.calibration]
 
     def __call__(self, current_codes, velocity_rad_s) -> tuple[list[int], list[int]]:
-        shift = ADC_CODE.frac_bits
-        currents = [adc_current(int(code) << shift, offset, gain)
-                    for (offset, gain), code in zip(self.calibration, current_codes)]
+        currents = [convert(int(code)) for convert, code in zip(self._current_code, current_codes)]
         cps = self.counts_per_rad * np.asarray(velocity_rad_s, dtype=float)
         velocities = [self._velocity_code(v) for v in cps.tolist()]
         return currents, velocities
