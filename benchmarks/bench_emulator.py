@@ -3,16 +3,17 @@
 Run: ``python benchmarks/bench_emulator.py [--duration S] [--robots paper-2r ur5] [--lockstep] [--rt-priority N]
 [--protocol socketcand remote]`` (default 60 s each, the default protocol).
 
-Per robot: the loopback bus server (``--protocol``), ``jointguard emulate --realtime --duration S`` in its own
-process, and this process as the master: it waits for the boot-up, starts the node (NMT) and
-sends SYNC at the default SYNC period (object 0x3000 of the generated profile) with python-can's
+Per robot: the loopback bus server (``--protocol``; with ``--rt-priority`` the socketcand one at
+that SCHED_FIFO priority too), ``jointguard emulate --realtime --duration S`` in its own process,
+and this process as the master: it waits for the boot-up, starts the node (NMT) and sends SYNC
+at the default SYNC period (object 0x3000 of the generated profile) with python-can's
 ``send_periodic``, so that every SYNC's TPDOs go out.  Prints what the emulator reports: the
 real-time factor (simulated / wall seconds), the computing real-time factor (simulated seconds
 per wall second spent in updates, and per CPU second of the emulator's thread), the lateness of
 the updates against the wall clock (p50, p99, p99.9, max) and how often it fell behind (an
 update later than one SYNC period).  Before each run, the same count for the machine alone
-(:func:`machine_stalls`: a deadline loop at the update period doing nothing): the floor that no
-emulator on this machine can go under.
+(:func:`machine_stalls`: a deadline loop at the update period doing nothing, at the emulator's
+priority): the floor that no emulator on this machine can go under.
 
 ``--lockstep`` instead: ``emulate --lockstep``, the master sends each SYNC as soon as the node's
 last TPDO of the previous one arrived (as fast as the emulator and the bus allow) for
@@ -40,7 +41,11 @@ def run(robot: str, duration_s: float, protocol: str, priority: list) -> dict:
     sync_s = profile.sync_period_updates / profile.update_hz
     # the emulator's log to a file: a pipe read only at the end fills (64 KiB: some 400 "behind"
     # lines) and then blocks the emulator's writes, which made it fall ever further behind
-    with BusServer(0, protocol=protocol) as server, tempfile.TemporaryFile() as log:
+    # with --rt-priority the bus server runs SCHED_FIFO too, as the emulator's one peer on the
+    # path of every frame (socketcand only: python-can-remote's server has no such option)
+    server_priority = priority[1] if priority and protocol == "socketcand" else None
+    with BusServer(0, protocol=protocol, rt_priority=server_priority and int(server_priority)) as server, \
+            tempfile.TemporaryFile() as log:
         master = can.Bus(**server.config)
         emulator = subprocess.Popen([sys.executable, "-m", "jointguard", "emulate", "--robot", robot, "--realtime",
                                      "--duration", str(duration_s), *bus_arguments(server.config), *priority,
@@ -139,8 +144,12 @@ def main() -> None:
                   f"{s['process_cpu_real_time_factor']}x CPU of the process)", flush=True)
             continue
         profile = robot_device(robot).profile
+        if args.rt_priority is not None:      # the floor at the emulator's own priority
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
         floor = machine_stalls(args.duration, 1 / profile.update_hz, profile.sync_period_updates / profile.update_hz)
-        print(f"{robot}: the machine alone (a deadline loop at the update period, no work, {args.duration:.0f} s): "
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        print(f"{robot}: the machine alone (a deadline loop at the update period, no work, {args.duration:.0f} s, "
+              f"{'SCHED_FIFO ' + str(args.rt_priority) if args.rt_priority is not None else 'normal priority'}): "
               f"fell behind {floor['falls_behind']} times, lateness p99 {floor['p99_ms']} ms, p99.9 "
               f"{floor['p99.9_ms']} ms, max {floor['max_ms']} ms", flush=True)
         s = run(robot, args.duration, protocol, priority)

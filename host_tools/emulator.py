@@ -378,9 +378,10 @@ class Emulator:
         cpu_start = time.process_time()
         if self.loop.k == 0 and not self._finished:
             self._update()                                # update 0, before the clock starts
-        # Everything allocated so far (the libraries, the models, the compiled kernels: some 10^5
-        # objects) out of the garbage collector's sight: a full collection over them takes
-        # some 200 ms here, which in real time is that long an update late.
+        # Everything allocated so far (the libraries, the models, the compiled kernels that update
+        # 0 loaded: some 10^5 objects) out of the garbage collector's sight: a full collection
+        # over them takes some 200 ms here, which in real time is that long an update late.
+        # (Frozen before update 0, the kernels' objects stayed in: p99.9 lateness 218 ms.)
         gc.collect()
         gc.freeze()
         self._wall_start = time.monotonic()

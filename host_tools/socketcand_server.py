@@ -32,6 +32,7 @@ The protocol (socketcand's ASCII commands, the subset python-can's client uses)
 from __future__ import annotations
 
 import argparse
+import gc
 import re
 import selectors
 import signal
@@ -324,6 +325,8 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
     print(f"socketcand server: listening on 127.0.0.1:{server.port}", file=sys.stderr, flush=True)
+    gc.collect()
+    gc.freeze()             # the start-up's objects out of full collections: no relay pauses for them
     try:
         server.serve_forever()
     finally:

@@ -73,8 +73,6 @@ def cmd_emulate(args) -> int:
     emulator = Emulator(settings, config, frames_log=frames)
     with emulator:
         emulator.install_signal_handlers()
-        import gc
-        gc.freeze()            # the set-up's objects out of the collector's sight: no long pauses mid-run
         try:
             emulator.run()
         finally:
