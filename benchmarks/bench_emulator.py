@@ -13,7 +13,9 @@ per wall second spent in updates, and per CPU second of the emulator's thread), 
 the updates against the wall clock (p50, p99, p99.9, max) and how often it fell behind (an
 update later than one SYNC period).  Before each run, the same count for the machine alone
 (:func:`machine_stalls`: a deadline loop at the update period doing nothing, at the emulator's
-priority): the floor that no emulator on this machine can go under.
+priority): the floor that no emulator on this machine can go under; and :func:`clock_gaps`, a
+loop that never waits: its gaps longer than a SYNC period are time in which the machine did not
+run it at all.
 
 ``--lockstep`` instead: ``emulate --lockstep``, the master sends each SYNC as soon as the node's
 last TPDO of the previous one arrived (as fast as the emulator and the bus allow) for
@@ -97,6 +99,23 @@ def machine_stalls(duration_s: float, period_s: float, threshold_s: float) -> di
             "p99.9_ms": round(lateness[int(n * 0.999)] * 1e3, 3), "max_ms": round(lateness[-1] * 1e3, 3)}
 
 
+def clock_gaps(duration_s: float, threshold_s: float, burst_s: float = 0.5) -> dict:
+    """Gaps in a loop that only reads the clock (bursts of ``burst_s`` spinning, as long idle in
+    between, so that a SCHED_FIFO caller stays inside the kernel's RT budget of 95 % per
+    second): a gap longer than ``threshold_s`` is time in which this thread did not run although
+    it never waited; at SCHED_FIFO nothing of the machine's own (but interrupts) preempts it."""
+    gaps, spun = [], 0.0
+    while spun < duration_s:
+        start = last = time.monotonic()
+        while (now := time.monotonic()) - start < burst_s:
+            if now - last > threshold_s:
+                gaps.append(now - last)
+            last = now
+        spun += now - start
+        time.sleep(burst_s)
+    return {"spun_s": round(spun, 1), "gaps": len(gaps), "max_ms": round(max(gaps, default=0.0) * 1e3, 3)}
+
+
 def run_lockstep(robot: str, duration_s: float, protocol: str) -> dict:
     profile = robot_device(robot).profile
     last = [t for t in profile.tpdos if t.synchronous][-1].cob_id
@@ -146,12 +165,15 @@ def main() -> None:
         profile = robot_device(robot).profile
         if args.rt_priority is not None:      # the floor at the emulator's own priority
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
-        floor = machine_stalls(args.duration, 1 / profile.update_hz, profile.sync_period_updates / profile.update_hz)
+        threshold = profile.sync_period_updates / profile.update_hz
+        floor = machine_stalls(args.duration, 1 / profile.update_hz, threshold)
+        gaps = clock_gaps(args.duration / 2, threshold)
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         print(f"{robot}: the machine alone (a deadline loop at the update period, no work, {args.duration:.0f} s, "
               f"{'SCHED_FIFO ' + str(args.rt_priority) if args.rt_priority is not None else 'normal priority'}): "
               f"fell behind {floor['falls_behind']} times, lateness p99 {floor['p99_ms']} ms, p99.9 "
-              f"{floor['p99.9_ms']} ms, max {floor['max_ms']} ms", flush=True)
+              f"{floor['p99.9_ms']} ms, max {floor['max_ms']} ms; a loop spinning on the clock for {gaps['spun_s']} s: "
+              f"{gaps['gaps']} gaps longer than {threshold * 1e3:g} ms (max {gaps['max_ms']} ms)", flush=True)
         s = run(robot, args.duration, protocol, priority)
         late = s.get("lateness_ms", {})
         print(f"{robot} ({protocol}, {' '.join(priority) or 'normal priority'}, load average {load:.2f} at start, {os.getloadavg()[0]:.2f} at end): {s['duration_s']:.0f} s at SYNC {s['sync_hz']:.0f} Hz ({s['syncs']} SYNCs, {s['frames_out']} "
