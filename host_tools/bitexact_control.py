@@ -242,26 +242,28 @@ class BitExactJointControl:
         elif self._resume:
             self.reaction, self.reaction_level, abort, self._resume = REACTION_NONE, 0, True, False
         sp_pos, sp_vel = self.trajectory.step(abort, position)
-        tmax = TORQUE_NM.max_int
+        tmax, elim = TORQUE_NM.max_int, POSITION_ERROR_LIMIT
+        reaction, kp, kd, kr = self.reaction, self.kp, self.kd, self.kr
+        residual_shift, gravity_frac = 16 + cfg.residual_frac - 20, cfg.gravity_frac
         out = []
         for j in range(n):
-            e = max(-POSITION_ERROR_LIMIT, min(POSITION_ERROR_LIMIT, sp_pos[j] - (int(position[j]) << 16)))
-            de = sp_vel[j] - int(velocity[j])
-            tau_p = _rnd(self.kp[j] * e, 24) + _rnd(self.kd[j] * de, 20)
-            tau_r = _rnd(self.kr[j] * int(residual[j]), 16 + cfg.residual_frac - 20)
-            g = align(int(gravity[j]), cfg.gravity_frac, 20)
-            if self.reaction == REACTION_ZERO_G:
+            # only the term the reaction uses is formed (the others have no effect)
+            g = align(int(gravity[j]), gravity_frac, 20)
+            if reaction == REACTION_ZERO_G:
                 total = g
-            elif self.reaction == REACTION_REFLEX:
-                total = g + tau_r
-            elif self.reaction == REACTION_CUT_TORQUE:
+            elif reaction == REACTION_REFLEX:
+                total = g + _rnd(kr[j] * int(residual[j]), residual_shift)
+            elif reaction == REACTION_CUT_TORQUE:
                 total = 0
             else:
-                total = g + tau_p
-            tau = max(-tmax, min(tmax, total))
-            amps = _rnd(tau * cfg.inv_kt[j], 37)
+                e = sp_pos[j] - (int(position[j]) << 16)
+                e = -elim if e < -elim else (elim if e > elim else e)
+                # _rnd(Kp·e, 24) + _rnd(Kd·ė, 20), written out
+                total = g + (((kp[j] * e >> 23) + 1) >> 1) + (((kd[j] * (sp_vel[j] - int(velocity[j])) >> 19) + 1) >> 1)
+            tau = -tmax if total < -tmax else (tmax if total > tmax else total)
+            amps = ((tau * cfg.inv_kt[j] >> 36) + 1) >> 1                  # _rnd(τ·inv_kt, 37)
             lim = cfg.current_limit[j]
-            out.append(max(-lim, min(lim, amps)))
+            out.append(-lim if amps < -lim else (lim if amps > lim else amps))
         self.current_command = out
         self.updates += 1
         return out
