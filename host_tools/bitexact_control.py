@@ -31,6 +31,7 @@ from jointguard.hdl.trajectory import (ACCEL_PEAK_Q16, REFUSE_ACCELERATION, REFU
 __all__ = ["BitExactTrajectory", "BitExactJointControl"]
 
 _FRAC = 32
+_HALF = _FRAC - 1                # _rnd(x, _FRAC)'s first shift
 _ONE = 1 << _FRAC
 
 
@@ -118,14 +119,15 @@ class BitExactTrajectory:
             elif st.active:
                 st.k += 1
                 s = st.k * st.inv
-                s3 = _rnd(_rnd(s * s, _FRAC) * s, _FRAC)
-                h = _rnd((6 * s - 15 * _ONE) * s, _FRAC) + 10 * _ONE
-                blend = _rnd(h * s3, _FRAC)
-                u = _rnd(s * (_ONE - s), _FRAC)
-                sq = _rnd(u * u, _FRAC)
+                # _rnd(x, _FRAC) = ((x >> _HALF) + 1) >> 1, written out (the hot path of a move)
+                s3 = ((((((s * s >> _HALF) + 1) >> 1) * s) >> _HALF) + 1) >> 1
+                h = ((((6 * s - 15 * _ONE) * s >> _HALF) + 1) >> 1) + 10 * _ONE
+                blend = ((h * s3 >> _HALF) + 1) >> 1
+                u = ((s * (_ONE - s) >> _HALF) + 1) >> 1
+                sq = ((u * u >> _HALF) + 1) >> 1
                 vel = (sq << 5) - (sq << 1)
-                self.position[j] = (st.start << 16) + _rnd(st.delta * blend, 16)
-                self.velocity[j] = _rnd(st.rate * vel, _FRAC)
+                self.position[j] = (st.start << 16) + (((st.delta * blend >> 15) + 1) >> 1)
+                self.velocity[j] = ((st.rate * vel >> _HALF) + 1) >> 1
             else:
                 self.position[j], self.velocity[j] = st.hold << 16, 0
         return list(self.position), list(self.velocity)
