@@ -4,10 +4,13 @@ Owns two executable readings of an :class:`~jointguard.host_tools.compiler.Obser
 
 * :class:`BitExactObserver` performs exactly the integer operations of the gateware
   (``hdl.observer_engine``): same program, same rounding, same register-write checks, same
-  latching.  Its hot path is Python source generated from the program (one line per
-  instruction, constants inlined), so a 6-DOF arm runs well above 1 kHz real time;
-  :meth:`BitExactObserver.update_checked` interprets the program instead and checks every
-  written value against the format the compiler gave it (the overflow test).
+  latching.  Its hot path is a step generated from the program (one line per instruction,
+  constants inlined): Python source (:func:`_generate`, the reference), and, where a C++
+  compiler is found (``host_tools.cxxrtl.find_compiler``), the same program as C compiled once
+  per machine (``host_tools.observer_kernel``, about 10x faster), with the same results bit for
+  bit; ``JOINTGUARD_NO_JIT=1`` (as for ``sim.kernels``) or ``compiled=False`` keeps the Python
+  step.  :meth:`BitExactObserver.update_checked` interprets the program instead and checks
+  every written value against the format the compiler gave it (the overflow test).
 * :class:`ProgramFloatObserver` evaluates the compiler's update equations (the module docstring
   of ``host_tools.compiler``; the counts form of ``sim.observer``, friction model, stick branch
   and motion-dependent thresholds included) in floating point with exact sin/cos, e^{−y} and
@@ -28,6 +31,8 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -159,18 +164,53 @@ def _generate(program: ObserverProgram):
     return namespace["step"], "\n".join(lines)
 
 
+#: Updates a :class:`BitExactObserver` runs with the Python step before it builds the compiled
+#: one when the kernel cache does not hold it (``compiled=None``): the UR5's kernel takes about
+#: 3 s of compiler CPU, which 10,000 updates of the Python step (at 30–110 us) repay in part;
+#: test-length runs never build.
+COMPILE_AFTER_UPDATES = 10_000
+
+
+def _compiled_step_wanted() -> bool:
+    """False when ``JOINTGUARD_NO_JIT`` is set (not empty, not 0): the Python step everywhere."""
+    return os.environ.get("JOINTGUARD_NO_JIT", "") in ("", "0")
+
+
+def _codes_property(attribute: str, doc: str) -> property:
+    """A list-like attribute that stays the same object: assigning it copies the codes in
+    (the compiled step works on its buffer in place)."""
+    def assign(self, codes) -> None:
+        getattr(self, attribute)[:] = codes
+    return property(lambda self: getattr(self, attribute), assign, doc=doc)
+
+
 class BitExactObserver:
     """The engine's integer model (module docstring).
 
     Parameters
     ----------
     program : ObserverProgram
+    compiled : the step to run.  True: the compiled C step, built now if the cache does not
+        hold it (raises ``observer_kernel.KernelUnavailable`` if it cannot be).  False: the
+        Python step.  None (default): the C step where a compiler is found and
+        ``JOINTGUARD_NO_JIT`` is not set — at once if the kernel cache holds it, else the Python
+        step for the first :data:`COMPILE_AFTER_UPDATES` updates and the C step after it has
+        been built (a short run never waits for a compiler; a build that fails warns and keeps
+        the Python step).  The results are the same in every case.
+
+    Attributes
+    ----------
+    registers, params : the register file and the run-time parameters, integer codes by
+        address (lists, or the compiled step's buffer read and written as a list of ints).
+    kernel : the ``observer_kernel.ObserverKernel`` in use, or None (the Python step).  Read
+        ``registers`` and ``params`` through the observer: when the compiled step takes over,
+        they become its buffer (the values carried over).
 
     The run-time registers start at the program's initial values; the state reads as zero
     in the first update (as after the engine's reset).
     """
 
-    def __init__(self, program: ObserverProgram):
+    def __init__(self, program: ObserverProgram, compiled: bool | None = None):
         self.program = program
         self.n = program.n_dof
         self._step, self.source = _generate(program)
@@ -178,8 +218,10 @@ class BitExactObserver:
         # a pure function of the phase code: kept for the phases seen last (a joint at rest
         # repeats its phase every update)
         self._sincos = functools.lru_cache(maxsize=4096)(lambda phase: cordic_sincos(phase, cordic))
-        self.registers = list(program.register_init)
-        self.params = program.initial_params()
+        self._registers, self._params = list(program.register_init), program.initial_params()
+        self.kernel = None
+        #: update count at which the Python step builds the compiled one (None: never)
+        self._build_at = None
         self.flags = 0
         self.fresh = True
         self.residual_codes = [0] * self.n
@@ -191,6 +233,37 @@ class BitExactObserver:
         self._input_ranges = tuple((what, fmt, fmt.min_int, fmt.max_int) for what, fmt in
                                    (("current", CURRENT_A), ("position", POSITION_COUNTS), ("velocity", VELOCITY_CPS)))
         self._flag_tuples: dict = {}
+        self._lsb = (program.residual_format.lsb,
+                     program.gravity_format.lsb if program.gravity_format is not None else 0.0)
+        if compiled or (compiled is None and _compiled_step_wanted()):
+            self._take_kernel(build=bool(compiled), strict=bool(compiled))
+
+    def _take_kernel(self, build: bool, strict: bool) -> None:
+        """Switch to the compiled step (from the cache, or built if ``build``), carrying the
+        register file and the parameters over; ``strict``: raise when it cannot be had."""
+        from .observer_kernel import KernelNotBuilt, KernelUnavailable, ObserverKernel
+        self._build_at = None
+        try:
+            kernel = ObserverKernel(self.program, self._sincos, build=build)
+        except KernelNotBuilt:
+            self._build_at = self.updates + COMPILE_AFTER_UPDATES
+            return
+        except KernelUnavailable:
+            if strict:
+                raise
+            return
+        except (OSError, RuntimeError) as error:
+            if strict:
+                raise
+            warnings.warn(f"compiled observer step unavailable, running the Python step: {error}", RuntimeWarning,
+                          stacklevel=3)
+            return
+        kernel.registers[:] = self._registers
+        kernel.params[:] = self._params
+        self.kernel, self._registers, self._params = kernel, kernel.registers, kernel.params
+
+    registers = _codes_property("_registers", "The register file's codes by address (assigning copies in).")
+    params = _codes_property("_params", "The run-time parameters' codes by address (assigning copies in).")
 
     # ----------------------------------------------------------------- control
     def restart(self) -> None:
@@ -242,8 +315,17 @@ class BitExactObserver:
     def update(self, current_codes, position_counts, velocity_codes) -> ObserverOutputs:
         """One update from input codes: currents (CURRENT_A), positions (counts), velocities
         (VELOCITY_CPS)."""
+        if self.kernel is not None:
+            result = self.kernel.run(current_codes, position_counts, velocity_codes, self.fresh)
+            if result is not None:
+                return self._commit(*result)
+            # not int codes in range, or a value beyond int64: the reference step decides
+        elif self._build_at is not None and self.updates >= self._build_at:
+            self._take_kernel(build=True, strict=False)
+            if self.kernel is not None:
+                return self.update(current_codes, position_counts, velocity_codes)
         inputs = self._inputs(current_codes, position_counts, velocity_codes)
-        out, now = self._step(self.registers, self.params, inputs, self.fresh, self._sincos)
+        out, now = self._step(self._registers, self._params, inputs, self.fresh, self._sincos)
         return self._commit(out, now)
 
     def update_physical(self, current_a, position_counts, velocity_counts_s) -> ObserverOutputs:
@@ -256,19 +338,15 @@ class BitExactObserver:
         self.fresh = False
         self.flags |= now
         n = self.n
-        self.residual_codes = list(out[:n])
-        self.gravity_codes = list(out[n:2 * n])
+        residual, gravity = tuple(out[:n]), tuple(out[n:2 * n])
+        self.residual_codes, self.gravity_codes = list(residual), list(gravity)
         self.updates += 1
-        lsb = self.program.residual_format.lsb
-        g_lsb = self.program.gravity_format.lsb if self.program.gravity_format is not None else 0.0
-        out = out[:n]
-        contact_now, collision_now, _ = self._flag_bits(now)
-        contact, collision, torque_enable = self._flag_bits(self.flags)
-        return ObserverOutputs(
-            residual_codes=tuple(out), residual_nm=tuple(c * lsb for c in out),
-            contact_now=contact_now, collision_now=collision_now, contact=contact, collision=collision,
-            torque_enable=torque_enable,
-            gravity_codes=tuple(self.gravity_codes), gravity_nm=tuple(c * g_lsb for c in self.gravity_codes))
+        lsb, g_lsb = self._lsb
+        cached = self._flag_tuples
+        contact_now, collision_now, _ = cached.get(now) or self._flag_bits(now)
+        contact, collision, torque_enable = cached.get(self.flags) or self._flag_bits(self.flags)
+        return ObserverOutputs(residual, tuple([c * lsb for c in residual]), contact_now, collision_now, contact,
+                               collision, torque_enable, gravity, tuple([c * g_lsb for c in gravity]))
 
     def _flag_bits(self, flags: int) -> tuple:
         """(contact bits, collision bits, no collision bit) of a flag word (bit 2i contact, 2i + 1

@@ -1,0 +1,249 @@
+"""Tests of host_tools/observer_kernel.py: the compiled observer step equals the generated Python
+step bit for bit (outputs, flags, state, parameters) over thousands of updates of both robots,
+with extreme input codes, restarts, parameter writes and state pokes; the buffer reads and
+writes as lists; refusals fall back to the Python step; the cache and the switches."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from jointguard.hdl.qformat import CURRENT_A, POSITION_COUNTS, VELOCITY_CPS, FixedPointRangeError
+from jointguard.host_tools import bitexact, observer_kernel
+from jointguard.host_tools.bitexact import BitExactObserver
+from jointguard.host_tools.compiler import compile_observer
+from jointguard.host_tools.cxxrtl import CompilerNotFound, find_compiler
+from jointguard.host_tools.observer_kernel import Int64Registers, KernelUnavailable, ObserverKernel, c_source
+from jointguard.sim.dynamics import Dynamics
+from jointguard.sim.robot import load_robot
+from configs import config_for
+
+try:
+    find_compiler()
+except CompilerNotFound as error:
+    pytest.skip(f"no C++ compiler: {error}", allow_module_level=True)
+
+PERIOD = 1e-3
+FORMATS = (CURRENT_A, POSITION_COUNTS, VELOCITY_CPS)
+#: (robot, integration, friction kind, rest rule, friction compensation, motion thresholds)
+VARIANTS = [("paper-2r", "exact", "paper", "model", "integrand", False),
+            ("paper-2r", "euler", "stribeck", "stiction", "integrand", False),
+            ("paper-2r", "exact", "sigmoid", "model", "comparison", True),
+            ("ur5", "exact", "stribeck", "stiction", "integrand", False),
+            ("ur5", "euler", "sigmoid", "model", "integrand", True)]
+
+_programs: dict = {}
+
+
+def program_for(name, integration="exact", kind="paper", rest="model", compensation="integrand", motion=False):
+    key = (name, integration, kind, rest, compensation, motion)
+    if key not in _programs:
+        robot = load_robot(name)
+        config = config_for(robot, PERIOD, integration=integration, friction_kind=kind, rest_friction=rest,
+                            friction_compensation=compensation)
+        if motion:
+            n = robot.n_dof
+            config = config.with_motion_thresholds(
+                np.column_stack([config.contact_threshold_nm, [0.5] * n, [0.05] * n]),
+                np.column_stack([config.collision_threshold_nm, [1.0] * n, [0.1] * n]))
+        _programs[key] = compile_observer(robot, config, dynamics=Dynamics(robot))
+    return _programs[key]
+
+
+def random_codes(rng, n):
+    """Input codes over each format's whole range, a fifth of them at its ends or zero."""
+    codes = []
+    for fmt in FORMATS:
+        values = rng.integers(fmt.min_int, fmt.max_int + 1, n)
+        pick = rng.random(n)
+        values[pick < 0.2] = rng.choice([fmt.min_int, fmt.max_int, 0, -1, 1], n)[pick < 0.2]
+        codes.append([int(v) for v in values])
+    return codes
+
+
+def state_addresses(program):
+    return program.state_registers["residual"] + program.state_registers["momentum_prev"]
+
+
+@pytest.mark.parametrize("variant", VARIANTS, ids=["-".join(map(str, v)) for v in VARIANTS])
+def test_compiled_step_equals_python_step(variant):
+    program = program_for(*variant)
+    fast, reference = BitExactObserver(program, compiled=True), BitExactObserver(program, compiled=False)
+    assert fast.kernel is not None and reference.kernel is None
+    rng = np.random.default_rng(11)
+    n = program.n_dof
+    updates = 3000 if n <= 2 else 1500
+    flags_seen = 0
+    for k in range(updates):
+        roll = rng.random()
+        if roll < 0.01:
+            fast.restart()
+            reference.restart()
+        elif roll < 0.05:                      # a run-time register anywhere in (or just out of) its range
+            spec = program.params[int(rng.integers(len(program.params)))]
+            code = int(rng.choice([spec.min_code, spec.max_code, spec.max_code + 1, spec.min_code - 1,
+                                   rng.integers(spec.min_code, spec.max_code + 1)]))
+            assert fast.write_register(spec.address, code) == reference.write_register(spec.address, code)
+        elif roll < 0.06:
+            fast.clear()
+            reference.clear()
+        codes = random_codes(rng, n)
+        got, expected = fast.update(*codes), reference.update(*codes)
+        assert got == expected, (k, codes)
+        assert fast.flags == reference.flags and fast.params == reference.params
+        flags_seen |= fast.flags
+    assert fast.registers == reference.registers and fast.updates == reference.updates == updates
+    assert fast.kernel.refused == 0          # every update ran in C
+    assert flags_seen                        # the comparisons were exercised both ways
+
+
+@pytest.mark.parametrize("name", ["paper-2r", "ur5"])
+def test_state_pokes_and_checked_updates(name):
+    """The state registers written directly between updates (at the ends of their words), and
+    update_checked mixed with update on one model: the two steps agree."""
+    program = program_for(name, kind="stribeck", rest="stiction")
+    fast, reference = BitExactObserver(program, compiled=True), BitExactObserver(program, compiled=False)
+    rng = np.random.default_rng(5)
+    n = program.n_dof
+    state = state_addresses(program)
+    limit = 1 << (program.word_width - 1)
+    for k in range(400):
+        if k % 7 == 3:
+            address = int(rng.choice(state))
+            code = int(rng.choice([limit - 1, -limit, 0, int(rng.integers(-limit, limit))]))
+            fast.registers[address] = reference.registers[address] = code
+        codes = random_codes(rng, n)
+        if k % 11 == 5:
+            # in-format state: the checked interpreter must not raise; both fill the whole file
+            fast.restart()
+            reference.restart()
+            got, expected = fast.update_checked(*codes), reference.update_checked(*codes)
+        else:
+            got, expected = fast.update(*codes), reference.update(*codes)
+        assert got == expected, k
+        assert fast.registers == reference.registers
+    assert fast.kernel.refused < 400
+
+
+def test_refused_update_runs_the_python_step():
+    """A value beyond int64 (a state code no format allows) makes the kernel change nothing and
+    the Python step run that update: the same results as unbounded integers."""
+    program = program_for("paper-2r")
+    fast, reference = BitExactObserver(program, compiled=True), BitExactObserver(program, compiled=False)
+    codes = [[100, -100], [5000, -5000], [2000, -3000]]
+    fast.update(*codes)
+    reference.update(*codes)
+    address = program.state_registers["residual"][0]
+    for extreme in (-(1 << 63), (1 << 63) - 1):         # d − r leaves int64 one way or the other
+        fast.registers[address] = reference.registers[address] = extreme
+        assert fast.update(*codes) == reference.update(*codes)   # a refused update ran in Python from the same state
+        assert fast.registers == reference.registers
+    assert fast.kernel.refused == 1
+
+
+def test_bad_inputs_are_refused_like_the_python_step():
+    program = program_for("ur5")
+    fast, reference = BitExactObserver(program, compiled=True), BitExactObserver(program, compiled=False)
+    n = program.n_dof
+    good = [[0] * n, [0] * n, [0] * n]
+    for which, fmt in enumerate(FORMATS):
+        for code in (fmt.max_int + 1, fmt.min_int - 1, 1 << 64, -(1 << 70)):
+            bad = [list(c) for c in good]
+            bad[which][n - 1] = code
+            for model in (fast, reference):
+                with pytest.raises(FixedPointRangeError, match=str(code)):
+                    model.update(*bad)
+    with pytest.raises(ValueError, match="expected 6"):
+        fast.update([0] * (n - 1), [0] * n, [0] * n)
+    assert fast.updates == 0 and fast.registers == reference.registers
+    # numpy integers and floats are taken as int() takes them
+    rng = np.random.default_rng(2)
+    for _ in range(50):
+        codes = random_codes(rng, n)
+        as_array = [np.array(c, dtype=np.int64) for c in codes]
+        as_float = [[c + 0.75 if c >= 0 else c - 0.25 for c in codes[0]], codes[1], codes[2]]
+        truncated = [[int(c) for c in as_float[0]], codes[1], codes[2]]
+        assert fast.update(*as_array) == reference.update(*codes)
+        assert fast.update(*as_float) == reference.update(*truncated)
+    assert fast.kernel.refused == 3 * 4 + 1       # the bad codes and the short list only
+
+
+def test_registers_behave_as_lists():
+    program = program_for("paper-2r")
+    model = BitExactObserver(program, compiled=True)
+    assert isinstance(model.params, Int64Registers)
+    assert model.params == program.initial_params() and list(model.registers) == list(program.register_init)
+    assert program.initial_params() == model.params and tuple(model.params) == tuple(program.initial_params())
+    assert len(model.params) == len(program.params) and model.params[:2] == program.initial_params()[:2]
+    model.params[3] = -7
+    assert model.params[3] == -7 and model.kernel.buffer[model.kernel.layout.params + 3] == -7
+    with pytest.raises(OverflowError, match="int64"):
+        model.registers[0] = 1 << 63
+    with pytest.raises(ValueError, match="resize"):
+        model.params[0:2] = [1]
+    model.params = program.initial_params()
+    assert model.params == program.initial_params() and model.params != [0] * len(program.params)
+    with pytest.raises(ValueError, match="resize"):
+        model.params = [0]
+
+
+def test_switches_and_unavailable_programs(monkeypatch):
+    program = program_for("paper-2r")
+    assert BitExactObserver(program).kernel is not None
+    monkeypatch.setenv("JOINTGUARD_NO_JIT", "1")
+    assert BitExactObserver(program).kernel is None
+    assert BitExactObserver(program, compiled=True).kernel is not None
+    monkeypatch.delenv("JOINTGUARD_NO_JIT")
+    wide = dataclasses.replace(program, alu_width=127)
+    with pytest.raises(KernelUnavailable, match="ALU 127 bits"):
+        c_source(wide)
+    assert BitExactObserver(wide).kernel is None
+    with pytest.raises(KernelUnavailable):
+        BitExactObserver(wide, compiled=True)
+    monkeypatch.setenv("CXX", "no-such-compiler-jg")
+    observer_kernel._libraries.clear()
+    assert BitExactObserver(program).kernel is None
+    with pytest.raises(KernelUnavailable, match="no-such-compiler-jg"):
+        ObserverKernel(program, None)
+
+
+def test_kernel_cache(tmp_path, monkeypatch):
+    """Compiled once: a new process (an empty in-memory table) loads the file; another program
+    has another file."""
+    monkeypatch.setenv("JOINTGUARD_CACHE_DIR", str(tmp_path))
+    observer_kernel._libraries.clear()
+    program = program_for("paper-2r")
+    first = ObserverKernel(program, None)
+    assert first.build_s > 0 and first.library_path.parent == tmp_path
+    observer_kernel._libraries.clear()
+    second = ObserverKernel(program, None)
+    assert second.build_s == 0 and second.library_path == first.library_path
+    other = ObserverKernel(program_for("paper-2r", integration="euler", kind="stribeck", rest="stiction"), None)
+    assert other.library_path != first.library_path
+    assert sorted(p.suffix for p in tmp_path.iterdir()) == [".cc", ".cc", ".so", ".so"]
+    observer_kernel._libraries.clear()
+
+
+def test_default_builds_after_a_while_and_carries_the_state_over(tmp_path, monkeypatch):
+    """``compiled=None`` with an empty cache: the Python step first, the compiled step from
+    update COMPILE_AFTER_UPDATES on, with the parameters written before and the state; the
+    next observer finds the kernel in the cache at once."""
+    monkeypatch.setenv("JOINTGUARD_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(bitexact, "COMPILE_AFTER_UPDATES", 40)
+    observer_kernel._libraries.clear()
+    program = program_for("paper-2r", integration="euler", kind="stribeck", rest="stiction")
+    auto, reference = BitExactObserver(program), BitExactObserver(program, compiled=False)
+    assert auto.kernel is None and not list(tmp_path.iterdir())
+    spec = program.param("collision_threshold_nm", 1)
+    rng = np.random.default_rng(8)
+    for k in range(100):
+        if k == 20:
+            assert auto.write_register(spec.address, spec.min_code) and reference.write_register(spec.address,
+                                                                                                  spec.min_code)
+        codes = random_codes(rng, program.n_dof)
+        assert auto.update(*codes) == reference.update(*codes), k
+        assert (auto.kernel is not None) == (k >= 40), k
+    assert auto.params == reference.params and auto.registers == reference.registers and auto.flags
+    assert auto.kernel.refused == 0 and auto.kernel.build_s > 0
+    assert BitExactObserver(program).kernel is not None
+    observer_kernel._libraries.clear()
