@@ -32,6 +32,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import threading
 import warnings
 from dataclasses import dataclass
 
@@ -164,11 +165,11 @@ def _generate(program: ObserverProgram):
     return namespace["step"], "\n".join(lines)
 
 
-#: Updates a :class:`BitExactObserver` runs with the Python step before it builds the compiled
-#: one when the kernel cache does not hold it (``compiled=None``): the UR5's kernel takes about
-#: 3 s of compiler CPU, which 10,000 updates of the Python step (at 30–110 us) repay in part;
-#: test-length runs never build.
-COMPILE_AFTER_UPDATES = 10_000
+#: Updates a :class:`BitExactObserver` runs with the Python step before it starts building the
+#: compiled one when the kernel cache does not hold it (``compiled=None``): the UR5's kernel
+#: takes about 3 s of compiler CPU, which a run of test length (hundreds to a few thousand
+#: updates) would not repay; a run of 5 s at 1 kHz and more builds it once per machine.
+COMPILE_AFTER_UPDATES = 5_000
 
 
 def _compiled_step_wanted() -> bool:
@@ -194,9 +195,11 @@ class BitExactObserver:
         hold it (raises ``observer_kernel.KernelUnavailable`` if it cannot be).  False: the
         Python step.  None (default): the C step where a compiler is found and
         ``JOINTGUARD_NO_JIT`` is not set — at once if the kernel cache holds it, else the Python
-        step for the first :data:`COMPILE_AFTER_UPDATES` updates and the C step after it has
-        been built (a short run never waits for a compiler; a build that fails warns and keeps
-        the Python step).  The results are the same in every case.
+        step until it has been built: the build starts after :data:`COMPILE_AFTER_UPDATES`
+        updates, in a thread (the compiler is a subprocess: updates go on meanwhile), and the
+        C step takes over at the first update after it is done (a short run never starts a
+        compiler, a long one never waits for it; a build that fails warns and keeps the Python
+        step).  The results are the same in every case.
 
     Attributes
     ----------
@@ -222,6 +225,7 @@ class BitExactObserver:
         self.kernel = None
         #: update count at which the Python step builds the compiled one (None: never)
         self._build_at = None
+        self._builder = None          # (thread, its result) while a build runs
         self.flags = 0
         self.fresh = True
         self.residual_codes = [0] * self.n
@@ -241,26 +245,71 @@ class BitExactObserver:
     def _take_kernel(self, build: bool, strict: bool) -> None:
         """Switch to the compiled step (from the cache, or built if ``build``), carrying the
         register file and the parameters over; ``strict``: raise when it cannot be had."""
-        from .observer_kernel import KernelNotBuilt, KernelUnavailable, ObserverKernel
+        from .observer_kernel import KernelNotBuilt, ObserverKernel
         self._build_at = None
         try:
             kernel = ObserverKernel(self.program, self._sincos, build=build)
         except KernelNotBuilt:
             self._build_at = self.updates + COMPILE_AFTER_UPDATES
             return
-        except KernelUnavailable:
+        except (OSError, RuntimeError) as error:      # KernelUnavailable among them
             if strict:
                 raise
+            self._kernel_failed(error)
             return
-        except (OSError, RuntimeError) as error:
-            if strict:
-                raise
-            warnings.warn(f"compiled observer step unavailable, running the Python step: {error}", RuntimeWarning,
-                          stacklevel=3)
-            return
+        self._adopt(kernel)
+
+    def _adopt(self, kernel) -> None:
         kernel.registers[:] = self._registers
         kernel.params[:] = self._params
         self.kernel, self._registers, self._params = kernel, kernel.registers, kernel.params
+
+    @staticmethod
+    def _kernel_failed(error: Exception) -> None:
+        """No compiled step: silently where none can be had here (no compiler, a program too
+        wide), with a warning where a build failed."""
+        from .observer_kernel import KernelUnavailable
+        if not isinstance(error, KernelUnavailable):
+            warnings.warn(f"compiled observer step unavailable, running the Python step: {error}", RuntimeWarning,
+                          stacklevel=4)
+
+    def _advance_build(self) -> None:
+        """Start the background build when it is due; adopt its kernel once it is done."""
+        if self._builder is None:
+            if self.updates < self._build_at:
+                return
+            from .observer_kernel import ObserverKernel
+            self._build_at = None
+            result: dict = {}
+
+            def build() -> None:
+                try:
+                    result["kernel"] = ObserverKernel(self.program, self._sincos, build=True)
+                except Exception as error:  # noqa: BLE001 - reported by the updating thread
+                    result["error"] = error
+            thread = threading.Thread(target=build, name=f"observer kernel {self.program.robot_name}", daemon=True)
+            self._builder = (thread, result)
+            thread.start()
+            return
+        thread, result = self._builder
+        if thread.is_alive():
+            return
+        self._builder = None
+        if "kernel" in result:
+            self._adopt(result["kernel"])
+        else:
+            self._kernel_failed(result["error"])
+
+    def compile(self) -> bool:
+        """Use the compiled step from now on, building it now if needed (waits for a build that
+        runs); False where it cannot be had (then the Python step stays, with a warning if a
+        build failed)."""
+        if self.kernel is None and self._builder is not None:
+            self._builder[0].join()
+            self._advance_build()
+        if self.kernel is None:
+            self._take_kernel(build=True, strict=False)
+        return self.kernel is not None
 
     registers = _codes_property("_registers", "The register file's codes by address (assigning copies in).")
     params = _codes_property("_params", "The run-time parameters' codes by address (assigning copies in).")
@@ -320,8 +369,8 @@ class BitExactObserver:
             if result is not None:
                 return self._commit(*result)
             # not int codes in range, or a value beyond int64: the reference step decides
-        elif self._build_at is not None and self.updates >= self._build_at:
-            self._take_kernel(build=True, strict=False)
+        elif self._build_at is not None or self._builder is not None:
+            self._advance_build()
             if self.kernel is not None:
                 return self.update(current_codes, position_counts, velocity_codes)
         inputs = self._inputs(current_codes, position_counts, velocity_codes)

@@ -94,7 +94,7 @@ def test_compiled_step_equals_python_step(variant):
         flags_seen |= fast.flags
     assert fast.registers == reference.registers and fast.updates == reference.updates == updates
     assert fast.kernel.refused == 0          # every update ran in C
-    assert flags_seen                        # the comparisons were exercised both ways
+    assert flags_seen                        # some comparisons fired (most did not)
 
 
 @pytest.mark.parametrize("name", ["paper-2r", "ur5"])
@@ -187,7 +187,7 @@ def test_registers_behave_as_lists():
         model.params = [0]
 
 
-def test_switches_and_unavailable_programs(monkeypatch):
+def test_switches_and_unavailable_programs(monkeypatch, tmp_path):
     program = program_for("paper-2r")
     assert BitExactObserver(program).kernel is not None
     monkeypatch.setenv("JOINTGUARD_NO_JIT", "1")
@@ -205,6 +205,17 @@ def test_switches_and_unavailable_programs(monkeypatch):
     assert BitExactObserver(program).kernel is None
     with pytest.raises(KernelUnavailable, match="no-such-compiler-jg"):
         ObserverKernel(program, None)
+    # a compiler that fails: a warning, and the Python step goes on
+    monkeypatch.setenv("CXX", "false")
+    monkeypatch.setenv("JOINTGUARD_CACHE_DIR", str(tmp_path))
+    model, reference = BitExactObserver(program), BitExactObserver(program, compiled=False)
+    with pytest.warns(RuntimeWarning, match="running the Python step"):
+        assert not model.compile()
+    codes = [[10, -10], [100, 200], [0, 5]]
+    assert model.kernel is None and model.update(*codes) == reference.update(*codes)
+    with pytest.raises(RuntimeError, match="failed on the observer kernel"):
+        BitExactObserver(program, compiled=True)
+    observer_kernel._libraries.clear()
 
 
 def test_kernel_cache(tmp_path, monkeypatch):
@@ -225,9 +236,10 @@ def test_kernel_cache(tmp_path, monkeypatch):
 
 
 def test_default_builds_after_a_while_and_carries_the_state_over(tmp_path, monkeypatch):
-    """``compiled=None`` with an empty cache: the Python step first, the compiled step from
-    update COMPILE_AFTER_UPDATES on, with the parameters written before and the state; the
-    next observer finds the kernel in the cache at once."""
+    """``compiled=None`` with an empty cache: the Python step first, a build in a thread from
+    update COMPILE_AFTER_UPDATES on, and the compiled step once it is done, with the parameters
+    written before and the state; the next observer finds the kernel in the cache at once, and
+    ``compile()`` builds one now."""
     monkeypatch.setenv("JOINTGUARD_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(bitexact, "COMPILE_AFTER_UPDATES", 40)
     observer_kernel._libraries.clear()
@@ -240,10 +252,15 @@ def test_default_builds_after_a_while_and_carries_the_state_over(tmp_path, monke
         if k == 20:
             assert auto.write_register(spec.address, spec.min_code) and reference.write_register(spec.address,
                                                                                                   spec.min_code)
+        if k == 41:
+            assert auto._builder is not None     # started by update 40, in a thread
+            auto._builder[0].join()
         codes = random_codes(rng, program.n_dof)
         assert auto.update(*codes) == reference.update(*codes), k
-        assert (auto.kernel is not None) == (k >= 40), k
+        assert (auto.kernel is not None) == (k >= 41), k
     assert auto.params == reference.params and auto.registers == reference.registers and auto.flags
     assert auto.kernel.refused == 0 and auto.kernel.build_s > 0
     assert BitExactObserver(program).kernel is not None
+    other = BitExactObserver(program_for("paper-2r", kind="sigmoid"))
+    assert other.kernel is None and other.compile() and other.kernel.build_s > 0
     observer_kernel._libraries.clear()
