@@ -7,10 +7,12 @@ Owns two executable readings of an :class:`~jointguard.host_tools.compiler.Obser
   latching.  Its hot path is a step generated from the program (one line per instruction,
   constants inlined): Python source (:func:`_generate`, the reference), and, where a C++
   compiler is found (``host_tools.cxxrtl.find_compiler``), the same program as C compiled once
-  per machine (``host_tools.observer_kernel``, about 10x faster), with the same results bit for
-  bit; ``JOINTGUARD_NO_JIT=1`` (as for ``sim.kernels``) or ``compiled=False`` keeps the Python
-  step.  :meth:`BitExactObserver.update_checked` interprets the program instead and checks
-  every written value against the format the compiler gave it (the overflow test).
+  per machine (``host_tools.observer_kernel``; 4x / 11x less CPU per update than the Python
+  step for paper-2r / the UR5 with the sin/cos cached, ``benchmarks/bench_bitexact.py``), with
+  the same results bit for bit (where no compiler is found the Python step runs);
+  ``JOINTGUARD_NO_JIT=1`` (as for ``sim.kernels``) or ``compiled=False`` keeps the Python step.
+  :meth:`BitExactObserver.update_checked` interprets the program instead and checks every
+  written value against the format the compiler gave it (the overflow test).
 * :class:`ProgramFloatObserver` evaluates the compiler's update equations (the module docstring
   of ``host_tools.compiler``; the counts form of ``sim.observer``, friction model, stick branch
   and motion-dependent thresholds included) in floating point with exact sin/cos, e^{−y} and
