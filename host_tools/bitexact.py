@@ -304,8 +304,10 @@ class BitExactObserver:
 
     def compile(self) -> bool:
         """Use the compiled step from now on, building it now if needed (waits for a build that
-        runs); False where it cannot be had (then the Python step stays, with a warning if a
-        build failed)."""
+        runs); False where it cannot be had or ``JOINTGUARD_NO_JIT`` is set (then the Python
+        step stays, with a warning if a build failed)."""
+        if self.kernel is None and not _compiled_step_wanted():
+            return False
         if self.kernel is None and self._builder is not None:
             self._builder[0].join()
             self._advance_build()

@@ -183,6 +183,10 @@ class Emulator:
             self.node.power_on()                                    # power-on: hold the measured position
         else:
             self.top = BitExactTop(self.device.program, self.device.control, self.device.register_map)
+            # the engine model's compiled step from the first update (built once per machine:
+            # some seconds for a 6-joint program; without a C compiler the Python step)
+            compiled = self.top.observer.compile()
+            log.info("observer engine model: the %s step", "compiled (C)" if compiled else "Python")
             self.node = BitExactNode(self.profile, self.top, FPGA_CLOCK_HZ)
             rmap = self.profile.register_map
             self.top.write(rmap["reaction_reset"].address, 1)       # power-on: hold the measured position
