@@ -17,12 +17,13 @@ import numpy as np
 
 from .controller import JointController
 from .dynamics import Dynamics
+from .kernels import jit
 from .observer import MomentumObserver
 from .observer_config import ObserverConfig
 from .plant import Plant, PlantConfig
 from .robot import Robot
 from .scenarios import SCENARIOS, Sheet, build_scenario
-from .sensors import CurrentDecoder, EdgeTimedVelocity, JointSensors
+from .sensors import CurrentDecoder, EdgeTimedVelocity, JointSensors, _decode_codes, _vector
 
 __all__ = ["SimulationSettings", "SimulationResult", "ClosedLoop", "simulate", "run_loop", "calibrate_thresholds",
            "thresholds_from_peak", "CALIBRATION", "CALIBRATION_MARGINS", "OBSERVER_KINDS"]
@@ -40,6 +41,15 @@ ISOLATION_WINDOW_S = 0.05
 #: DIAGNOSIS_SPAN_S.
 DIAGNOSIS_DELAY_S = 0.03
 DIAGNOSIS_SPAN_S = 0.3
+#: The recorded columns, in their order: name -> (width: 1 or "n" joints, dtype).  The float
+#: columns are views of one (ticks, 2 + 11 n) block and the flags of one (ticks, 2 n + 1) block,
+#: so that a tick is recorded by one call (:func:`_record_tick`, in this order).
+COLUMNS = {"t_s": (1, float), "q_true_rad": ("n", float), "qd_true_rad_s": ("n", float),
+           "q_meas_rad": ("n", float), "qd_est_rad_s": ("n", float), "q_ref_rad": ("n", float),
+           "current_cmd_a": ("n", float), "current_true_a": ("n", float), "current_meas_a": ("n", float),
+           "tau_ext_true_nm": ("n", float), "residual_nm": ("n", float), "friction_model_nm": ("n", float),
+           "contact_force_n": (1, float), "contact_flag": ("n", bool), "collision_flag": ("n", bool),
+           "stop": (1, bool)}
 
 
 @dataclass
@@ -139,16 +149,7 @@ class ClosedLoop:
         self.controller_kind = "float"
         self.ticks = int(round(duration / period))
         ticks, n = self.ticks, robot.n_dof
-        self.columns = {
-            "t_s": np.zeros(ticks), "q_true_rad": np.zeros((ticks, n)), "qd_true_rad_s": np.zeros((ticks, n)),
-            "q_meas_rad": np.zeros((ticks, n)), "qd_est_rad_s": np.zeros((ticks, n)),
-            "q_ref_rad": np.zeros((ticks, n)), "current_cmd_a": np.zeros((ticks, n)),
-            "current_true_a": np.zeros((ticks, n)), "current_meas_a": np.zeros((ticks, n)),
-            "tau_ext_true_nm": np.zeros((ticks, n)), "residual_nm": np.zeros((ticks, n)),
-            "friction_model_nm": np.zeros((ticks, n)), "contact_force_n": np.zeros(ticks),
-            "contact_flag": np.zeros((ticks, n), dtype=bool), "collision_flag": np.zeros((ticks, n), dtype=bool),
-            "stop": np.zeros(ticks, dtype=bool),
-        }
+        self._allocate_columns(ticks)
         #: With ``record_analog``: the Hall voltage (V) at each tick and the joint angles (rad)
         #: at every plant step, for replaying the run through device models.
         self.record_analog = record_analog
@@ -158,6 +159,8 @@ class ClosedLoop:
         self.diagnose_at = None
         self.diagnosis = None
         self._codes = None
+        self._zeros = np.zeros(n)
+        self._zeros.setflags(write=False)
 
     def set_controller(self, controller, kind: str) -> None:
         """Control with ``controller`` (``trigger`` and ``command_a`` as
@@ -170,10 +173,27 @@ class ClosedLoop:
     def done(self) -> bool:
         return not self.open_ended and self.k >= self.ticks
 
+    def _allocate_columns(self, ticks: int) -> None:
+        """:attr:`columns` (name -> array over ticks, :data:`COLUMNS`) for ``ticks`` ticks: views
+        of two zeroed blocks, one of floats and one of flags."""
+        n = self.robot.n_dof
+        widths = {dtype: 0 for dtype in (float, bool)}
+        places = {}
+        for name, (width, dtype) in COLUMNS.items():
+            size = n if width == "n" else 1
+            places[name] = (widths[dtype], size, width == "n", dtype)
+            widths[dtype] += size
+        self._blocks = {dtype: np.zeros((ticks, width), dtype=dtype) for dtype, width in widths.items()}
+        self.columns = {name: (self._blocks[dtype][:, start:start + size] if per_joint
+                               else self._blocks[dtype][:, start])
+                        for name, (start, size, per_joint, dtype) in places.items()}
+
     def _grow(self) -> None:
         """Double the columns' length (an open-ended run)."""
-        for key, value in self.columns.items():
-            self.columns[key] = np.concatenate([value, np.zeros_like(value)])
+        recorded = self._blocks
+        self._allocate_columns(2 * len(recorded[float]))
+        for dtype, block in recorded.items():
+            self._blocks[dtype][: len(block)] = block
 
     def initial_counts(self) -> np.ndarray:
         return self.sensors.read()[1]
@@ -188,42 +208,53 @@ class ClosedLoop:
             self.hall_v.append(self.sensors.hall.voltage_v.copy())
         return codes, counts, self.velocity.sample(self.k * self.period)
 
-    def advance(self, out, observer=None) -> None:
-        """Record the observer's output ``out``, run the controller and the plant to the next tick."""
+    def advance(self, out, observer=None, *, q_ref_rad=None) -> None:
+        """Record the observer's output ``out``, run the controller and the plant to the next tick.
+
+        ``q_ref_rad``: this tick's reference position (rad, one per joint), recorded as the
+        ``q_ref_rad`` column instead of the scenario's reference, which is then not sampled: for a
+        controller that follows a reference of its own (the emulator's FPGA, which takes its
+        segments from the CAN bus).  The controller's ``reference_now`` is then ``(q_ref_rad,
+        0, 0)`` (velocity and acceleration zero, read-only arrays)."""
         k, period = self.k, self.period
         t = k * period
-        columns = self.columns
-        if k >= len(columns["t_s"]):
+        if k >= len(self._blocks[float]):
             self._grow()
         plant, controller = self.plant, self.controller
         residual = out.external_torque_nm
         q_meas, qd_est = out.position_rad, out.velocity_rad_s
-        if out.stop and self.diagnose_at is None:
+        stop = out.stop
+        if stop and self.diagnose_at is None:
             controller.trigger(t, q_meas)
             self.diagnose_at = t + DIAGNOSIS_DELAY_S
         if (self.diagnose_at is not None and observer is not None and hasattr(observer, "diagnose")
                 and self.diagnose_at <= t <= self.diagnose_at + DIAGNOSIS_SPAN_S
                 and (self.diagnosis is None or self.diagnosis.kind == "none") and k % 10 == 0):
             self.diagnosis = observer.diagnose(contact_points=self.robot.contact_points, window_s=0.5)
-        reference_now = self.scenario.reference.sample(t)
+        if q_ref_rad is None:
+            reference_now = self.scenario.reference.sample(t)
+            q_ref = reference_now[0]
+        else:
+            q_ref = _vector(q_ref_rad, self.robot.n_dof, "q_ref_rad")
+            reference_now = (q_ref, self._zeros, self._zeros)
         command = controller.command_a(t, q_meas, qd_est, reference_now, residual, period)
         state = plant.state_rows          # q, qd, current (rows 0-2), read before the plant moves on
-        columns["t_s"][k] = t
-        columns["q_true_rad"][k] = state[0]
-        columns["qd_true_rad_s"][k] = state[1]
-        columns["q_meas_rad"][k] = q_meas
-        columns["qd_est_rad_s"][k] = qd_est
-        columns["q_ref_rad"][k] = reference_now[0]
-        columns["current_cmd_a"][k] = command
-        columns["current_true_a"][k] = state[2]
-        columns["current_meas_a"][k] = self.decoder.current(self._codes)
-        columns["tau_ext_true_nm"][k] = plant.tau_ext_nm
-        columns["residual_nm"][k] = residual
-        columns["friction_model_nm"][k] = out.friction_torque_nm
-        columns["contact_force_n"][k] = plant.contact_force_n
-        columns["contact_flag"][k] = out.contact
-        columns["collision_flag"][k] = out.collision
-        columns["stop"][k] = out.stop
+        friction, contact, collision = out.friction_torque_nm, out.contact, out.collision
+        codes, decoder, tau_ext = self._codes, self.decoder, plant.tau_ext_nm
+        nd = np.ndarray
+        recorded = False
+        if (type(q_meas) is nd and type(qd_est) is nd and type(q_ref) is nd and type(command) is nd
+                and type(codes) is nd and codes.dtype == np.int64 and type(tau_ext) is nd and type(residual) is nd
+                and type(friction) is nd and type(contact) is nd and type(collision) is nd):
+            try:
+                recorded = _record_tick(self._blocks[float], self._blocks[bool], k, t, state, q_meas, qd_est, q_ref,
+                                        command, codes, decoder.max_code, decoder.amps_per_code_gained(), decoder.zero_code,
+                                        decoder.offset_a, tau_ext, residual, friction, float(plant.contact_force_n),
+                                        contact, collision, bool(stop))
+            except Exception:             # a type the kernel does not take (e.g. 2-D, object): numpy's stores
+                recorded = False
+        if not recorded:
+            self._record_checked(k, t, state, q_meas, qd_est, q_ref, command, residual, out)
         q_steps, t_steps = plant.advance(command, self.substeps)
         self.velocity.track_steps(q_steps, t_steps)
         if self.record_analog:
@@ -235,8 +266,29 @@ class ClosedLoop:
         sensors.advance(state[2], state[0], period)
         self.k = k + 1
 
+    def _record_checked(self, k, t, state, q_meas, qd_est, q_ref, command, residual, out) -> None:
+        """Tick ``k``'s row by numpy's stores (any input numpy takes; its errors, and the
+        decoder's for a bad ADC code): what :func:`_record_tick` does for 1-D arrays."""
+        columns, plant = self.columns, self.plant
+        columns["t_s"][k] = t
+        columns["q_true_rad"][k] = state[0]
+        columns["qd_true_rad_s"][k] = state[1]
+        columns["q_meas_rad"][k] = q_meas
+        columns["qd_est_rad_s"][k] = qd_est
+        columns["q_ref_rad"][k] = q_ref
+        columns["current_cmd_a"][k] = command
+        columns["current_true_a"][k] = state[2]
+        columns["current_meas_a"][k] = self.decoder.current(self._codes)
+        columns["tau_ext_true_nm"][k] = plant.tau_ext_nm
+        columns["residual_nm"][k] = residual
+        columns["friction_model_nm"][k] = out.friction_torque_nm
+        columns["contact_force_n"][k] = plant.contact_force_n
+        columns["contact_flag"][k] = out.contact
+        columns["collision_flag"][k] = out.collision
+        columns["stop"][k] = out.stop
+
     def result(self) -> SimulationResult:
-        columns = {key: value[: self.k] for key, value in self.columns.items()}
+        columns = {key: np.ascontiguousarray(value[: self.k]) for key, value in self.columns.items()}
         summary = _summarise(self.settings, self.scenario, columns, self.controller, self.plant, self.diagnosis)
         summary["controller"] = self.controller_kind
         units = {name: name.rsplit("_", 1)[-1] if "_" in name else "" for name in columns}
@@ -274,6 +326,42 @@ def run_loop(loop: "ClosedLoop", observer) -> None:
     while not loop.done:
         codes, counts, velocity = loop.sample()
         loop.advance(observer.update(codes, counts, velocity), observer)
+
+
+@jit
+def _record_tick(rows, flags, k, t, state, q_meas, qd_est, q_ref, command, codes, max_code, amps_per_code, zero_code,
+                 offset_a, tau_ext, residual, friction, contact_force, contact, collision, stop):
+    """Tick ``k``'s row of the float block ``rows`` and the flag block ``flags`` (:data:`COLUMNS`'
+    order), the ADC ``codes`` decoded as ``CurrentDecoder.current`` does.  False (the row
+    unspecified) if an array is not one value per joint or a code is out of range: the caller
+    then records by numpy's stores (and their errors)."""
+    n = state.shape[1]
+    if (q_meas.shape[0] != n or qd_est.shape[0] != n or q_ref.shape[0] != n or command.shape[0] != n
+            or codes.shape[0] != n or tau_ext.shape[0] != n or residual.shape[0] != n or friction.shape[0] != n
+            or contact.shape[0] != n or collision.shape[0] != n):
+        return False
+    row = rows[k]
+    if not _decode_codes(codes, max_code, amps_per_code, zero_code, offset_a, row[1 + 7 * n: 1 + 8 * n]):
+        return False
+    row[0] = t
+    for j in range(n):
+        row[1 + j] = state[0, j]
+        row[1 + n + j] = state[1, j]
+        row[1 + 2 * n + j] = q_meas[j]
+        row[1 + 3 * n + j] = qd_est[j]
+        row[1 + 4 * n + j] = q_ref[j]
+        row[1 + 5 * n + j] = command[j]
+        row[1 + 6 * n + j] = state[2, j]
+        row[1 + 8 * n + j] = tau_ext[j]
+        row[1 + 9 * n + j] = residual[j]
+        row[1 + 10 * n + j] = friction[j]
+    row[1 + 11 * n] = contact_force
+    flag = flags[k]
+    for j in range(n):
+        flag[j] = contact[j]
+        flag[n + j] = collision[j]
+    flag[2 * n] = stop
+    return True
 
 
 def _summarise(settings, scenario, columns, controller, plant, diagnosis) -> dict:

@@ -116,6 +116,22 @@ def _solve_mass(upper, rhs, out, lower):
         out[i] = total / lower[i, i]
 
 
+@jit
+def _clamp(command, limit, out):
+    """``np.minimum(np.maximum(command, −limit), limit)`` into ``out`` (a NaN stays NaN, as there);
+    False (``out`` unspecified) if ``command`` is not one value per joint."""
+    if command.shape[0] != out.shape[0]:
+        return False
+    for j in range(out.shape[0]):
+        value = float(command[j])
+        if value < -limit[j]:
+            value = -limit[j]
+        if value > limit[j]:
+            value = limit[j]
+        out[j] = value
+    return True
+
+
 #: The step loop, compiled per robot together with its ``plant_terms`` and
 #: ``contact_kinematics`` (``Dynamics.kernel_source``).  Semi-implicit Euler; see Plant.step.
 _INTEGRATOR_SOURCE = '''
@@ -231,6 +247,7 @@ class Plant:
             self._contact[4:7] = contact.normal
         self._kernel = _integrator(dynamics, contact)
         self._no_torque = np.zeros(n)
+        self._no_offset = np.zeros(n)           # writable: a read-only array is another type to the kernels
         self._scratch = np.zeros((5, max(n * (n + 1) // 2 + n, 3 + 3 * n)))
         self._lower = np.zeros((n, n))
 
@@ -265,10 +282,16 @@ class Plant:
         return self._state[0] * np.array([j.gear_ratio for j in self.robot.joints])
 
     def hall_voltage_offset_v(self) -> np.ndarray:
-        """Fault offsets added to the Hall sensors' outputs at the current time (V)."""
+        """Fault offsets added to the Hall sensors' outputs at the current time (V).  Without a
+        ``SensorOffset`` fault: the same zeros every call (no allocation per tick; do not write them)."""
+        offsets = self.__dict__.get("_offset_faults")
+        if offsets is None or offsets[0] is not self.faults:
+            offsets = self._offset_faults = (self.faults, tuple(f for f in self.faults if isinstance(f, SensorOffset)))
+        if not offsets[1]:
+            return self._no_offset
         out = np.zeros(self.n)
-        for fault in self.faults:
-            if isinstance(fault, SensorOffset) and self.t_s >= fault.onset_s:
+        for fault in offsets[1]:
+            if self.t_s >= fault.onset_s:
                 out[fault.joint] += fault.offset_v
         return out
 
@@ -295,7 +318,17 @@ class Plant:
         after each step, shape ``(steps,)`` (s).
         """
         n, dt = self.n, self.config.step_s
-        command = np.minimum(np.maximum(np.asarray(current_command_a, dtype=float), self._negative_limit), self._limit)
+        command = None
+        if type(current_command_a) is np.ndarray:
+            command = np.empty(n)
+            try:
+                if not _clamp(current_command_a, self._limit, command):
+                    command = None
+            except Exception:             # a type the kernel does not take (e.g. 2-D): numpy's clamp
+                command = None
+        if command is None:
+            command = np.minimum(np.maximum(np.asarray(current_command_a, dtype=float), self._negative_limit),
+                                 self._limit)
         q_steps, t_steps = np.empty((steps, n)), np.empty(steps)
         contact = self.contact
         if contact is None:           # no contact model: the kernel runs the whole period

@@ -161,20 +161,23 @@ class HallCurrentSensor:
     def advance(self, current_a, dt_s: float) -> None:
         """Advance filter and noise by ``dt_s`` (s) with ``current_a`` (A) held over the step."""
         current = _vector(current_a, self.n, "motor current (A)")
-        step = self._step_terms.get(dt_s) if type(dt_s) is float else None     # only checked steps are kept
-        dt = dt_s
-        if step is None:
-            dt = _period(dt_s)
-            step = self._step_terms.get(dt)
-        if step is None:
-            # (decay, noise scale) of a step; the same step repeats every sample
-            decay = np.exp(-dt / self._time_constant_s)
-            step = self._step_terms[dt] = (decay, self.noise_v_rms * np.sqrt(1.0 - decay * decay))
-        decay, noise_scale = step
+        decay, noise_scale = self._step(dt_s)
         filtered, noise = np.empty(self.n), np.empty(self.n)
         _hall_step(current, self.filtered_current_a, self._noise_v, decay, noise_scale,
                    self._rng.standard_normal(self.n), filtered, noise)
         self.filtered_current_a, self._noise_v = filtered, noise
+
+    def _step(self, dt_s) -> tuple[np.ndarray, np.ndarray]:
+        """(decay, noise scale) of a step of ``dt_s`` (s), checked; the same step repeats every
+        sample, so each is computed once."""
+        step = self._step_terms.get(dt_s) if type(dt_s) is float else None     # only checked steps are kept
+        if step is None:
+            dt = _period(dt_s)
+            step = self._step_terms.get(dt)
+            if step is None:
+                decay = np.exp(-dt / self._time_constant_s)
+                step = self._step_terms[dt] = (decay, self.noise_v_rms * np.sqrt(1.0 - decay * decay))
+        return step
 
     def sample(self, current_a, dt_s: float) -> np.ndarray:
         """:meth:`advance`, then the output voltage (V), shape (n,)."""
@@ -277,13 +280,17 @@ class CurrentDecoder:
         """Motor currents (A, shape (n,)) for ADC codes."""
         if isinstance(codes, np.ndarray) and codes.dtype == np.int64 and codes.shape == (self.n,):
             out = np.empty(self.n)
-            scale = self.__dict__.get("_scale")
-            if scale is None or scale[0] is not self.gain or scale[1] is not self.amps_per_code:
-                scale = self._scale = (self.gain, self.amps_per_code, self.gain * self.amps_per_code)
-            if _decode_codes(codes, self.max_code, scale[2], self.zero_code, self.offset_a, out):
+            if _decode_codes(codes, self.max_code, self.amps_per_code_gained(), self.zero_code, self.offset_a, out):
                 return out
         arr = self.check_codes(codes)          # other types, or a bad code: the checked path (and its error)
         return self.gain * self.amps_per_code * (arr - self.zero_code) - self.offset_a
+
+    def amps_per_code_gained(self) -> np.ndarray:
+        """``gain · amps_per_code`` (A/LSB, shape (n,)), kept while both stay the same arrays."""
+        scale = self.__dict__.get("_scale")
+        if scale is None or scale[0] is not self.gain or scale[1] is not self.amps_per_code:
+            scale = self._scale = (self.gain, self.amps_per_code, self.gain * self.amps_per_code)
+        return scale[2]
 
     def calibrated(self, zero_current_codes, reference_codes=None, reference_current_a=None) -> "CurrentDecoder":
         """A decoder calibrated from recorded codes.
@@ -475,8 +482,24 @@ class JointSensors:
 
     def advance(self, current_a, q_rad, dt_s: float) -> None:
         """The plant moved by ``dt_s`` (s) with motor currents ``current_a`` (A) to ``q_rad`` (rad)."""
+        hall = self.hall
+        if type(current_a) is np.ndarray and type(q_rad) is np.ndarray:
+            # one compiled pass (HallCurrentSensor.advance's step and the angle's copy); a
+            # non-finite value takes the checked path below for its error, after this draw
+            decay, noise_scale = hall._step(dt_s)
+            n = self.n
+            normals = hall._rng.standard_normal(n)
+            filtered, noise, q = np.empty(n), np.empty(n), np.empty(n)
+            try:
+                done = _sensors_step(current_a, q_rad, hall.filtered_current_a, hall._noise_v, decay, noise_scale,
+                                     normals, filtered, noise, q)
+            except Exception:                 # a type the kernel does not take (e.g. 2-D)
+                done = False
+            if done:
+                hall.filtered_current_a, hall._noise_v, self._q = filtered, noise, q
+                return
         q = _vector(q_rad, self.n, "joint angle (rad)")
-        self.hall.advance(current_a, dt_s)
+        hall.advance(current_a, dt_s)
         self._q = q.copy()
 
     def read(self) -> tuple[np.ndarray, np.ndarray]:
@@ -638,6 +661,23 @@ def _hall_step(current, filtered, noise, decay, noise_scale, normals, filtered_o
     for j in range(current.shape[0]):
         filtered_out[j] = current[j] + (filtered[j] - current[j]) * decay[j]
         noise_out[j] = noise[j] * decay[j] + noise_scale[j] * normals[j]
+
+
+@jit
+def _sensors_step(current, q_rad, filtered, noise, decay, noise_scale, normals, filtered_out, noise_out, q_out):
+    """JointSensors.advance: the Hall step (:func:`_hall_step`) and the joint angles copied to
+    ``q_out``; False (nothing written) if an array is not one value per joint or a current or an
+    angle is not finite."""
+    n = filtered.shape[0]
+    if current.shape[0] != n or q_rad.shape[0] != n:
+        return False
+    for j in range(n):
+        if not (math.isfinite(current[j]) and math.isfinite(q_rad[j])):
+            return False
+    _hall_step(current, filtered, noise, decay, noise_scale, normals, filtered_out, noise_out)
+    for j in range(n):
+        q_out[j] = q_rad[j]
+    return True
 
 
 @jit

@@ -176,3 +176,79 @@ def test_open_ended_loop_grows_and_matches_a_fixed_run():
     series = loop.result().series
     for name, values in fixed.series.items():
         assert np.array_equal(series[name], values), name
+
+
+def _tick(loop, observer, ticks, **advance):
+    for _ in range(ticks):
+        loop.advance(observer.update(*loop.sample()), observer, **advance)
+
+
+def _float_observer(loop):
+    from jointguard.sim.observer import MomentumObserver
+    observer = MomentumObserver.from_config(loop.robot, loop.dynamics, loop.settings.observer_config)
+    observer.reset(loop.initial_counts())
+    return observer
+
+
+def test_compiled_recording_is_numpys_stores(monkeypatch, paper):
+    """A tick's row by the compiled recorder (``_record_tick``) and by numpy's stores
+    (``ClosedLoop._record_checked``): the same columns bit for bit, through the sheet's contact,
+    the detection, the reaction and the growth of an open-ended loop."""
+    from jointguard.sim import closed_loop
+    settings = SimulationSettings.for_robot(paper, scenario="paper-sheet", duration_s=2.0)
+    checked = []
+    record_checked = closed_loop.ClosedLoop._record_checked
+    monkeypatch.setattr(closed_loop.ClosedLoop, "_record_checked",
+                        lambda self, *a: checked.append(self.k) or record_checked(self, *a))
+    compiled = closed_loop.ClosedLoop(settings, open_ended=True)
+    _tick(compiled, _float_observer(compiled), 2400)
+    assert checked == []                                  # the compiled recorder took every tick
+    monkeypatch.setattr(closed_loop, "_record_tick", lambda *a: False)
+    stores = closed_loop.ClosedLoop(settings, open_ended=True)
+    _tick(stores, _float_observer(stores), 2400)
+    assert len(checked) == 2400
+    ours, theirs = compiled.result(), stores.result()
+    assert ours.summary == theirs.summary and ours.summary["detected"] and ours.summary["peak_contact_force_n"] > 0
+    for name, values in theirs.series.items():
+        assert ours.series[name].dtype == values.dtype and ours.series[name].flags.c_contiguous
+        assert np.array_equal(ours.series[name], values), name
+
+
+def test_a_given_reference_is_recorded_and_not_sampled(paper):
+    """``advance(..., q_ref_rad=q)``: the column records ``q``, the scenario's reference is not
+    sampled, the controller gets ``(q, 0, 0)``; a bad ``q_ref_rad`` is refused in one line."""
+    from jointguard.sim.closed_loop import ClosedLoop
+
+    class Unsampled:
+        def sample(self, t):
+            raise AssertionError("the scenario's reference was sampled")
+
+    class Recorder:
+        def __init__(self):
+            self.references = []
+
+        def trigger(self, t_s, q_meas):
+            pass
+
+        def command_a(self, t_s, q_meas, qd_est, reference_now, residual_nm, period_s):
+            self.references.append(reference_now)
+            return np.array([0.5, -0.25])
+
+    loop = ClosedLoop(SimulationSettings.for_robot(paper, scenario="paper-sheet"))
+    loop.scenario.reference = Unsampled()
+    controller = Recorder()
+    loop.set_controller(controller, "test")
+    observer = _float_observer(loop)
+    given = [np.array([0.01 * k, -0.02 * k]) for k in range(5)]
+    for q in given:
+        loop.advance(observer.update(*loop.sample()), observer, q_ref_rad=q)
+    assert np.array_equal(loop.columns["q_ref_rad"][:5], np.array(given))
+    assert np.array_equal(loop.columns["current_cmd_a"][:5], np.tile([0.5, -0.25], (5, 1)))
+    for q, (q_d, qd_d, qdd_d) in zip(given, controller.references):
+        assert np.array_equal(q_d, q) and not qd_d.any() and not qdd_d.any()
+    out = observer.update(*loop.sample())
+    with pytest.raises(ValueError, match=r"^q_ref_rad: shape \(1,\); expected \(2,\)$"):
+        loop.advance(out, observer, q_ref_rad=[0.1])
+    with pytest.raises(ValueError, match=r"^q_ref_rad = \[nan, 0.0\]; expected finite numbers$"):
+        loop.advance(out, observer, q_ref_rad=[float("nan"), 0.0])
+    assert loop.k == 5

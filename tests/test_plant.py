@@ -236,3 +236,41 @@ def test_interpreted_kernels_give_the_compiled_results():
     result = subprocess.run([sys.executable, "-c", _INTERPRETED], capture_output=True, text=True, check=True,
                             env={**os.environ, "JOINTGUARD_NO_JIT": "1"})
     assert eval(result.stdout.strip()) == plant.q + plant.qd  # noqa: S307 - our own repr of floats
+
+
+def test_compiled_clamp_is_numpys(paper):
+    """Plant.advance clamps an array command with ``_clamp`` (compiled), a list with numpy's
+    ``minimum(maximum(·))``: the same commands (NaN stays NaN), the same motion."""
+    from jointguard.sim.plant import _clamp
+    robot, dyn = paper
+    limit = np.array([j.current_limit_a for j in robot.joints])
+    rng = np.random.default_rng(2)
+    for k in range(200):
+        command = rng.normal(0.0, 2.0, 2) * limit
+        command[k % 2] = [np.nan, np.inf, -np.inf, limit[k % 2], -limit[k % 2], 0.0, -0.0][k % 7] if k % 3 else command[k % 2]
+        out = np.empty(2)
+        assert _clamp(command, limit, out)
+        np.testing.assert_array_equal(out, np.minimum(np.maximum(command, -limit), limit))
+    assert not _clamp(np.zeros(3), limit, np.empty(2))
+    compiled, numpy_ = Plant(robot, dyn, [0.4, -0.2]), Plant(robot, dyn, [0.4, -0.2])
+    for k in range(100):
+        command = 3.0 * limit * np.sin([0.1 * k, 0.17 * k])
+        assert np.array_equal(compiled.advance(command, 10)[0], numpy_.advance(command.tolist(), 10)[0])
+    assert compiled.q == numpy_.q and compiled.qd == numpy_.qd and np.array_equal(compiled.current_a, numpy_.current_a)
+
+
+def test_hall_offset_of_sensor_faults(paper):
+    """hall_voltage_offset_v: the same zeros every call without a SensorOffset fault; with one,
+    its offset from its onset (and from a new onset given by start_faults)."""
+    from jointguard.sim.contact import SensorOffset
+    robot, dyn = paper
+    plain = Plant(robot, dyn, [0.4, -0.2], faults=(TorqueLoss(1, 0.5, 0.0),))
+    assert plain.hall_voltage_offset_v() is plain.hall_voltage_offset_v() and not plain.hall_voltage_offset_v().any()
+    plant = Plant(robot, dyn, [0.4, -0.2], faults=(SensorOffset(0, 0.1, 0.0015), SensorOffset(0, 0.05, 0.0025)))
+    seen = []
+    for _ in range(4):
+        seen.append(plant.hall_voltage_offset_v().tolist())
+        plant.advance([0.0, 0.0], 10)
+    assert seen == [[0.0, 0.0], [0.0, 0.0], [0.1, 0.0], [0.1 + 0.05, 0.0]]
+    plant.start_faults(1.0)
+    assert plant.hall_voltage_offset_v().tolist() == [0.0, 0.0]

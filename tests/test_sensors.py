@@ -288,3 +288,30 @@ def test_compiled_sensor_steps_are_the_numpy_formulas(robot):
                     out[j] = math.copysign(bound, out[j])
         assert np.array_equal(got, out), k
     assert (out == 0.0).all()                 # the rest branch was reached too
+
+
+def test_compiled_joint_sensor_step_is_the_checked_path(robot):
+    """JointSensors.advance on arrays (one compiled pass, ``_sensors_step``) and on lists (the
+    checked path: HallCurrentSensor.advance and a copy of the angles) give the same state and
+    reads bit for bit; bad values get the checked path's errors."""
+    compiled, checked = JointSensors(robot, seed=3), JointSensors(robot, seed=3)
+    for sensors in (compiled, checked):
+        sensors.reset([0.2, -0.1], [0.1, 0.2])
+    rng = np.random.default_rng(5)
+    for k in range(300):
+        current, q = rng.normal(0.0, 2.0, 2), rng.uniform(-3.0, 3.0, 2)
+        compiled.advance(current, q, 1e-3)
+        checked.advance(current.tolist(), q.tolist(), 1e-3)
+        assert np.array_equal(compiled.hall.filtered_current_a, checked.hall.filtered_current_a)
+        assert np.array_equal(compiled.hall._noise_v, checked.hall._noise_v)
+        assert np.array_equal(compiled._q, checked._q) and compiled._q is not q
+        for ours, theirs in zip(compiled.read(), checked.read()):
+            assert np.array_equal(ours, theirs)
+    with pytest.raises(ValueError, match=r"^joint angle \(rad\) = \[nan, 0.0\]; expected finite numbers$"):
+        compiled.advance(np.zeros(2), np.array([np.nan, 0.0]), 1e-3)
+    with pytest.raises(ValueError, match=r"^motor current \(A\) = \[inf, 0.0\]; expected finite numbers$"):
+        compiled.advance(np.array([np.inf, 0.0]), np.zeros(2), 1e-3)
+    with pytest.raises(ValueError, match=r"^joint angle \(rad\): shape \(3,\); expected \(2,\)$"):
+        compiled.advance(np.zeros(2), np.zeros(3), 1e-3)
+    with pytest.raises(ValueError, match=r"^time step 0.0 s; expected a finite value > 0$"):
+        compiled.advance(np.zeros(2), np.zeros(2), 0.0)
