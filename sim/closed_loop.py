@@ -161,6 +161,7 @@ class ClosedLoop:
         self._codes = None
         self._zeros = np.zeros(n)
         self._zeros.setflags(write=False)
+        self._compiled_record = True
 
     def set_controller(self, controller, kind: str) -> None:
         """Control with ``controller`` (``trigger`` and ``command_a`` as
@@ -243,16 +244,16 @@ class ClosedLoop:
         codes, decoder, tau_ext = self._codes, self.decoder, plant.tau_ext_nm
         nd = np.ndarray
         recorded = False
-        if (type(q_meas) is nd and type(qd_est) is nd and type(q_ref) is nd and type(command) is nd
-                and type(codes) is nd and codes.dtype == np.int64 and type(tau_ext) is nd and type(residual) is nd
-                and type(friction) is nd and type(contact) is nd and type(collision) is nd):
+        if (self._compiled_record and type(q_meas) is nd and type(qd_est) is nd and type(q_ref) is nd
+                and type(command) is nd and type(codes) is nd and codes.dtype == np.int64 and type(tau_ext) is nd
+                and type(residual) is nd and type(friction) is nd and type(contact) is nd and type(collision) is nd):
             try:
                 recorded = _record_tick(self._blocks[float], self._blocks[bool], k, t, state, q_meas, qd_est, q_ref,
-                                        command, codes, decoder.max_code, decoder.amps_per_code_gained(), decoder.zero_code,
-                                        decoder.offset_a, tau_ext, residual, friction, float(plant.contact_force_n),
-                                        contact, collision, bool(stop))
-            except Exception:             # a type the kernel does not take (e.g. 2-D, object): numpy's stores
-                recorded = False
+                                        command, codes, decoder.max_code, decoder.amps_per_code_gained(),
+                                        decoder.zero_code, decoder.offset_a, tau_ext, residual, friction,
+                                        float(plant.contact_force_n), contact, collision, bool(stop))
+            except Exception:   # a type the kernel does not take (e.g. 2-D, object): numpy's stores from now on
+                self._compiled_record = False
         if not recorded:
             self._record_checked(k, t, state, q_meas, qd_est, q_ref, command, residual, out)
         q_steps, t_steps = plant.advance(command, self.substeps)

@@ -247,6 +247,7 @@ class Plant:
             self._contact[4:7] = contact.normal
         self._kernel = _integrator(dynamics, contact)
         self._no_torque = np.zeros(n)
+        self._compiled_clamp = True
         self._no_offset = np.zeros(n)           # writable: a read-only array is another type to the kernels
         self._scratch = np.zeros((5, max(n * (n + 1) // 2 + n, 3 + 3 * n)))
         self._lower = np.zeros((n, n))
@@ -319,13 +320,13 @@ class Plant:
         """
         n, dt = self.n, self.config.step_s
         command = None
-        if type(current_command_a) is np.ndarray:
+        if type(current_command_a) is np.ndarray and self._compiled_clamp:
             command = np.empty(n)
             try:
                 if not _clamp(current_command_a, self._limit, command):
                     command = None
-            except Exception:             # a type the kernel does not take (e.g. 2-D): numpy's clamp
-                command = None
+            except Exception:             # a type the kernel does not take (e.g. 2-D): numpy's clamp from now on
+                command = self._compiled_clamp = None
         if command is None:
             command = np.minimum(np.maximum(np.asarray(current_command_a, dtype=float), self._negative_limit),
                                  self._limit)
@@ -339,20 +340,23 @@ class Plant:
                 self._no_contact_force()
             return q_steps, t_steps
         done = 0
+        flag = self._contact
         while done < steps:
-            # "free": the kernel runs to the end (no contact, or a torn sheet: it pushes no more);
-            # "watch": the kernel stops where the point penetrates; a contact that keeps state
-            # apart from its plane (a body region) is evaluated in Python every step once touched.
-            if contact is None or (isinstance(contact, Sheet) and contact.torn):
-                self._contact[0] = 0.0
+            # "free": the kernel runs to the end (a torn sheet: it pushes no more); "watch": the
+            # kernel stops where the point penetrates; a contact that keeps state apart from its
+            # plane (a body region) is evaluated in Python every step once touched.
+            if isinstance(contact, Sheet) and contact.torn:
+                mode = 0.0
             elif contact.acts_apart and contact.first_contact_s is not None:
-                self._contact[0] = -1.0
+                mode = -1.0
             else:
-                self._contact[0] = 1.0
-            if self._contact[0] >= 0.0:
+                mode = 1.0
+            flag[0] = mode
+            if mode >= 0.0:
+                rest_q, rest_t = (q_steps, t_steps) if done == 0 else (q_steps[done:], t_steps[done:])
                 ran = self._kernel.integrate(self._state, command, self._no_torque, steps - done, dt, self._alpha,
-                                             self._kt, self._friction_table, self._faults, self._contact,
-                                             q_steps[done:], t_steps[done:], self._scratch, self._lower)
+                                             self._kt, self._friction_table, self._faults, flag, rest_q, rest_t,
+                                             self._scratch, self._lower)
                 if ran:
                     self._no_contact_force()
                 done += ran

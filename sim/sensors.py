@@ -475,6 +475,7 @@ class JointSensors:
         self.encoder = EncoderQuantizer.from_robot(robot)
         self.n = robot.n_dof
         self._q = np.zeros(self.n)
+        self._compiled_step = True
 
     def reset(self, current_a=None, q_rad=None) -> None:
         self.hall.reset(current_a)
@@ -483,7 +484,7 @@ class JointSensors:
     def advance(self, current_a, q_rad, dt_s: float) -> None:
         """The plant moved by ``dt_s`` (s) with motor currents ``current_a`` (A) to ``q_rad`` (rad)."""
         hall = self.hall
-        if type(current_a) is np.ndarray and type(q_rad) is np.ndarray:
+        if type(current_a) is np.ndarray and type(q_rad) is np.ndarray and self._compiled_step:
             # one compiled pass (HallCurrentSensor.advance's step and the angle's copy); a
             # non-finite value takes the checked path below for its error, after this draw
             decay, noise_scale = hall._step(dt_s)
@@ -493,8 +494,8 @@ class JointSensors:
             try:
                 done = _sensors_step(current_a, q_rad, hall.filtered_current_a, hall._noise_v, decay, noise_scale,
                                      normals, filtered, noise, q)
-            except Exception:                 # a type the kernel does not take (e.g. 2-D)
-                done = False
+            except Exception:                 # a type the kernel does not take (e.g. 2-D): the checked path
+                done = self._compiled_step = False
             if done:
                 hall.filtered_current_a, hall._noise_v, self._q = filtered, noise, q
                 return

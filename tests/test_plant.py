@@ -247,7 +247,8 @@ def test_compiled_clamp_is_numpys(paper):
     rng = np.random.default_rng(2)
     for k in range(200):
         command = rng.normal(0.0, 2.0, 2) * limit
-        command[k % 2] = [np.nan, np.inf, -np.inf, limit[k % 2], -limit[k % 2], 0.0, -0.0][k % 7] if k % 3 else command[k % 2]
+        if k % 3:                     # edge values on one joint
+            command[k % 2] = [np.nan, np.inf, -np.inf, limit[k % 2], -limit[k % 2], 0.0, -0.0][k % 7]
         out = np.empty(2)
         assert _clamp(command, limit, out)
         np.testing.assert_array_equal(out, np.minimum(np.maximum(command, -limit), limit))
@@ -256,7 +257,8 @@ def test_compiled_clamp_is_numpys(paper):
     for k in range(100):
         command = 3.0 * limit * np.sin([0.1 * k, 0.17 * k])
         assert np.array_equal(compiled.advance(command, 10)[0], numpy_.advance(command.tolist(), 10)[0])
-    assert compiled.q == numpy_.q and compiled.qd == numpy_.qd and np.array_equal(compiled.current_a, numpy_.current_a)
+    assert compiled.q == numpy_.q and compiled.qd == numpy_.qd
+    assert np.array_equal(compiled.current_a, numpy_.current_a)
 
 
 def test_hall_offset_of_sensor_faults(paper):

@@ -311,6 +311,8 @@ def test_compiled_joint_sensor_step_is_the_checked_path(robot):
         compiled.advance(np.zeros(2), np.array([np.nan, 0.0]), 1e-3)
     with pytest.raises(ValueError, match=r"^motor current \(A\) = \[inf, 0.0\]; expected finite numbers$"):
         compiled.advance(np.array([np.inf, 0.0]), np.zeros(2), 1e-3)
+    with pytest.raises(ValueError, match=r"^joint angle \(rad\): shape \(1, 2\); expected \(2,\)$"):
+        compiled.advance(np.zeros(2), np.zeros((1, 2)), 1e-3)      # a type the kernel does not take
     with pytest.raises(ValueError, match=r"^joint angle \(rad\): shape \(3,\); expected \(2,\)$"):
         compiled.advance(np.zeros(2), np.zeros(3), 1e-3)
     with pytest.raises(ValueError, match=r"^time step 0.0 s; expected a finite value > 0$"):
