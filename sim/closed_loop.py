@@ -11,6 +11,7 @@ The observer's settings are one ``sim.observer_config.ObserverConfig``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,6 +42,7 @@ ISOLATION_WINDOW_S = 0.05
 #: DIAGNOSIS_SPAN_S.
 DIAGNOSIS_DELAY_S = 0.03
 DIAGNOSIS_SPAN_S = 0.3
+_FLOAT64 = np.dtype(np.float64)
 #: The recorded columns, in their order: name -> (width: 1 or "n" joints, dtype).  The float
 #: columns are views of one (ticks, 2 + 11 n) block and the flags of one (ticks, 2 n + 1) block,
 #: so that a tick is recorded by one call (:func:`_record_tick`, in this order).
@@ -216,7 +218,8 @@ class ClosedLoop:
         ``q_ref_rad`` column instead of the scenario's reference, which is then not sampled: for a
         controller that follows a reference of its own (the emulator's FPGA, which takes its
         segments from the CAN bus).  The controller's ``reference_now`` is then ``(q_ref_rad,
-        0, 0)`` (velocity and acceleration zero, read-only arrays)."""
+        0, 0)`` (velocity and acceleration zero, read-only arrays); a ``q_ref_rad`` that is not
+        one finite value per joint is refused (ValueError) before the plant moves."""
         k, period = self.k, self.period
         t = k * period
         if k >= len(self._blocks[float]):
@@ -232,11 +235,15 @@ class ClosedLoop:
                 and self.diagnose_at <= t <= self.diagnose_at + DIAGNOSIS_SPAN_S
                 and (self.diagnosis is None or self.diagnosis.kind == "none") and k % 10 == 0):
             self.diagnosis = observer.diagnose(contact_points=self.robot.contact_points, window_s=0.5)
+        check_reference = False
         if q_ref_rad is None:
             reference_now = self.scenario.reference.sample(t)
             q_ref = reference_now[0]
         else:
-            q_ref = _vector(q_ref_rad, self.robot.n_dof, "q_ref_rad")
+            if type(q_ref_rad) is np.ndarray and q_ref_rad.dtype is _FLOAT64 and q_ref_rad.shape == self._zeros.shape:
+                q_ref, check_reference = q_ref_rad, True       # finite? the recorder checks (no copy here)
+            else:
+                q_ref = _vector(q_ref_rad, self.robot.n_dof, "q_ref_rad")
             reference_now = (q_ref, self._zeros, self._zeros)
         command = controller.command_a(t, q_meas, qd_est, reference_now, residual, period)
         state = plant.state_rows          # q, qd, current (rows 0-2), read before the plant moves on
@@ -251,10 +258,13 @@ class ClosedLoop:
                 recorded = _record_tick(self._blocks[float], self._blocks[bool], k, t, state, q_meas, qd_est, q_ref,
                                         command, codes, decoder.max_code, decoder.amps_per_code_gained(),
                                         decoder.zero_code, decoder.offset_a, tau_ext, residual, friction,
-                                        float(plant.contact_force_n), contact, collision, bool(stop))
+                                        float(plant.contact_force_n), contact, collision, bool(stop),
+                                        check_reference)
             except Exception:   # a type the kernel does not take (e.g. 2-D, object): numpy's stores from now on
                 self._compiled_record = False
         if not recorded:
+            if check_reference:
+                q_ref = _vector(q_ref_rad, self.robot.n_dof, "q_ref_rad")     # a non-finite value: its error
             self._record_checked(k, t, state, q_meas, qd_est, q_ref, command, residual, out)
         q_steps, t_steps = plant.advance(command, self.substeps)
         self.velocity.track_steps(q_steps, t_steps)
@@ -331,16 +341,21 @@ def run_loop(loop: "ClosedLoop", observer) -> None:
 
 @jit
 def _record_tick(rows, flags, k, t, state, q_meas, qd_est, q_ref, command, codes, max_code, amps_per_code, zero_code,
-                 offset_a, tau_ext, residual, friction, contact_force, contact, collision, stop):
+                 offset_a, tau_ext, residual, friction, contact_force, contact, collision, stop, check_reference):
     """Tick ``k``'s row of the float block ``rows`` and the flag block ``flags`` (:data:`COLUMNS`'
     order), the ADC ``codes`` decoded as ``CurrentDecoder.current`` does.  False (the row
-    unspecified) if an array is not one value per joint or a code is out of range: the caller
-    then records by numpy's stores (and their errors)."""
+    unspecified) if an array is not one value per joint, a code is out of range or (with
+    ``check_reference``) ``q_ref`` is not finite: the caller then records by numpy's stores (and
+    their errors)."""
     n = state.shape[1]
     if (q_meas.shape[0] != n or qd_est.shape[0] != n or q_ref.shape[0] != n or command.shape[0] != n
             or codes.shape[0] != n or tau_ext.shape[0] != n or residual.shape[0] != n or friction.shape[0] != n
             or contact.shape[0] != n or collision.shape[0] != n):
         return False
+    if check_reference:
+        for j in range(n):
+            if not math.isfinite(q_ref[j]):
+                return False
     row = rows[k]
     if not _decode_codes(codes, max_code, amps_per_code, zero_code, offset_a, row[1 + 7 * n: 1 + 8 * n]):
         return False

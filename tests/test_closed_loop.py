@@ -252,3 +252,17 @@ def test_a_given_reference_is_recorded_and_not_sampled(paper):
     with pytest.raises(ValueError, match=r"^q_ref_rad = \[nan, 0.0\]; expected finite numbers$"):
         loop.advance(out, observer, q_ref_rad=[float("nan"), 0.0])
     assert loop.k == 5
+
+
+def test_a_given_reference_of_any_array_like_is_recorded(paper):
+    """``q_ref_rad`` as a list or an int array (the checked path) records the same as float arrays."""
+    from jointguard.sim.closed_loop import ClosedLoop
+    loops = [ClosedLoop(SimulationSettings.for_robot(paper, scenario="free", duration_s=0.02)) for _ in range(3)]
+    observers = [_float_observer(loop) for loop in loops]
+    for k in range(20):
+        for loop, observer, given in zip(loops, observers, ([k, -k], np.array([k, -k]), np.array([k, -k], float))):
+            loop.advance(observer.update(*loop.sample()), observer, q_ref_rad=given)
+    series = [loop.result().series for loop in loops]
+    assert np.array_equal(series[0]["q_ref_rad"][:, 0], np.arange(20.0))
+    for name in series[0]:
+        assert np.array_equal(series[0][name], series[1][name]) and np.array_equal(series[0][name], series[2][name])
