@@ -564,16 +564,22 @@ class EdgeTimedVelocity:
         """At rest at ``q_rad`` (rad), time ``t_s`` (s)."""
         q = _vector(q_rad, self.n, "joint angle (rad)").tolist()
         x = [qj * c for qj, c in zip(q, self._cpr)]
-        self._x = np.array(x)                                       # position in counts (float)
         self._count = np.array([math.floor(v + _COUNT_NUDGE) for v in x], dtype=np.int64)
-        self._t = np.array([float(t_s)])
-        self._edge_count = self._count.astype(float)                # position of the last edge, counts
-        self._edge_t = np.full(self.n, float(t_s))
-        self._sample_count = self._edge_count.copy()                # edge position and time at the last sample
-        self._sample_t = np.full(self.n, float(t_s))
+        # the float state in one (8, n) array (:data:`_EDGE_ROWS`; the kernels take it as one
+        # argument), these attributes its rows
+        edges = self._edges = np.zeros((len(_EDGE_ROWS), self.n))
+        for name, row in _EDGE_ROWS.items():
+            setattr(self, name, edges[row])
+        self._t = edges[_EDGE_ROWS["_t"], :1]
+        self._x[:] = x                                              # position in counts (float)
+        self._t[0] = float(t_s)
+        self._edge_count[:] = self._count                           # position of the last edge, counts
+        self._edge_t[:] = float(t_s)
+        self._sample_count[:] = self._edge_count                    # edge position and time at the last sample
+        self._sample_t[:] = float(t_s)
         self.velocity_rad_s = np.zeros(self.n)
-        self._cpr_array = np.array(self._cpr)
-        self._rad_array = np.array(self._rad)
+        self._cpr_array[:] = self._cpr
+        self._rad_array[:] = self._rad
 
     def track(self, q_rad: list, t_s: float) -> None:
         """The plant reached ``q_rad`` (list of floats, rad) at ``t_s`` (s)."""
@@ -581,14 +587,12 @@ class EdgeTimedVelocity:
 
     def track_steps(self, q_steps: np.ndarray, t_steps: np.ndarray) -> None:
         """:meth:`track` for each row of ``q_steps`` (steps, n) (rad) at times ``t_steps`` (s), in one call."""
-        _track_edges(q_steps, t_steps, self._cpr_array, 1.0 / self.clock_hz, self._x, self._count, self._t,
-                     self._edge_t, self._edge_count)
+        _track_edge_rows(q_steps, t_steps, 1.0 / self.clock_hz, self._edges, self._count)
 
     def sample(self, t_s: float) -> np.ndarray:
         """The estimate at sample time ``t_s`` (rad/s, shape (n,))."""
         out = self.velocity_rad_s.copy()
-        _sample_edges(float(t_s), self.rest_after_s, self._rad_array, self._edge_t, self._edge_count, self._sample_t,
-                      self._sample_count, out)
+        _sample_edge_rows(float(t_s), self.rest_after_s, self._edges, out)
         self.velocity_rad_s = out
         return out.copy()
 
@@ -636,6 +640,23 @@ def _sample_edges(t_s, rest_after_s, rad_per_count, edge_t, edge_count, sample_t
                 out[j] = 0.0
             elif abs(out[j]) > bound:
                 out[j] = math.copysign(bound, out[j])
+
+
+#: EdgeTimedVelocity's float state: attribute -> row of its ``_edges`` array (``_t``: [0] of its row).
+_EDGE_ROWS = {"_x": 0, "_edge_t": 1, "_edge_count": 2, "_sample_t": 3, "_sample_count": 4, "_cpr_array": 5,
+              "_rad_array": 6, "_t": 7}
+
+
+@jit
+def _track_edge_rows(q_steps, t_steps, tick_s, edges, count_state):
+    """:func:`_track_edges` on EdgeTimedVelocity's ``_edges`` rows (:data:`_EDGE_ROWS`)."""
+    _track_edges(q_steps, t_steps, edges[5], tick_s, edges[0], count_state, edges[7, :1], edges[1], edges[2])
+
+
+@jit
+def _sample_edge_rows(t_s, rest_after_s, edges, out):
+    """:func:`_sample_edges` on EdgeTimedVelocity's ``_edges`` rows (:data:`_EDGE_ROWS`)."""
+    _sample_edges(t_s, rest_after_s, edges[6], edges[1], edges[2], edges[3], edges[4], out)
 
 
 @jit

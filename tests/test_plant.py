@@ -239,8 +239,9 @@ def test_interpreted_kernels_give_the_compiled_results():
 
 
 def test_compiled_clamp_is_numpys(paper):
-    """Plant.advance clamps an array command with ``_clamp`` (compiled), a list with numpy's
-    ``minimum(maximum(·))``: the same commands (NaN stays NaN), the same motion."""
+    """Plant.advance clamps a float array command with ``_clamp`` (compiled, in
+    ``integrate_packed``), a list with numpy's ``minimum(maximum(·))``: the same commands (NaN
+    stays NaN), the same motion, with and without a contact."""
     from jointguard.sim.plant import _clamp
     robot, dyn = paper
     limit = np.array([j.current_limit_a for j in robot.joints])
@@ -253,12 +254,41 @@ def test_compiled_clamp_is_numpys(paper):
         assert _clamp(command, limit, out)
         np.testing.assert_array_equal(out, np.minimum(np.maximum(command, -limit), limit))
     assert not _clamp(np.zeros(3), limit, np.empty(2))
-    compiled, numpy_ = Plant(robot, dyn, [0.4, -0.2]), Plant(robot, dyn, [0.4, -0.2])
+    for contact in (None, "sheet"):
+        plants = []
+        for _ in range(2):
+            sheet = (Sheet(stiffness_n_m=2000.0, damping_n_s_m=2.0, breaking_force_n=1e9, link_index=1,
+                           point_m=np.array([0.15, 0.0, 0.0]), plane_point_m=np.array([0.2, 0.05, 0.0]),
+                           normal=np.array([-1.0, 0.0, 0.0])) if contact else None)
+            plants.append(Plant(robot, dyn, [0.4, -0.2], contact=sheet))
+        compiled, numpy_ = plants
+        for k in range(100):
+            command = 3.0 * limit * np.sin([0.1 * k, 0.17 * k])
+            assert np.array_equal(compiled.advance(command, 10)[0], numpy_.advance(command.tolist(), 10)[0])
+            assert np.array_equal(compiled.tau_ext_nm, numpy_.tau_ext_nm)
+        assert compiled.q == numpy_.q and compiled.qd == numpy_.qd
+        assert np.array_equal(compiled.current_a, numpy_.current_a)
+        assert contact is None or compiled.contact.first_contact_s is not None      # the contact steps ran
+
+
+def test_packed_integrator_is_the_integrator(paper):
+    """``integrate_packed`` (one buffer for the constants) steps as ``integrate`` given them one by
+    one, bit for bit, through a torque-loss fault's onset."""
+    robot, dyn = paper
+    packed = Plant(robot, dyn, [0.4, -0.2], faults=(TorqueLoss(1, 0.5, 0.05),))
+    plain = Plant(robot, dyn, [0.4, -0.2], faults=(TorqueLoss(1, 0.5, 0.05),))
+    state = plain._state.copy()
+    scratch, lower = np.zeros_like(plain._scratch), np.zeros_like(plain._lower)
     for k in range(100):
-        command = 3.0 * limit * np.sin([0.1 * k, 0.17 * k])
-        assert np.array_equal(compiled.advance(command, 10)[0], numpy_.advance(command.tolist(), 10)[0])
-    assert compiled.q == numpy_.q and compiled.qd == numpy_.qd
-    assert np.array_equal(compiled.current_a, numpy_.current_a)
+        command = np.array([2.0 * np.sin(0.1 * k), -1.5])
+        q_steps, t_steps = packed.advance(command, 10)
+        mine_q, mine_t = np.empty((10, 2)), np.empty(10)
+        clamped = np.minimum(np.maximum(command, -plain._limit), plain._limit)
+        plain._kernel.integrate(state, clamped, np.zeros(2), 10, plain.config.step_s, plain._alpha,
+                                plain._kt.copy(), plain._friction_table.copy(), plain._faults.copy(),
+                                np.zeros(7), mine_q, mine_t, scratch, lower)
+        assert np.array_equal(q_steps, mine_q) and np.array_equal(t_steps, mine_t)
+    assert np.array_equal(packed._state, state) and packed._state[1].any()          # it moved
 
 
 def test_hall_offset_of_sensor_faults(paper):
