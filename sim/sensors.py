@@ -161,20 +161,23 @@ class HallCurrentSensor:
     def advance(self, current_a, dt_s: float) -> None:
         """Advance filter and noise by ``dt_s`` (s) with ``current_a`` (A) held over the step."""
         current = _vector(current_a, self.n, "motor current (A)")
-        step = self._step_terms.get(dt_s) if type(dt_s) is float else None     # only checked steps are kept
-        dt = dt_s
-        if step is None:
-            dt = _period(dt_s)
-            step = self._step_terms.get(dt)
-        if step is None:
-            # (decay, noise scale) of a step; the same step repeats every sample
-            decay = np.exp(-dt / self._time_constant_s)
-            step = self._step_terms[dt] = (decay, self.noise_v_rms * np.sqrt(1.0 - decay * decay))
-        decay, noise_scale = step
+        decay, noise_scale = self._step(dt_s)
         filtered, noise = np.empty(self.n), np.empty(self.n)
         _hall_step(current, self.filtered_current_a, self._noise_v, decay, noise_scale,
                    self._rng.standard_normal(self.n), filtered, noise)
         self.filtered_current_a, self._noise_v = filtered, noise
+
+    def _step(self, dt_s) -> tuple[np.ndarray, np.ndarray]:
+        """(decay, noise scale) of a step of ``dt_s`` (s), checked; the same step repeats every
+        sample, so each is computed once."""
+        step = self._step_terms.get(dt_s) if type(dt_s) is float else None     # only checked steps are kept
+        if step is None:
+            dt = _period(dt_s)
+            step = self._step_terms.get(dt)
+            if step is None:
+                decay = np.exp(-dt / self._time_constant_s)
+                step = self._step_terms[dt] = (decay, self.noise_v_rms * np.sqrt(1.0 - decay * decay))
+        return step
 
     def sample(self, current_a, dt_s: float) -> np.ndarray:
         """:meth:`advance`, then the output voltage (V), shape (n,)."""
@@ -277,13 +280,17 @@ class CurrentDecoder:
         """Motor currents (A, shape (n,)) for ADC codes."""
         if isinstance(codes, np.ndarray) and codes.dtype == np.int64 and codes.shape == (self.n,):
             out = np.empty(self.n)
-            scale = self.__dict__.get("_scale")
-            if scale is None or scale[0] is not self.gain or scale[1] is not self.amps_per_code:
-                scale = self._scale = (self.gain, self.amps_per_code, self.gain * self.amps_per_code)
-            if _decode_codes(codes, self.max_code, scale[2], self.zero_code, self.offset_a, out):
+            if _decode_codes(codes, self.max_code, self.amps_per_code_gained(), self.zero_code, self.offset_a, out):
                 return out
         arr = self.check_codes(codes)          # other types, or a bad code: the checked path (and its error)
         return self.gain * self.amps_per_code * (arr - self.zero_code) - self.offset_a
+
+    def amps_per_code_gained(self) -> np.ndarray:
+        """``gain · amps_per_code`` (A/LSB, shape (n,)), kept while both stay the same arrays."""
+        scale = self.__dict__.get("_scale")
+        if scale is None or scale[0] is not self.gain or scale[1] is not self.amps_per_code:
+            scale = self._scale = (self.gain, self.amps_per_code, self.gain * self.amps_per_code)
+        return scale[2]
 
     def calibrated(self, zero_current_codes, reference_codes=None, reference_current_a=None) -> "CurrentDecoder":
         """A decoder calibrated from recorded codes.
@@ -468,6 +475,7 @@ class JointSensors:
         self.encoder = EncoderQuantizer.from_robot(robot)
         self.n = robot.n_dof
         self._q = np.zeros(self.n)
+        self._compiled_step = True
 
     def reset(self, current_a=None, q_rad=None) -> None:
         self.hall.reset(current_a)
@@ -475,8 +483,24 @@ class JointSensors:
 
     def advance(self, current_a, q_rad, dt_s: float) -> None:
         """The plant moved by ``dt_s`` (s) with motor currents ``current_a`` (A) to ``q_rad`` (rad)."""
+        hall = self.hall
+        if type(current_a) is np.ndarray and type(q_rad) is np.ndarray and self._compiled_step:
+            # one compiled pass (HallCurrentSensor.advance's step and the angle's copy); a
+            # non-finite value takes the checked path below for its error, after this draw
+            decay, noise_scale = hall._step(dt_s)
+            n = self.n
+            normals = hall._rng.standard_normal(n)
+            filtered, noise, q = np.empty(n), np.empty(n), np.empty(n)
+            try:
+                done = _sensors_step(current_a, q_rad, hall.filtered_current_a, hall._noise_v, decay, noise_scale,
+                                     normals, filtered, noise, q)
+            except Exception:                 # a type the kernel does not take (e.g. 2-D): the checked path
+                done = self._compiled_step = False
+            if done:
+                hall.filtered_current_a, hall._noise_v, self._q = filtered, noise, q
+                return
         q = _vector(q_rad, self.n, "joint angle (rad)")
-        self.hall.advance(current_a, dt_s)
+        hall.advance(current_a, dt_s)
         self._q = q.copy()
 
     def read(self) -> tuple[np.ndarray, np.ndarray]:
@@ -540,16 +564,22 @@ class EdgeTimedVelocity:
         """At rest at ``q_rad`` (rad), time ``t_s`` (s)."""
         q = _vector(q_rad, self.n, "joint angle (rad)").tolist()
         x = [qj * c for qj, c in zip(q, self._cpr)]
-        self._x = np.array(x)                                       # position in counts (float)
         self._count = np.array([math.floor(v + _COUNT_NUDGE) for v in x], dtype=np.int64)
-        self._t = np.array([float(t_s)])
-        self._edge_count = self._count.astype(float)                # position of the last edge, counts
-        self._edge_t = np.full(self.n, float(t_s))
-        self._sample_count = self._edge_count.copy()                # edge position and time at the last sample
-        self._sample_t = np.full(self.n, float(t_s))
+        # the float state in one (8, n) array (:data:`_EDGE_ROWS`; the kernels take it as one
+        # argument), these attributes its rows
+        edges = self._edges = np.zeros((len(_EDGE_ROWS), self.n))
+        for name, row in _EDGE_ROWS.items():
+            setattr(self, name, edges[row])
+        self._t = edges[_EDGE_ROWS["_t"], :1]
+        self._x[:] = x                                              # position in counts (float)
+        self._t[0] = float(t_s)
+        self._edge_count[:] = self._count                           # position of the last edge, counts
+        self._edge_t[:] = float(t_s)
+        self._sample_count[:] = self._edge_count                    # edge position and time at the last sample
+        self._sample_t[:] = float(t_s)
         self.velocity_rad_s = np.zeros(self.n)
-        self._cpr_array = np.array(self._cpr)
-        self._rad_array = np.array(self._rad)
+        self._cpr_array[:] = self._cpr
+        self._rad_array[:] = self._rad
 
     def track(self, q_rad: list, t_s: float) -> None:
         """The plant reached ``q_rad`` (list of floats, rad) at ``t_s`` (s)."""
@@ -557,14 +587,12 @@ class EdgeTimedVelocity:
 
     def track_steps(self, q_steps: np.ndarray, t_steps: np.ndarray) -> None:
         """:meth:`track` for each row of ``q_steps`` (steps, n) (rad) at times ``t_steps`` (s), in one call."""
-        _track_edges(q_steps, t_steps, self._cpr_array, 1.0 / self.clock_hz, self._x, self._count, self._t,
-                     self._edge_t, self._edge_count)
+        _track_edge_rows(q_steps, t_steps, 1.0 / self.clock_hz, self._edges, self._count)
 
     def sample(self, t_s: float) -> np.ndarray:
         """The estimate at sample time ``t_s`` (rad/s, shape (n,))."""
         out = self.velocity_rad_s.copy()
-        _sample_edges(float(t_s), self.rest_after_s, self._rad_array, self._edge_t, self._edge_count, self._sample_t,
-                      self._sample_count, out)
+        _sample_edge_rows(float(t_s), self.rest_after_s, self._edges, out)
         self.velocity_rad_s = out
         return out.copy()
 
@@ -614,6 +642,23 @@ def _sample_edges(t_s, rest_after_s, rad_per_count, edge_t, edge_count, sample_t
                 out[j] = math.copysign(bound, out[j])
 
 
+#: EdgeTimedVelocity's float state: attribute -> row of its ``_edges`` array (``_t``: [0] of its row).
+_EDGE_ROWS = {"_x": 0, "_edge_t": 1, "_edge_count": 2, "_sample_t": 3, "_sample_count": 4, "_cpr_array": 5,
+              "_rad_array": 6, "_t": 7}
+
+
+@jit
+def _track_edge_rows(q_steps, t_steps, tick_s, edges, count_state):
+    """:func:`_track_edges` on EdgeTimedVelocity's ``_edges`` rows (:data:`_EDGE_ROWS`)."""
+    _track_edges(q_steps, t_steps, edges[5], tick_s, edges[0], count_state, edges[7, :1], edges[1], edges[2])
+
+
+@jit
+def _sample_edge_rows(t_s, rest_after_s, edges, out):
+    """:func:`_sample_edges` on EdgeTimedVelocity's ``_edges`` rows (:data:`_EDGE_ROWS`)."""
+    _sample_edges(t_s, rest_after_s, edges[6], edges[1], edges[2], edges[3], edges[4], out)
+
+
 @jit
 def _difference_velocity(counts, previous_counts, scale, smoothing, velocity, out):
     """VelocityEstimator's ``smoothing·v + (1 − smoothing)·(c − c_prev)·scale`` (rad/s), numpy's
@@ -638,6 +683,23 @@ def _hall_step(current, filtered, noise, decay, noise_scale, normals, filtered_o
     for j in range(current.shape[0]):
         filtered_out[j] = current[j] + (filtered[j] - current[j]) * decay[j]
         noise_out[j] = noise[j] * decay[j] + noise_scale[j] * normals[j]
+
+
+@jit
+def _sensors_step(current, q_rad, filtered, noise, decay, noise_scale, normals, filtered_out, noise_out, q_out):
+    """JointSensors.advance: the Hall step (:func:`_hall_step`) and the joint angles copied to
+    ``q_out``; False (nothing written) if an array is not one value per joint or a current or an
+    angle is not finite."""
+    n = filtered.shape[0]
+    if current.shape[0] != n or q_rad.shape[0] != n:
+        return False
+    for j in range(n):
+        if not (math.isfinite(current[j]) and math.isfinite(q_rad[j])):
+            return False
+    _hall_step(current, filtered, noise, decay, noise_scale, normals, filtered_out, noise_out)
+    for j in range(n):
+        q_out[j] = q_rad[j]
+    return True
 
 
 @jit
