@@ -196,6 +196,8 @@ class Emulator:
         self._lsb = self.device.program.residual_format.lsb
         self._zero = np.zeros(robot.n_dof)
         self._counts_per_rad = robot.counts_per_rad()           # Robot.to_rad's divisor, computed once
+        # setpoint codes (counts << 16) per radian
+        self._setpoint_per_rad = np.asarray(self._counts_per_rad, dtype=float) * (1 << _FRAC_SETPOINT)
         # row m: joint j's bit of the flag mask m (read-only rows the loop copies into its columns)
         masks = np.arange(1 << robot.n_dof)
         self._mask_bits = (masks[:, None] >> np.arange(robot.n_dof)[None, :] & 1).astype(bool)
@@ -343,11 +345,9 @@ class Emulator:
             position_rad=np.asarray(counts, dtype=float) / self._counts_per_rad,       # Robot.to_rad
             velocity_rad_s=np.asarray(velocity, dtype=float), friction_torque_nm=self._zero,
             contact=self._mask_bits[out.contact], collision=self._mask_bits[out.collision], stop=out.reaction != 0)
-        k = loop.k
-        loop.advance(record)
-        position = self.node.setpoints() if self.top is None else self.top.control.trajectory.position
-        setpoints = [p / (1 << _FRAC_SETPOINT) for p in position]
-        loop.columns["q_ref_rad"][k] = np.asarray(setpoints, dtype=float) / self._counts_per_rad
+        # the reference recorded is the FPGA's own setpoint of this update (its trajectory's)
+        position = node.setpoints() if self.top is None else self.top.control.trajectory.position
+        loop.advance(record, q_ref_rad=np.array(position, dtype=float) / self._setpoint_per_rad)
         self.stats["updates"] += 1
         self._send_pending()
 
