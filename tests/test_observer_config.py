@@ -87,9 +87,10 @@ def _hashes(robot_name, options, tmp_path, capsys, monkeypatch, *, with_verify: 
 
 
 @pytest.mark.parametrize("robot_name, options, with_verify", [
-    ("paper-2r", [], True),
+    # the default options of each robot: the same commands as with an option (slow: ~15-20 s each)
+    pytest.param("paper-2r", [], True, marks=pytest.mark.slow),
     ("paper-2r", ["--gain", "25"], True),
-    ("ur5", [], False),
+    pytest.param("ur5", [], False, marks=pytest.mark.slow),
     ("ur5", ["--gain", "25"], False),
 ])
 def test_every_command_builds_the_same_program(robot_name, options, with_verify, tmp_path, capsys, monkeypatch):
