@@ -90,9 +90,10 @@ def _check_top(robot, program, recording, tmp_path, *, start: int, updates: int,
 
 
 def test_engine_paper_2r(paper_2r, tmp_path):
-    """The engine's Verilog on 400 updates of the 2R run around its collision: 0 mismatches."""
+    """The engine's Verilog on 180 updates of the 2R run around its collision (the flags cleared
+    at 60, the collision's stop at 146): 0 mismatches."""
     robot, program, recording = paper_2r
-    results = _check_engine(program, recording, tmp_path, start=1900, updates=400, clear_at=60)
+    results = _check_engine(program, recording, tmp_path, start=1900, updates=180, clear_at=60)
     assert results["torque_enable"][60] == 1 and results["torque_enable"][-1] == 0
 
 
