@@ -485,18 +485,19 @@ class JointSensors:
         """The plant moved by ``dt_s`` (s) with motor currents ``current_a`` (A) to ``q_rad`` (rad)."""
         hall = self.hall
         if type(current_a) is np.ndarray and type(q_rad) is np.ndarray and self._compiled_step:
-            # one compiled pass (HallCurrentSensor.advance's step and the angle's copy); a
-            # non-finite value takes the checked path below for its error, after this draw
-            decay, noise_scale = hall._step(dt_s)
+            # one compiled pass (HallCurrentSensor.advance's step and the angle's copy); a value
+            # that is not one finite number per joint takes the checked path below for its error,
+            # before the noise is drawn (a refused step leaves the sensors as they were)
             n = self.n
-            normals = hall._rng.standard_normal(n)
-            filtered, noise, q = np.empty(n), np.empty(n), np.empty(n)
             try:
-                done = _sensors_step(current_a, q_rad, hall.filtered_current_a, hall._noise_v, decay, noise_scale,
-                                     normals, filtered, noise, q)
+                usable = _joint_vectors_finite(current_a, q_rad, n)
             except Exception:                 # a type the kernel does not take (e.g. 2-D): the checked path
-                done = self._compiled_step = False
-            if done:
+                usable = self._compiled_step = False
+            if usable:
+                decay, noise_scale = hall._step(dt_s)
+                filtered, noise, q = np.empty(n), np.empty(n), np.empty(n)
+                _sensors_step(current_a, q_rad, hall.filtered_current_a, hall._noise_v, decay, noise_scale,
+                              hall._rng.standard_normal(n), filtered, noise, q)
                 hall.filtered_current_a, hall._noise_v, self._q = filtered, noise, q
                 return
         q = _vector(q_rad, self.n, "joint angle (rad)")
@@ -645,18 +646,24 @@ def _sample_edges(t_s, rest_after_s, rad_per_count, edge_t, edge_count, sample_t
 #: EdgeTimedVelocity's float state: attribute -> row of its ``_edges`` array (``_t``: [0] of its row).
 _EDGE_ROWS = {"_x": 0, "_edge_t": 1, "_edge_count": 2, "_sample_t": 3, "_sample_count": 4, "_cpr_array": 5,
               "_rad_array": 6, "_t": 7}
+# the rows as the kernels below index them (numba takes module-level ints as constants)
+_ROW_X, _ROW_EDGE_T, _ROW_EDGE_COUNT = _EDGE_ROWS["_x"], _EDGE_ROWS["_edge_t"], _EDGE_ROWS["_edge_count"]
+_ROW_SAMPLE_T, _ROW_SAMPLE_COUNT = _EDGE_ROWS["_sample_t"], _EDGE_ROWS["_sample_count"]
+_ROW_CPR, _ROW_RAD, _ROW_T = _EDGE_ROWS["_cpr_array"], _EDGE_ROWS["_rad_array"], _EDGE_ROWS["_t"]
 
 
 @jit
 def _track_edge_rows(q_steps, t_steps, tick_s, edges, count_state):
     """:func:`_track_edges` on EdgeTimedVelocity's ``_edges`` rows (:data:`_EDGE_ROWS`)."""
-    _track_edges(q_steps, t_steps, edges[5], tick_s, edges[0], count_state, edges[7, :1], edges[1], edges[2])
+    _track_edges(q_steps, t_steps, edges[_ROW_CPR], tick_s, edges[_ROW_X], count_state, edges[_ROW_T, :1],
+                 edges[_ROW_EDGE_T], edges[_ROW_EDGE_COUNT])
 
 
 @jit
 def _sample_edge_rows(t_s, rest_after_s, edges, out):
     """:func:`_sample_edges` on EdgeTimedVelocity's ``_edges`` rows (:data:`_EDGE_ROWS`)."""
-    _sample_edges(t_s, rest_after_s, edges[6], edges[1], edges[2], edges[3], edges[4], out)
+    _sample_edges(t_s, rest_after_s, edges[_ROW_RAD], edges[_ROW_EDGE_T], edges[_ROW_EDGE_COUNT], edges[_ROW_SAMPLE_T],
+                  edges[_ROW_SAMPLE_COUNT], out)
 
 
 @jit
@@ -686,20 +693,23 @@ def _hall_step(current, filtered, noise, decay, noise_scale, normals, filtered_o
 
 
 @jit
-def _sensors_step(current, q_rad, filtered, noise, decay, noise_scale, normals, filtered_out, noise_out, q_out):
-    """JointSensors.advance: the Hall step (:func:`_hall_step`) and the joint angles copied to
-    ``q_out``; False (nothing written) if an array is not one value per joint or a current or an
-    angle is not finite."""
-    n = filtered.shape[0]
+def _joint_vectors_finite(current, q_rad, n):
+    """True if ``current`` and ``q_rad`` are each one finite value per joint (``n``)."""
     if current.shape[0] != n or q_rad.shape[0] != n:
         return False
     for j in range(n):
         if not (math.isfinite(current[j]) and math.isfinite(q_rad[j])):
             return False
-    _hall_step(current, filtered, noise, decay, noise_scale, normals, filtered_out, noise_out)
-    for j in range(n):
-        q_out[j] = q_rad[j]
     return True
+
+
+@jit
+def _sensors_step(current, q_rad, filtered, noise, decay, noise_scale, normals, filtered_out, noise_out, q_out):
+    """JointSensors.advance on inputs :func:`_joint_vectors_finite` accepted: the Hall step
+    (:func:`_hall_step`) and the joint angles copied to ``q_out``."""
+    _hall_step(current, filtered, noise, decay, noise_scale, normals, filtered_out, noise_out)
+    for j in range(q_out.shape[0]):
+        q_out[j] = q_rad[j]
 
 
 @jit

@@ -293,7 +293,7 @@ def test_compiled_sensor_steps_are_the_numpy_formulas(robot):
 def test_compiled_joint_sensor_step_is_the_checked_path(robot):
     """JointSensors.advance on arrays (one compiled pass, ``_sensors_step``) and on lists (the
     checked path: HallCurrentSensor.advance and a copy of the angles) give the same state and
-    reads bit for bit; bad values get the checked path's errors."""
+    reads bit for bit; bad values get the checked path's errors and change nothing."""
     compiled, checked = JointSensors(robot, seed=3), JointSensors(robot, seed=3)
     for sensors in (compiled, checked):
         sensors.reset([0.2, -0.1], [0.1, 0.2])
@@ -311,6 +311,11 @@ def test_compiled_joint_sensor_step_is_the_checked_path(robot):
         compiled.advance(np.zeros(2), np.array([np.nan, 0.0]), 1e-3)
     with pytest.raises(ValueError, match=r"^motor current \(A\) = \[inf, 0.0\]; expected finite numbers$"):
         compiled.advance(np.array([np.inf, 0.0]), np.zeros(2), 1e-3)
+    # the refused steps drew no noise: the next step is still the checked path's, bit for bit
+    compiled.advance(np.array([0.3, 0.1]), np.array([0.2, 0.1]), 1e-3)
+    checked.advance([0.3, 0.1], [0.2, 0.1], 1e-3)
+    assert np.array_equal(compiled.hall._noise_v, checked.hall._noise_v)
+    assert np.array_equal(compiled.hall.filtered_current_a, checked.hall.filtered_current_a)
     with pytest.raises(ValueError, match=r"^joint angle \(rad\): shape \(1, 2\); expected \(2,\)$"):
         compiled.advance(np.zeros(2), np.zeros((1, 2)), 1e-3)      # a type the kernel does not take
     with pytest.raises(ValueError, match=r"^joint angle \(rad\): shape \(3,\); expected \(2,\)$"):
