@@ -395,9 +395,8 @@ class BitExactObserver:
         self.residual_codes, self.gravity_codes = list(residual), list(gravity)
         self.updates += 1
         lsb, g_lsb = self._lsb
-        cached = self._flag_tuples
-        contact_now, collision_now, _ = cached.get(now) or self._flag_bits(now)
-        contact, collision, torque_enable = cached.get(self.flags) or self._flag_bits(self.flags)
+        contact_now, collision_now, _ = self._flag_bits(now)
+        contact, collision, torque_enable = self._flag_bits(self.flags)
         return ObserverOutputs(residual, tuple([c * lsb for c in residual]), contact_now, collision_now, contact,
                                collision, torque_enable, gravity, tuple([c * g_lsb for c in gravity]))
 
