@@ -45,9 +45,8 @@ def run(robot: str, duration_s: float, protocol: str, priority: list) -> dict:
     # lines) and then blocks the emulator's writes, which made it fall ever further behind
     # with --rt-priority the bus server runs SCHED_FIFO too, as the emulator's one peer on the
     # path of every frame (socketcand only: python-can-remote's server has no such option)
-    server_priority = priority[1] if priority and protocol == "socketcand" else None
-    with BusServer(0, protocol=protocol, rt_priority=server_priority and int(server_priority)) as server, \
-            tempfile.TemporaryFile() as log:
+    server_priority = int(priority[1]) if priority and protocol == "socketcand" else None
+    with BusServer(0, protocol=protocol, rt_priority=server_priority) as server, tempfile.TemporaryFile() as log:
         master = can.Bus(**server.config)
         emulator = subprocess.Popen([sys.executable, "-m", "jointguard", "emulate", "--robot", robot, "--realtime",
                                      "--duration", str(duration_s), *bus_arguments(server.config), *priority,
