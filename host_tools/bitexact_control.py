@@ -22,7 +22,7 @@ from dataclasses import replace
 from jointguard.hdl.joint_control import (INV_KT_FORMAT, KD_FORMAT, KP_FORMAT, KR_FORMAT, LEVEL_COLLISION,
                                           LEVEL_CONTACT, LEVEL_FAULT, LIMIT_REGISTERS, POSITION_ERROR_LIMIT,
                                           REACTION_CUT_TORQUE, REACTION_NONE, REACTION_REFLEX, REACTION_ZERO_G,
-                                          TORQUE_NM, ControlConfig, align)
+                                          TORQUE_NM, ControlConfig, _rnd)
 from jointguard.protocol.registers import Status
 from jointguard.hdl.trajectory import (ACCEL_PEAK_Q16, REFUSE_ACCELERATION, REFUSE_DURATION, REFUSE_INHIBITED,
                                        REFUSE_JOINT, REFUSE_NONE, REFUSE_POSITION, REFUSE_QUEUE_FULL,
@@ -33,10 +33,6 @@ __all__ = ["BitExactTrajectory", "BitExactJointControl"]
 _FRAC = 32
 _HALF = _FRAC - 1                # _rnd(x, _FRAC)'s first shift
 _ONE = 1 << _FRAC
-
-
-def _rnd(x: int, f: int) -> int:
-    return x if f == 0 else ((x >> (f - 1)) + 1) >> 1
 
 
 class _Joint:
@@ -246,11 +242,13 @@ class BitExactJointControl:
         sp_pos, sp_vel = self.trajectory.step(abort, position)
         tmax, elim = TORQUE_NM.max_int, POSITION_ERROR_LIMIT
         reaction, kp, kd, kr = self.reaction, self.kp, self.kd, self.kr
-        residual_shift, gravity_frac = 16 + cfg.residual_frac - 20, cfg.gravity_frac
+        residual_shift, gravity_shift = 16 + cfg.residual_frac - 20, cfg.gravity_frac - 20
+        inv_kt, current_limit = cfg.inv_kt, cfg.current_limit
         out = []
         for j in range(n):
             # only the term the reaction uses is formed (the others have no effect)
-            g = align(int(gravity[j]), gravity_frac, 20)
+            g = int(gravity[j])               # align(g, gravity_frac, 20), written out
+            g = ((g >> (gravity_shift - 1)) + 1) >> 1 if gravity_shift > 0 else g << -gravity_shift
             if reaction == REACTION_ZERO_G:
                 total = g
             elif reaction == REACTION_REFLEX:
@@ -263,8 +261,8 @@ class BitExactJointControl:
                 # _rnd(Kp·e, 24) + _rnd(Kd·ė, 20), written out
                 total = g + (((kp[j] * e >> 23) + 1) >> 1) + (((kd[j] * (sp_vel[j] - int(velocity[j])) >> 19) + 1) >> 1)
             tau = -tmax if total < -tmax else (tmax if total > tmax else total)
-            amps = ((tau * cfg.inv_kt[j] >> 36) + 1) >> 1                  # _rnd(τ·inv_kt, 37)
-            lim = cfg.current_limit[j]
+            amps = ((tau * inv_kt[j] >> 36) + 1) >> 1                      # _rnd(τ·inv_kt, 37)
+            lim = current_limit[j]
             out.append(-lim if amps < -lim else (lim if amps > lim else amps))
         self.current_command = out
         self.updates += 1

@@ -35,6 +35,8 @@ Semantics (also the gateware's, see ``hdl.can_node``)
 
 from __future__ import annotations
 
+import struct
+
 from jointguard.hdl.isa import Opcode
 from jointguard.protocol.busload import cyclic_load_fits
 from jointguard.protocol.dictionary import COMPUTED_KEYS, CONSTANT, LOCAL, REGISTER, DeviceProfile
@@ -81,10 +83,13 @@ class BitExactNode:
             self._by_index.setdefault(index, {})[sub] = entry
         self._rx = {p.cob_id: p for p in profile.rpdos}
         self._flag_order = [ins.flag for ins in top.program.instructions if ins.op == Opcode.CMP]
-        # per PDO, its entries' (value of no argument, bit mask, bytes): the objects a PDO maps
-        # are fixed, so is where each value comes from (:meth:`_value_of`)
-        self._packers = {pdo.number: tuple((self._value_of(entry), (1 << entry.bits) - 1, entry.size)
-                                           for entry in (profile.entry(i, s) for i, s in pdo.entries))
+        # the statusword's registers, by their code readers (:meth:`_statusword`)
+        self._status_readers = tuple(top.code_reader(profile.register_map[name].address)
+                                     for name in ("reaction", "reaction_level", "contact_mask"))
+        # per PDO, its entries' (value of no argument, bit mask) and the little-endian unsigned
+        # layout of their sizes: the objects a PDO maps are fixed, so is where each value comes
+        # from (:meth:`_value_of`)
+        self._packers = {pdo.number: self._packer([profile.entry(i, s) for i, s in pdo.entries])
                          for pdo in (*profile.tpdos, profile.event_tpdo)}
         self._sync_tpdos = tuple((pdo, f"tpdo{pdo.number}_cob_id", f"tpdo{pdo.number}_transmission")
                                  for pdo in profile.tpdos if pdo.synchronous)
@@ -279,8 +284,27 @@ class BitExactNode:
                 self._send(pdo.cob_id, self._pdo_payload(pdo))
 
     def _pdo_payload(self, pdo) -> bytes:
-        """The PDO's mapped objects as :meth:`_read` gives them, packed as ``entry.bytes_of``."""
-        return b"".join((value() & mask).to_bytes(size, "little") for value, mask, size in self._packers[pdo.number])
+        """The PDO's mapped objects as :meth:`_read` gives them, packed as ``entry.bytes_of``
+        (each value's low ``entry.bits`` bits, little-endian, ``entry.size`` bytes)."""
+        layout, values = self._packers[pdo.number]
+        return layout.pack(*[value() & mask for value, mask in values])
+
+    def _packer(self, entries) -> tuple:
+        """(``struct.Struct`` of the entries' sizes, ((value of no argument, bit mask), ...))."""
+        codes = {1: "B", 2: "H", 4: "I", 8: "Q"}
+        for entry in entries:
+            if entry.size not in codes or entry.bits > 8 * entry.size:
+                raise ValueError(f"object 0x{entry.index:04X}.{entry.subindex}: {entry.bits} bits in {entry.size} bytes; "
+                                 "expected a PDO entry of 1, 2, 4 or 8 bytes")
+        return (struct.Struct("<" + "".join(codes[e.size] for e in entries)),
+                tuple((self._value_of(e), (1 << e.bits) - 1) for e in entries))
+
+    def _statusword(self) -> int:
+        """Object 0x6041: the CiA 402 state and the reaction status, from the registers' bus
+        words (a register's word is its code's low ``DATA_BITS`` bits)."""
+        word = (1 << DATA_BITS) - 1
+        reaction, level, contact = (read() & word for read in self._status_readers)
+        return statusword_of(self.cia402, reaction, level, contact)
 
     def _value_of(self, entry):
         """A function of no argument giving :meth:`_read`'s value of ``entry`` (low ``entry.bits``
@@ -288,6 +312,8 @@ class BitExactNode:
         if entry.where == CONSTANT:
             value = entry.default
             return lambda: value
+        if entry.where == LOCAL and entry.key == "statusword":
+            return self._statusword
         if entry.where == REGISTER and entry.bits <= DATA_BITS:
             # the bus word is the code's low 32 bits and ``code_of`` only sign-extends it back:
             # the low ``entry.bits`` bits are the code's own
@@ -320,10 +346,7 @@ class BitExactNode:
         if key == "cycle_period_us":
             return self.profile.sync_period_us(self.store["sync_period_updates"])
         if key == "statusword":
-            rmap = self.profile.register_map
-            return statusword_of(self.cia402, self.top.read(rmap["reaction"].address)[1],
-                                 self.top.read(rmap["reaction_level"].address)[1],
-                                 self.top.read(rmap["contact_mask"].address)[1])
+            return self._statusword()
         if key == "mode_display":
             return self.store["mode"]
         return self.store[key]

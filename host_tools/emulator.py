@@ -198,6 +198,12 @@ class Emulator:
         self._counts_per_rad = robot.counts_per_rad()           # Robot.to_rad's divisor, computed once
         # setpoint codes (counts << 16) per radian
         self._setpoint_per_rad = np.asarray(self._counts_per_rad, dtype=float) * (1 << _FRAC_SETPOINT)
+        # (multipliers, divisors) of one update's codes to SI, in _update's block order: current
+        # commands CURRENT_A → A, residuals (the program's format) → N·m, counts → rad, setpoints → rad
+        ones = np.ones(robot.n_dof)
+        self._to_si = (np.concatenate([ones * CURRENT_A.lsb, ones * self._lsb, ones, ones]),
+                       np.concatenate([ones, ones, np.asarray(self._counts_per_rad, dtype=float),
+                                       self._setpoint_per_rad]))
         # row m: joint j's bit of the flag mask m (read-only rows the loop copies into its columns)
         masks = np.arange(1 << robot.n_dof)
         self._mask_bits = (masks[:, None] >> np.arange(robot.n_dof)[None, :] & 1).astype(bool)
@@ -307,18 +313,23 @@ class Emulator:
                                                              data=data, is_extended_id=False, is_rx=received,
                                                              channel=LOG_CHANNEL))
 
-    def _send(self, can_id: int, data: bytes) -> None:
+    def _send(self, can_id: int, data: bytes) -> bool:
+        """One frame out; False when the bus failed (the run stops, :meth:`_bus_failed`)."""
         try:
             self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
         except (can.CanError, OSError) as exc:          # the bus went away: stop cleanly, say why
             self._bus_failed(exc)
-            return
-        self.stats["frames_out"] += 1
-        self._log_frame(can_id, data, False)
+            return False
+        if self._log_writer is not None:
+            self._log_frame(can_id, data, False)
+        return True
 
     def _send_pending(self) -> None:
-        for can_id, data in self.node.take():
-            self._send(can_id, data)
+        frames = self.node.take()
+        if frames:
+            send, stats = self._send, self.stats
+            for can_id, data in frames:
+                stats["frames_out"] += send(can_id, data)
 
     def _receive(self, can_id: int, data: bytes) -> None:
         self.stats["frames_in"] += 1
@@ -337,17 +348,21 @@ class Emulator:
         codes, counts, velocity = loop.sample()
         currents, velocities = self._front_end(codes, velocity)
         node.advance(self.cycles_per_update)           # update k comes at clock (k + 1)·P (module docstring)
-        out = node.update(currents, counts.tolist() if isinstance(counts, np.ndarray) else [int(c) for c in counts],
-                          velocities)
-        self.commands.current_a = np.array(out.current_command, dtype=float) * CURRENT_A.lsb
-        record = LoopOutput(
-            external_torque_nm=np.array(out.residual_codes, dtype=float) * self._lsb,
-            position_rad=np.asarray(counts, dtype=float) / self._counts_per_rad,       # Robot.to_rad
-            velocity_rad_s=np.asarray(velocity, dtype=float), friction_torque_nm=self._zero,
-            contact=self._mask_bits[out.contact], collision=self._mask_bits[out.collision], stop=out.reaction != 0)
+        counts_list = counts.tolist() if isinstance(counts, np.ndarray) else [int(c) for c in counts]
+        out = node.update(currents, counts_list, velocities)
         # the reference recorded is the FPGA's own setpoint of this update (its trajectory's)
         position = node.setpoints() if self.top is None else self.top.control.trajectory.position
-        loop.advance(record, q_ref_rad=np.array(position, dtype=float) / self._setpoint_per_rad)
+        # the codes to SI in one pass over one block (_to_si: ×1 and /1 are exact): current
+        # commands (A), residuals (N·m), positions (rad, Robot.to_rad), setpoints (rad)
+        n = self.robot.n_dof
+        block = np.array((*out.current_command, *out.residual_codes, *counts_list, *position),
+                         dtype=float) * self._to_si[0] / self._to_si[1]
+        self.commands.current_a = block[:n]
+        record = LoopOutput(
+            external_torque_nm=block[n:2 * n], position_rad=block[2 * n:3 * n],
+            velocity_rad_s=np.asarray(velocity, dtype=float), friction_torque_nm=self._zero,
+            contact=self._mask_bits[out.contact], collision=self._mask_bits[out.collision], stop=out.reaction != 0)
+        loop.advance(record, q_ref_rad=block[3 * n:])
         self.stats["updates"] += 1
         self._send_pending()
 
@@ -451,8 +466,9 @@ class Emulator:
             us = min(round(lateness * 1e6), 0xFFFFFFFF)
             log.warning("t = %.3f s: behind real time by %.1f ms (threshold %.1f ms)", self.sim_time_s,
                         lateness * 1e3, threshold * 1e3)
-            self._send(EMCY_BASE + self.node.node_id, LATE_EMCY_CODE.to_bytes(2, "little")
-                       + bytes([self.node.error_register]) + us.to_bytes(4, "little") + b"\0")
+            emcy = (LATE_EMCY_CODE.to_bytes(2, "little") + bytes([self.node.error_register])
+                    + us.to_bytes(4, "little") + b"\0")
+            self.stats["frames_out"] += self._send(EMCY_BASE + self.node.node_id, emcy)
         elif self._behind and lateness <= threshold / 2:
             self._behind = False
             log.info("t = %.3f s: caught up with real time (lateness %.1f ms)", self.sim_time_s, lateness * 1e3)

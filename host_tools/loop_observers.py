@@ -44,6 +44,7 @@ class FrontEndCodes:
     def __init__(self, robot):
         self.calibration = [sensor_calibration(joint.current_sensor) for joint in robot.joints]
         self.counts_per_rad = np.asarray(robot.counts_per_rad(), dtype=float)
+        self._counts_per_rad = self.counts_per_rad.tolist()
         # a pure function of the velocity: kept for the values seen last (a joint at rest reads
         # 0 every update)
         self._velocity_code = functools.lru_cache(maxsize=4096)(
@@ -55,9 +56,14 @@ class FrontEndCodes:
             for offset, gain in self.calibration]
 
     def __call__(self, current_codes, velocity_rad_s) -> tuple[list[int], list[int]]:
-        currents = [convert(int(code)) for convert, code in zip(self._current_code, current_codes)]
-        cps = self.counts_per_rad * np.asarray(velocity_rad_s, dtype=float)
-        velocities = [self._velocity_code(v) for v in cps.tolist()]
+        if type(current_codes) is np.ndarray and current_codes.dtype.kind == "i":
+            codes = current_codes.tolist()
+        else:
+            codes = [int(c) for c in current_codes]
+        currents = [convert(code) for convert, code in zip(self._current_code, codes)]
+        # counts/s = counts/rad · rad/s, one float product per joint (numpy's float64 product, bit for bit)
+        velocity = np.asarray(velocity_rad_s, dtype=float).tolist()
+        velocities = [self._velocity_code(c * v) for c, v in zip(self._counts_per_rad, velocity)]
         return currents, velocities
 
 
