@@ -186,8 +186,11 @@ class BitExactTop:
         """One update from a front-end sample: currents (CURRENT_A), encoder positions (counts,
         before the homing offset), velocities (VELOCITY_CPS), sensor flags (4-bit codes); the
         ``fault`` attribute is the fault input's level."""
-        n, held, wrap = self.n, self.held, POSITION_COUNTS.wrap
-        homed = [wrap(int(q) + held[key]) for q, key in zip(position_counts, self._home_keys)]
+        n, held = self.n, self.held
+        # POSITION_COUNTS.wrap (two's complement, signed), as one expression per joint
+        half = 1 << (POSITION_COUNTS.width - 1)
+        mask = (half << 1) - 1
+        homed = [((int(q) + held[key] + half) & mask) - half for q, key in zip(position_counts, self._home_keys)]
         current, velocity = [int(c) for c in current_codes], [int(v) for v in velocity_codes]
         self.sample = {"position": homed, "velocity": velocity, "current": current,
                        "sensor_flags": [int(f) for f in sensor_flags] if sensor_flags is not None else [0] * n}

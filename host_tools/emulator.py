@@ -333,7 +333,8 @@ class Emulator:
 
     def _receive(self, can_id: int, data: bytes) -> None:
         self.stats["frames_in"] += 1
-        self._log_frame(can_id, data, True)
+        if self._log_writer is not None:
+            self._log_frame(can_id, data, True)
         if can_id == SYNC_COB_ID:
             self.stats["syncs"] += 1
         self.node.receive(can_id, data)

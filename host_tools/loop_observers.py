@@ -11,7 +11,7 @@ run the HDL (``host_tools.hdl_loop``).
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -24,9 +24,9 @@ from .compiler import compile_observer
 __all__ = ["LoopOutput", "FixedPointLoopObserver", "front_end_codes", "FrontEndCodes"]
 
 
-@dataclass(frozen=True)
-class LoopOutput:
-    """What the loop records of one update (the fields it reads of ``sim.observer.ObserverOutput``)."""
+class LoopOutput(NamedTuple):
+    """What the loop records of one update (the fields it reads of ``sim.observer.ObserverOutput``).
+    (A named tuple: one per update, built in a third of a frozen dataclass's time.)"""
 
     external_torque_nm: np.ndarray
     position_rad: np.ndarray
