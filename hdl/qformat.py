@@ -10,6 +10,7 @@ those come from the model compiler (``jointguard.host_tools``).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -37,25 +38,27 @@ class QFormat:
     int_bits: int
     frac_bits: int
     is_signed: bool = True
+    # (width, lsb, min_int, max_int are computed once per format: cached properties, as the
+    # models convert with them every update)
 
     def __post_init__(self):
         if self.width < 1:
             raise FixedPointRangeError(f"Q{self.int_bits}.{self.frac_bits}: width {self.width} < 1")
 
-    @property
+    @functools.cached_property
     def width(self) -> int:
         return self.int_bits + self.frac_bits + (1 if self.is_signed else 0)
 
-    @property
+    @functools.cached_property
     def lsb(self) -> float:
         """The value of one LSB (physical units of the quantity)."""
         return math.ldexp(1.0, -self.frac_bits)
 
-    @property
+    @functools.cached_property
     def min_int(self) -> int:
         return -(1 << (self.width - 1)) if self.is_signed else 0
 
-    @property
+    @functools.cached_property
     def max_int(self) -> int:
         return (1 << (self.width - 1)) - 1 if self.is_signed else (1 << self.width) - 1
 
