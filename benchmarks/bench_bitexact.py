@@ -4,10 +4,24 @@ Run: ``python benchmarks/bench_bitexact.py [--updates N] [--repeat R]``.  For pa
 UR5 (their robot files' observer configuration at 1 kHz) it prints the program size, the
 compiled kernel's build time (cold, in an empty cache directory) and its load time from the
 cache, and the thread CPU time per update (best of R passes) of the generated Python step and
-of the compiled step (``host_tools.observer_kernel``), on two input streams: a smooth motion
-from rest (every joint's phase new at every update: each SINCOS runs ``cordic_sincos``) and a
-robot holding still with noisy currents and velocities (the sin/cos come from the cache), and
-the cost of one ``cordic_sincos`` call.  Both steps are checked to give the same outputs.
+of the compiled step (``host_tools.observer_kernel``, sin/cos included), on two input streams:
+a smooth motion from rest (every joint's phase new at every update: the Python step runs
+``cordic_sincos`` for each SINCOS) and a robot holding still with noisy currents and
+velocities (the Python step's sin/cos come from its cache), and the cost of one sin/cos:
+``cordic_sincos`` against the compiled unit (100,000 phases in one call).  Both steps are
+checked to give the same outputs.
+
+Measured (shared 2-core machine, thread CPU, best of 3, 2000 updates; before: session 6's
+start, the sin/cos in Python between two C calls):
+
+=========  =======  ===========  ===============  ==============
+robot      stream   Python step  compiled before  compiled now
+=========  =======  ===========  ===============  ==============
+paper-2r   moving   39.4 us      16.7 us          MOVING_2R
+paper-2r   holding  36.5 us      8.7 us           HOLDING_2R
+ur5        moving   245.5 us     50.3 us          MOVING_UR5
+ur5        holding  114.5 us     12.3 us          HOLDING_UR5
+=========  =======  ===========  ===============  ==============
 """
 
 import argparse
@@ -20,6 +34,7 @@ import numpy as np
 from jointguard.hdl.isa import Opcode
 from jointguard.hdl.sincos import cordic_sincos
 from jointguard.host_tools import observer_kernel
+from jointguard.host_tools.observer_kernel import cordic_codes
 from jointguard.host_tools.bitexact import BitExactObserver
 from jointguard.host_tools.compiler import compile_observer
 from jointguard.host_tools.streams import smooth_motion_codes
@@ -86,9 +101,16 @@ def main() -> None:
         for k in range(2000):
             cordic_sincos(phase + k, program.cordic)
         cordic_us = (time.thread_time() - start) / 2000 * 1e6
+        phases = np.arange(phase, phase + 100_000, dtype=np.int64)
+        cordic_codes(program.cordic, phases[:10])      # built (or loaded) outside the timing
+        start = time.thread_time()
+        compiled_sincos = cordic_codes(program.cordic, phases)
+        c_ns = (time.thread_time() - start) / len(phases) * 1e9
+        assert [tuple(v) for v in compiled_sincos[:2000].tolist()] == [cordic_sincos(int(p), program.cordic)
+                                                                       for p in phases[:2000]]
         print(f"{name}: {len(program.instructions)} instructions, {n_sincos} SINCOS | kernel build {cold:.2f} s cold, "
               f"load from cache {load_s * 1e3:.0f} ms (incl. the Python step's generation) | "
-              f"cordic_sincos {cordic_us:.1f} us/call")
+              f"sin/cos: cordic_sincos {cordic_us:.1f} us/call, compiled {c_ns:.0f} ns/call")
         for label, stream in (("moving", moving), ("holding", holding)):
             py = _cpu_per_update_us(lambda: BitExactObserver(program, compiled=False), stream, args.repeat)
             c = _cpu_per_update_us(lambda: BitExactObserver(program, compiled=True), stream, args.repeat)

@@ -7,10 +7,11 @@ Owns two executable readings of an :class:`~jointguard.host_tools.compiler.Obser
   latching.  Its hot path is a step generated from the program (one line per instruction,
   constants inlined): Python source (:func:`_generate`, the reference), and, where a C++
   compiler is found (``host_tools.cxxrtl.find_compiler``), the same program as C compiled once
-  per machine (``host_tools.observer_kernel``; 4x / 11x less CPU per update than the Python
-  step for paper-2r / the UR5 with the sin/cos cached, ``benchmarks/bench_bitexact.py``), with
-  the same results bit for bit (where no compiler is found the Python step runs);
-  ``JOINTGUARD_NO_JIT=1`` (as for ``sim.kernels``) or ``compiled=False`` keeps the Python step.
+  per machine, its sin/cos unit included (``host_tools.observer_kernel``: one C call per update;
+  about 10x / 20x less CPU per update than the Python step for paper-2r / the UR5, 3 to 6 us,
+  ``benchmarks/bench_bitexact.py``), with the same results bit for bit (where no compiler is
+  found the Python step runs); ``JOINTGUARD_NO_JIT=1`` (as for ``sim.kernels``) or
+  ``compiled=False`` keeps the Python step.
   :meth:`BitExactObserver.update_checked` interprets the program instead and checks every
   written value against the format the compiler gave it (the overflow test).
 * :class:`ProgramFloatObserver` evaluates the compiler's update equations (the module docstring
@@ -88,6 +89,10 @@ class ObserverOutputs:
     torque_enable: bool
     gravity_codes: tuple[int, ...] = ()
     gravity_nm: tuple[float, ...] = ()
+
+
+#: what BitExactObserver._commit builds ObserverOutputs with (not its frozen __init__)
+_new_outputs, _set_dict = object.__new__, object.__setattr__
 
 
 def _generate(program: ObserverProgram):
@@ -235,10 +240,12 @@ class BitExactObserver:
         self.reg_error = False
         self.reg_status = REG_OK
         self.updates = 0
-        # the input formats' ranges, and the flag words' tuples (they repeat: looked up, not rebuilt)
+        # the input formats' ranges
         self._input_ranges = tuple((what, fmt, fmt.min_int, fmt.max_int) for what, fmt in
                                    (("current", CURRENT_A), ("position", POSITION_COUNTS), ("velocity", VELOCITY_CPS)))
-        self._flag_tuples: dict = {}
+        #: (flags of this update, latched flags) -> ObserverOutputs' five flag fields (they
+        #: repeat: looked up, not rebuilt)
+        self._outputs_flags: dict = {}
         self._lsb = (program.residual_format.lsb,
                      program.gravity_format.lsb if program.gravity_format is not None else 0.0)
         if compiled or (compiled is None and _compiled_step_wanted()):
@@ -250,7 +257,7 @@ class BitExactObserver:
         from .observer_kernel import KernelNotBuilt, ObserverKernel
         self._build_at = None
         try:
-            kernel = ObserverKernel(self.program, self._sincos, build=build)
+            kernel = ObserverKernel(self.program, build=build)
         except KernelNotBuilt:
             self._build_at = self.updates + COMPILE_AFTER_UPDATES
             return
@@ -286,7 +293,7 @@ class BitExactObserver:
 
             def build() -> None:
                 try:
-                    result["kernel"] = ObserverKernel(self.program, self._sincos, build=True)
+                    result["kernel"] = ObserverKernel(self.program, build=True)
                 except Exception as error:  # noqa: BLE001 - reported by the updating thread
                     result["error"] = error
             thread = threading.Thread(target=build, name=f"observer kernel {self.program.robot_name}", daemon=True)
@@ -368,8 +375,9 @@ class BitExactObserver:
     def update(self, current_codes, position_counts, velocity_codes) -> ObserverOutputs:
         """One update from input codes: currents (CURRENT_A), positions (counts), velocities
         (VELOCITY_CPS)."""
-        if self.kernel is not None:
-            result = self.kernel.run(current_codes, position_counts, velocity_codes, self.fresh)
+        kernel = self.kernel
+        if kernel is not None:
+            result = kernel.run(current_codes, position_counts, velocity_codes, self.fresh)
             if result is not None:
                 return self._commit(*result)
             # not int codes in range, or a value beyond int64: the reference step decides
@@ -379,7 +387,7 @@ class BitExactObserver:
                 return self.update(current_codes, position_counts, velocity_codes)
         inputs = self._inputs(current_codes, position_counts, velocity_codes)
         out, now = self._step(self._registers, self._params, inputs, self.fresh, self._sincos)
-        return self._commit(out, now)
+        return self._commit_codes(out, now)
 
     def update_physical(self, current_a, position_counts, velocity_counts_s) -> ObserverOutputs:
         """:meth:`update` from physical values (A, counts, counts/s), rounded to the input formats."""
@@ -387,29 +395,39 @@ class BitExactObserver:
         n = self.n
         return self.update(codes[:n], codes[n:2 * n], codes[2 * n:])
 
-    def _commit(self, out, now) -> ObserverOutputs:
-        self.fresh = False
-        self.flags |= now
+    def _commit_codes(self, out, now) -> ObserverOutputs:
+        """:meth:`_commit` of the exports' codes (a list: residuals, then gravity)."""
         n = self.n
         residual, gravity = tuple(out[:n]), tuple(out[n:2 * n])
+        lsb, g_lsb = self._lsb
+        return self._commit(residual, gravity, tuple([c * lsb for c in residual]), tuple([c * g_lsb for c in gravity]),
+                            now)
+
+    def _commit(self, residual, gravity, residual_nm, gravity_nm, now) -> ObserverOutputs:
+        """The update's outputs (tuples; the kernel's ``run`` gives them so) and flags ``now``
+        latched."""
+        self.fresh = False
+        flags = self.flags = self.flags | now
         self.residual_codes, self.gravity_codes = list(residual), list(gravity)
         self.updates += 1
-        lsb, g_lsb = self._lsb
-        contact_now, collision_now, _ = self._flag_bits(now)
-        contact, collision, torque_enable = self._flag_bits(self.flags)
-        return ObserverOutputs(residual, tuple([c * lsb for c in residual]), contact_now, collision_now, contact,
-                               collision, torque_enable, gravity, tuple([c * g_lsb for c in gravity]))
+        bits = self._outputs_flags.get((now, flags))
+        if bits is None:
+            bits = self._outputs_flags[now, flags] = self._flag_bits(now)[:2] + self._flag_bits(flags)
+        contact_now, collision_now, contact, collision, torque_enable = bits
+        # ObserverOutputs(...) with one write of its attribute dict instead of the frozen
+        # dataclass's nine object.__setattr__ (a third of the compiled update's cost)
+        out = _new_outputs(ObserverOutputs)
+        _set_dict(out, "__dict__", {"residual_codes": residual, "residual_nm": residual_nm, "contact_now": contact_now,
+                                    "collision_now": collision_now, "contact": contact, "collision": collision,
+                                    "torque_enable": torque_enable, "gravity_codes": gravity, "gravity_nm": gravity_nm})
+        return out
 
     def _flag_bits(self, flags: int) -> tuple:
         """(contact bits, collision bits, no collision bit) of a flag word (bit 2i contact, 2i + 1
         collision of joint i)."""
-        bits = self._flag_tuples.get(flags)
-        if bits is None:
-            n = self.n
-            bits = self._flag_tuples[flags] = (
-                tuple(bool(flags >> (2 * i) & 1) for i in range(n)), tuple(bool(flags >> (2 * i + 1) & 1) for i in range(n)),
-                not any(flags >> (2 * i + 1) & 1 for i in range(n)))
-        return bits
+        n = self.n
+        return (tuple(bool(flags >> (2 * i) & 1) for i in range(n)),
+                tuple(bool(flags >> (2 * i + 1) & 1) for i in range(n)), not any(flags >> (2 * i + 1) & 1 for i in range(n)))
 
     def update_checked(self, current_codes, position_counts, velocity_codes, trace: list | None = None
                        ) -> ObserverOutputs:
@@ -486,7 +504,7 @@ class BitExactObserver:
                 out[ins.export - 1] = d
             if trace is not None:
                 trace.append((k, d))
-        return self._commit(out, now)
+        return self._commit_codes(out, now)
 
 
 class ProgramFloatObserver:

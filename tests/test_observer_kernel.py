@@ -1,7 +1,9 @@
 """Tests of host_tools/observer_kernel.py: the compiled observer step equals the generated Python
 step bit for bit (outputs, flags, state, parameters) over thousands of updates of both robots,
-with extreme input codes, restarts, parameter writes and state pokes; the buffer reads and
-writes as lists; refusals fall back to the Python step; the cache and the switches."""
+with extreme input codes, restarts, parameter writes and state pokes; its sin/cos unit equals
+``hdl.sincos.cordic_sincos`` (every phase of small parameter sets, random and edge phases of the
+programs' and of a set that needs __int128); the buffer reads and writes as lists; refusals
+fall back to the Python step; the cache and the switches."""
 
 import dataclasses
 
@@ -10,10 +12,12 @@ import pytest
 
 from jointguard.hdl.qformat import CURRENT_A, POSITION_COUNTS, VELOCITY_CPS, FixedPointRangeError
 from jointguard.host_tools import bitexact, observer_kernel
-from jointguard.host_tools.bitexact import BitExactObserver
+from jointguard.host_tools.bitexact import BitExactObserver, ObserverOutputs
 from jointguard.host_tools.compiler import compile_observer
 from jointguard.host_tools.cxxrtl import CompilerNotFound, find_compiler
-from jointguard.host_tools.observer_kernel import Int64Registers, KernelUnavailable, ObserverKernel, c_source
+from jointguard.hdl.sincos import CordicParameters, cordic_sincos
+from jointguard.host_tools.observer_kernel import (Int64Registers, KernelUnavailable, ObserverKernel, c_source,
+                                                   cordic_c_source, cordic_codes)
 from jointguard.sim.dynamics import Dynamics
 from jointguard.sim.robot import load_robot
 from configs import config_for
@@ -63,6 +67,67 @@ def random_codes(rng, n):
 
 def state_addresses(program):
     return program.state_registers["residual"] + program.state_registers["momentum_prev"]
+
+
+def edge_phases(params):
+    """Phase codes at and next to every quadrant and octant boundary, and codes beyond one turn
+    (negative ones too: both sides take them modulo 2^P)."""
+    p = params.phase_bits
+    quarter, eighth = 1 << (p - 2), 1 << (p - 3)
+    phases = {q * quarter + offset for q in range(4) for base in (0, eighth, quarter)
+              for offset in (base - 2, base - 1, base, base + 1, base + 2)}
+    return sorted(phases | {(1 << p) - 1, 1 << p, (1 << p) + 1, -1, -quarter, (1 << 62) + 12345, -(1 << 62)})
+
+
+def assert_sincos_equal(params, phases, got):
+    expected = [cordic_sincos(int(phase), params) for phase in phases]
+    bad = [(int(phase), tuple(g), e) for phase, g, e in zip(phases, got.tolist(), expected) if tuple(g) != e]
+    assert not bad, f"{len(bad)} of {len(phases)} phases differ, first {bad[:3]}"
+
+
+def test_program_sincos_unit_equals_cordic_sincos():
+    """The kernel's own sin/cos unit, for the parameters of every program the tests compile
+    (P = 32 > 20: random phases over the turn, and the edges)."""
+    rng = np.random.default_rng(21)
+    seen = set()
+    for variant in VARIANTS:
+        program = program_for(*variant)
+        if program.cordic in seen:
+            continue
+        seen.add(program.cordic)
+        assert "int64_t x = " in c_source(program)        # the programs' bounds fit int64
+        phases = np.concatenate([rng.integers(0, 1 << program.cordic.phase_bits, 40_000),
+                                 np.array(edge_phases(program.cordic), dtype=np.int64)])
+        assert_sincos_equal(program.cordic, phases, ObserverKernel(program).sincos_codes(phases))
+    assert seen
+
+
+@pytest.mark.parametrize("params", [CordicParameters.for_word(16),
+                                    pytest.param(CordicParameters.for_word(24), marks=pytest.mark.slow),
+                                    CordicParameters(phase_bits=14, out_frac_bits=9, iterations=7,
+                                                     angle_frac_bits=15, guard_bits=1)],
+                         ids=["word16", "word24", "guard1"])
+def test_cordic_every_phase(params):
+    """Every phase code of parameter sets with P <= 20 (the engine's defaults for 16- and 24-bit
+    words, one with a single guard bit and few rotations).  Slow: P = 20, 2^20 phases through
+    the Python model (8 s)."""
+    phases = np.arange(1 << params.phase_bits, dtype=np.int64)
+    assert_sincos_equal(params, phases, cordic_codes(params, phases))
+
+
+def test_wide_cordic_uses_int128_and_too_wide_is_refused():
+    """x, y and z beyond int64 are held in __int128, still equal to cordic_sincos; beyond
+    __int128 the generator refuses."""
+    wide = CordicParameters(phase_bits=60, out_frac_bits=61, iterations=60, angle_frac_bits=64)
+    source = cordic_c_source(wide)
+    assert "jg_wide x = " in source and "jg_wide z = " in source
+    rng = np.random.default_rng(4)
+    phases = np.concatenate([rng.integers(0, 1 << 60, 3000), np.array(edge_phases(wide), dtype=np.int64)])
+    assert_sincos_equal(wide, phases, cordic_codes(wide, phases))
+    with pytest.raises(KernelUnavailable, match="CORDIC x, y"):
+        cordic_c_source(CordicParameters(phase_bits=60, out_frac_bits=122, iterations=60, angle_frac_bits=64))
+    with pytest.raises(KernelUnavailable, match="angle_frac_bits = 65"):
+        cordic_c_source(CordicParameters(phase_bits=60, out_frac_bits=61, iterations=60, angle_frac_bits=65))
 
 
 @pytest.mark.parametrize("variant", VARIANTS, ids=["-".join(map(str, v)) for v in VARIANTS])
@@ -166,6 +231,26 @@ def test_bad_inputs_are_refused_like_the_python_step():
         assert fast.update(*as_array) == reference.update(*codes)
         assert fast.update(*as_float) == reference.update(*truncated)
     assert fast.kernel.refused == 3 * 4 + 1       # the bad codes and the short list only
+    codes = random_codes(rng, n)
+    assert fast.update(*(iter(c) for c in codes)) == reference.update(*(iter(c) for c in codes))
+    assert fast.kernel.refused == 3 * 4 + 2 and fast.registers == reference.registers
+
+
+def test_outputs_are_the_dataclass_its_constructor_gives():
+    """The outputs both steps build without ObserverOutputs' __init__ are what it builds: equal,
+    the same fields and repr, frozen; N·m as Python's int * float."""
+    program = program_for("ur5")
+    rng = np.random.default_rng(9)
+    for compiled in (True, False):
+        model = BitExactObserver(program, compiled=compiled)
+        for _ in range(20):
+            out = model.update(*random_codes(rng, program.n_dof))
+            built = ObserverOutputs(**{f.name: getattr(out, f.name) for f in dataclasses.fields(ObserverOutputs)})
+            assert out == built and repr(out) == repr(built) and dataclasses.asdict(out) == dataclasses.asdict(built)
+            assert out.residual_nm == tuple(c * program.residual_format.lsb for c in out.residual_codes)
+            assert out.gravity_nm == tuple(c * program.gravity_format.lsb for c in out.gravity_codes)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            out.residual_codes = ()
 
 
 def test_registers_behave_as_lists():
@@ -204,7 +289,7 @@ def test_switches_and_unavailable_programs(monkeypatch, tmp_path):
     observer_kernel._libraries.clear()
     assert BitExactObserver(program).kernel is None
     with pytest.raises(KernelUnavailable, match="no-such-compiler-jg"):
-        ObserverKernel(program, None)
+        ObserverKernel(program)
     # a compiler that fails: a warning, and the Python step goes on
     monkeypatch.setenv("CXX", "false")
     monkeypatch.setenv("JOINTGUARD_CACHE_DIR", str(tmp_path))
@@ -224,12 +309,12 @@ def test_kernel_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("JOINTGUARD_CACHE_DIR", str(tmp_path))
     observer_kernel._libraries.clear()
     program = program_for("paper-2r")
-    first = ObserverKernel(program, None)
+    first = ObserverKernel(program)
     assert first.build_s > 0 and first.library_path.parent == tmp_path
     observer_kernel._libraries.clear()
-    second = ObserverKernel(program, None)
+    second = ObserverKernel(program)
     assert second.build_s == 0 and second.library_path == first.library_path
-    other = ObserverKernel(program_for("paper-2r", integration="euler", kind="stribeck", rest="stiction"), None)
+    other = ObserverKernel(program_for("paper-2r", integration="euler", kind="stribeck", rest="stiction"))
     assert other.library_path != first.library_path
     assert sorted(p.suffix for p in tmp_path.iterdir()) == [".cc", ".cc", ".so", ".so"]
     observer_kernel._libraries.clear()
