@@ -11,17 +11,18 @@ velocities (the Python step's sin/cos come from its cache), and the cost of one 
 ``cordic_sincos`` against the compiled unit (100,000 phases in one call).  Both steps are
 checked to give the same outputs.
 
-Measured (shared 2-core machine, thread CPU, best of 3, 2000 updates; before: session 6's
-start, the sin/cos in Python between two C calls):
+Measured 2026-12-16 (shared 2-core machine, loaded; thread CPU per update, best of 3 passes of
+2000 updates, best of two runs alternated with session 6's start, whose compiled step left the
+sin/cos to ``cordic_sincos`` between two C calls; sin/cos: compiled 70-100 ns, Python 5-7 us):
 
-=========  =======  ===========  ===============  ==============
+=========  =======  ===========  ===============  ============
 robot      stream   Python step  compiled before  compiled now
-=========  =======  ===========  ===============  ==============
-paper-2r   moving   39.4 us      16.7 us          MOVING_2R
-paper-2r   holding  36.5 us      8.7 us           HOLDING_2R
-ur5        moving   245.5 us     50.3 us          MOVING_UR5
-ur5        holding  114.5 us     12.3 us          HOLDING_UR5
-=========  =======  ===========  ===============  ==============
+=========  =======  ===========  ===============  ============
+paper-2r   moving   38.9 us      16.6 us          3.4 us
+paper-2r   holding  23.8 us      5.7 us           3.2 us
+ur5        moving   154.2 us     36.1 us          6.3 us
+ur5        holding  100.1 us     8.9 us           5.7 us
+=========  =======  ===========  ===============  ============
 """
 
 import argparse
