@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import kernels
 from .controller import JointController
 from .dynamics import Dynamics
 from .kernels import jit
@@ -42,7 +43,7 @@ ISOLATION_WINDOW_S = 0.05
 #: DIAGNOSIS_SPAN_S.
 DIAGNOSIS_DELAY_S = 0.03
 DIAGNOSIS_SPAN_S = 0.3
-_FLOAT64 = np.dtype(np.float64)
+_FLOAT64, _INT64 = np.dtype(np.float64), np.dtype(np.int64)
 #: The recorded columns, in their order: name -> (width: 1 or "n" joints, dtype).  The float
 #: columns are views of one (ticks, 2 + 11 n) block and the flags of one (ticks, 2 n + 1) block,
 #: so that a tick is recorded by one call (:func:`_record_tick`, in this order).
@@ -164,6 +165,11 @@ class ClosedLoop:
         self._zeros = np.zeros(n)
         self._zeros.setflags(write=False)
         self._compiled_record = True
+        # the compiled tick (:data:`_TICK_SOURCE`; run as Python, the steps one by one) and the
+        # plant steps' buffers it fills
+        self._tick = _tick_kernel(self.plant).tick if kernels.JIT_ENABLED else None
+        self._q_steps, self._t_steps = np.empty((self.substeps, n)), np.empty(self.substeps)
+        self._tick_arguments = (None, None, None, ())
 
     def set_controller(self, controller, kind: str) -> None:
         """Control with ``controller`` (``trigger`` and ``command_a`` as
@@ -187,6 +193,7 @@ class ClosedLoop:
             places[name] = (widths[dtype], size, width == "n", dtype)
             widths[dtype] += size
         self._blocks = {dtype: np.zeros((ticks, width), dtype=dtype) for dtype, width in widths.items()}
+        self._rows, self._flags = self._blocks[float], self._blocks[bool]
         self.columns = {name: (self._blocks[dtype][:, start:start + size] if per_joint
                                else self._blocks[dtype][:, start])
                         for name, (start, size, per_joint, dtype) in places.items()}
@@ -203,6 +210,12 @@ class ClosedLoop:
 
     def sample(self):
         """(current ADC codes, encoder counts, edge-timed velocity rad/s) at this tick."""
+        if not self._sensor_faults:
+            codes, counts, velocity = self.sensors.read_with_velocity(self.velocity, self.k * self.period)
+            self._codes = codes
+            if self.record_analog:
+                self.hall_v.append(self.sensors.hall.voltage_v.copy())
+            return codes, counts, velocity
         codes, counts = self.sensors.read()
         for fault in self._sensor_faults:
             codes, counts = fault.corrupt(self.k * self.period, codes, counts)
@@ -222,7 +235,7 @@ class ClosedLoop:
         one finite value per joint is refused (ValueError) before the plant moves."""
         k, period = self.k, self.period
         t = k * period
-        if k >= len(self._blocks[float]):
+        if k >= len(self._rows):
             self._grow()
         plant, controller = self.plant, self.controller
         residual = out.external_torque_nm
@@ -250,6 +263,47 @@ class ClosedLoop:
         friction, contact, collision = out.friction_torque_nm, out.contact, out.collision
         codes, decoder, tau_ext = self._codes, self.decoder, plant.tau_ext_nm
         nd = np.ndarray
+        tick = self._tick
+        if (tick is not None and type(command) is nd and command.dtype is _FLOAT64 and command.shape == self._zeros.shape
+                and type(codes) is nd and codes.dtype is _INT64):
+            # the whole tick in one compiled call (:data:`_TICK_SOURCE`; a type it does not take
+            # fails before it runs); what it leaves undone (a refused row, a contact step, a refused
+            # sensor step) goes on as below
+            sensors, velocity = self.sensors, self.velocity
+            fixed = self._tick_arguments
+            if fixed[0] is not plant or fixed[1] is not sensors or fixed[2] is not velocity:
+                fixed = self._tick_arguments = self._fixed_tick_arguments()
+            if plant.contact is None:
+                mode = 0.0
+            else:
+                mode = plant._contact[0] = plant._contact_mode()
+            if mode >= 0.0:
+                hall = sensors.hall
+                if hall._drawn == len(hall._normals):
+                    hall._next_normals()
+                try:
+                    status = tick(self._rows, self._flags, k, t, q_meas, qd_est, q_ref, command, codes, decoder.max_code,
+                                  decoder.amps_per_code_gained(), decoder.zero_code, decoder.offset_a, tau_ext, residual,
+                                  friction, float(plant.contact_force_n), contact, collision, bool(stop),
+                                  check_reference, 1.0 / velocity.clock_hz, hall._normals, hall._drawn, *fixed[3])
+                except kernels.ARGUMENT_ERRORS:     # e.g. a list or a 2-D array: the steps one by one
+                    status, self._tick = -1, None
+                if status >= 0:
+                    steps = self.substeps
+                    if status:
+                        plant._no_contact_force()
+                    if status < steps:          # the kernel stopped at a contact: the plant's Python steps
+                        plant._advance_contact(steps, self._q_steps, self._t_steps, status, stopped=True)
+                        velocity.track_steps(self._q_steps, self._t_steps)
+                    if self.record_analog:
+                        self.q_steps.extend(self._q_steps.tolist())
+                    hall.zero_offset_v = plant.hall_voltage_offset_v()
+                    if status == steps:
+                        hall._drawn += 1
+                    else:                       # the sensors' own step (the error of a refused one)
+                        sensors.advance(state[2], state[0], period)
+                    self.k = k + 1
+                    return
         recorded = False
         if (self._compiled_record and type(q_meas) is nd and type(qd_est) is nd and type(q_ref) is nd
                 and type(command) is nd and type(codes) is nd and codes.dtype == np.int64 and type(tau_ext) is nd
@@ -276,6 +330,16 @@ class ClosedLoop:
         sensors.hall.zero_offset_v = plant.hall_voltage_offset_v()
         sensors.advance(state[2], state[0], period)
         self.k = k + 1
+
+    def _fixed_tick_arguments(self) -> tuple:
+        """(plant, sensors, velocity, the compiled tick's arguments from ``state`` on): arrays that
+        stay the same objects for the life of these three (the plant's state and buffer, the
+        edge state, the Hall state, the sensors' angles) and the Hall step of one period."""
+        plant, sensors, velocity = self.plant, self.sensors, self.velocity
+        decay, noise_scale = sensors.hall._step(self.period)
+        return (plant, sensors, velocity,
+                (plant.state_rows, plant._pack, plant._n_faults, plant._no_torque, self._q_steps, self._t_steps,
+                 velocity._edges, velocity._count, sensors.hall._state, sensors._q, decay, noise_scale))
 
     def _record_checked(self, k, t, state, q_meas, qd_est, q_ref, command, residual, out) -> None:
         """Tick ``k``'s row by numpy's stores (any input numpy takes; its errors, and the
@@ -378,6 +442,53 @@ def _record_tick(rows, flags, k, t, state, q_meas, qd_est, q_ref, command, codes
         flag[n + j] = collision[j]
     flag[2 * n] = stop
     return True
+
+
+#: One control tick after the controller, compiled per robot with the plant's ``integrate_packed``
+#: (``sim.plant``; its generated module is named in the source): ``ClosedLoop.advance``'s row
+#: (:func:`_record_tick`), the plant's steps, the edge tracking over them and the sensors' step,
+#: in one call instead of four.
+_TICK_SOURCE = '''
+@jit
+def tick(rows, flags, k, t, q_meas, qd_est, q_ref, command, codes, max_code, amps_per_code, zero_code, offset_a,
+         tau_ext, residual, friction, contact_force, contact, collision, stop, check_reference, tick_s, normals, drawn,
+         state, pack, n_faults, no_torque, q_steps, t_steps, edges, count_state, hall_state, q_sensors, decay,
+         noise_scale):
+    """Tick ``k``: ``_record_tick``; the plant's ``t_steps.shape[0]`` steps (``integrate_packed``,
+    the command clamped; ``state`` and ``pack`` the plant's) into ``q_steps``, ``t_steps``;
+    ``_track_edge_rows`` over them (EdgeTimedVelocity's ``edges``, ``count_state``); the Hall
+    sensors' step (``_sensors_step`` in place on ``hall_state`` (filtered current, noise) and
+    the sensors' angles ``q_sensors``, with the normals of row ``drawn``).  Returns the plant
+    steps done: −1 nothing done (the row refused), fewer than the steps (the kernel stopped at a
+    contact: nothing after the plant done), the steps (all done) or one more (the sensor step
+    refused: a current or an angle not finite)."""
+    if not _record_tick(rows, flags, k, t, state, q_meas, qd_est, q_ref, command, codes, max_code, amps_per_code,
+                        zero_code, offset_a, tau_ext, residual, friction, contact_force, contact, collision, stop,
+                        check_reference):
+        return -1
+    steps = t_steps.shape[0]
+    ran = integrate_packed(state, command, no_torque, steps, pack, n_faults, True, q_steps, t_steps)
+    if ran < steps:
+        return ran
+    _track_edge_rows(q_steps, t_steps, tick_s, edges, count_state)
+    current, q = state[2], state[0]
+    if not _joint_vectors_finite(current, q, q.shape[0]):
+        return steps + 1
+    _sensors_step(current, q, hall_state[0], hall_state[1], decay, noise_scale, normals[drawn], hall_state[0],
+                  hall_state[1], q_sensors)
+    return steps
+'''
+
+
+def _tick_kernel(plant: Plant):
+    """The compiled module of :data:`_TICK_SOURCE` for ``plant``'s integrator."""
+    from . import sensors
+    source = ("# Generated by jointguard.sim.closed_loop: one control tick; do not edit.\n"
+              "from jointguard.sim.closed_loop import _record_tick\n"
+              "from jointguard.sim.kernels import jit\n"
+              "from jointguard.sim.sensors import _joint_vectors_finite, _sensors_step, _track_edge_rows\n"
+              f"from {plant._kernel.__name__} import integrate_packed\n\n" + _TICK_SOURCE)
+    return kernels.load_module(f"tick_{plant.n}dof", source, depends_on=(__file__, sensors.__file__, kernels.__file__))
 
 
 def _summarise(settings, scenario, columns, controller, plant, diagnosis) -> dict:

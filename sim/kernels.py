@@ -21,7 +21,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ["jit", "JIT_ENABLED", "cache_dir", "load_module"]
+__all__ = ["jit", "JIT_ENABLED", "ARGUMENT_ERRORS", "cache_dir", "load_module"]
 
 
 def _numba_jit():
@@ -37,6 +37,9 @@ def _numba_jit():
 _numba = _numba_jit()
 #: True when kernels are compiled by numba (else they run as Python).
 JIT_ENABLED = _numba is not None
+#: What a compiled kernel's call raises for arguments it cannot take (numba's typing of a new
+#: type), before any of it runs: catching these retries nothing half done.
+ARGUMENT_ERRORS = (TypeError, _numba.core.errors.TypingError) if _numba is not None else ()
 
 
 def jit(function):

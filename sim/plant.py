@@ -388,32 +388,42 @@ class Plant:
             _clamp(command, self._limit, self._command)
         else:
             self._command[:] = command
-        command, clamp = self._command, False
-        done = 0
-        flag = self._contact
+        self._advance_contact(steps, q_steps, t_steps, 0)
+        return q_steps, t_steps
+
+    def _contact_mode(self) -> float:
+        """The kernel's contact flag for the next steps: 0 "free", the kernel runs to the end (no
+        contact, or a torn sheet: it pushes no more); 1 "watch", the kernel stops where the point
+        penetrates; −1 a contact that keeps state apart from its plane (a body region), once
+        touched: evaluated in Python every step."""
+        contact = self.contact
+        if contact is None or (isinstance(contact, Sheet) and contact.torn):
+            return 0.0
+        if contact.acts_apart and contact.first_contact_s is not None:
+            return -1.0
+        return 1.0
+
+    def _advance_contact(self, steps: int, q_steps: np.ndarray, t_steps: np.ndarray, done: int,
+                         stopped: bool = False) -> None:
+        """Steps ``done`` … ``steps`` − 1 of :meth:`advance` with a contact model, the command held in
+        :attr:`_command` (clamped); ``stopped``: the kernel has just stopped at a penetration
+        (step ``done`` is the Python contact model's)."""
+        command, flag = self._command, self._contact
         while done < steps:
-            # "free": the kernel runs to the end (a torn sheet: it pushes no more); "watch": the
-            # kernel stops where the point penetrates; a contact that keeps state apart from its
-            # plane (a body region) is evaluated in Python every step once touched.
-            if isinstance(contact, Sheet) and contact.torn:
-                mode = 0.0
-            elif contact.acts_apart and contact.first_contact_s is not None:
-                mode = -1.0
-            else:
-                mode = 1.0
-            flag[0] = mode
-            if mode >= 0.0:
-                rest_q, rest_t = (q_steps, t_steps) if done == 0 else (q_steps[done:], t_steps[done:])
-                ran = self._kernel.integrate_packed(self._state, command, self._no_torque, steps - done, self._pack,
-                                                    self._n_faults, clamp, rest_q, rest_t)
-                if ran:
-                    self._no_contact_force()
-                done += ran
-                if done == steps:
-                    break
+            if not stopped:
+                mode = flag[0] = self._contact_mode()
+                if mode >= 0.0:
+                    rest_q, rest_t = (q_steps, t_steps) if done == 0 else (q_steps[done:], t_steps[done:])
+                    ran = self._kernel.integrate_packed(self._state, command, self._no_torque, steps - done,
+                                                        self._pack, self._n_faults, False, rest_q, rest_t)
+                    if ran:
+                        self._no_contact_force()
+                    done += ran
+                    if done == steps:
+                        break
+            stopped = False
             self._contact_step(command, q_steps[done:done + 1], t_steps[done:done + 1])
             done += 1
-        return q_steps, t_steps
 
     def _no_contact_force(self) -> None:
         """The last step had no contact force: τ_ext = 0 (a new zero array only after a contact,

@@ -35,6 +35,8 @@ __all__ = ["HallCurrentSensor", "Adc", "CurrentDecoder", "EncoderQuantizer", "Ve
 # x = c·(1 ± 2 ulp), which floor() could turn into c − 1.  A nudge of 1e-9 counts (≈ 1.5e-14 rad
 # on paper-2r) makes the round trip counts → rad → counts exact; it is far below one count.
 _COUNT_NUDGE = 1e-9
+#: Steps of Hall noise drawn from the generator at a time (HallCurrentSensor._draw).
+_NORMALS_AHEAD = 128
 
 
 def make_rng(seed) -> np.random.Generator:
@@ -137,6 +139,14 @@ class HallCurrentSensor:
         self._time_constant_s = 1.0 / (2.0 * math.pi * self.bandwidth_hz)
         self._step_terms: dict = {}
         self._rng = make_rng(seed)
+        # The noise's standard normals are drawn ahead, _NORMALS_AHEAD steps at a time (one
+        # draw of the generator per block: the same numbers in the same order as one draw per
+        # step), unless the generator is shared (``seed`` a Generator): then one step at a time.
+        self._normals_ahead = 1 if isinstance(seed, np.random.Generator) else _NORMALS_AHEAD
+        self._normals, self._drawn = np.empty((0, n)), 0
+        # the state in one (2, n) array: filtered current (A), noise (V); advanced in place
+        self._state = np.zeros((2, n))
+        self._noise_v = self._state[1]
         self.reset()
 
     @classmethod
@@ -150,22 +160,42 @@ class HallCurrentSensor:
     def reset(self, current_a=None) -> None:
         """Settle the filter at ``current_a`` (A, default 0) and draw a fresh noise state."""
         current = np.zeros(self.n) if current_a is None else _vector(current_a, self.n, "motor current (A)")
-        self.filtered_current_a = current.copy()
-        self._noise_v = self.noise_v_rms * self._rng.standard_normal(self.n)
+        self._state[0] = current
+        np.multiply(self.noise_v_rms, self._draw(), out=self._noise_v)
+
+    @property
+    def filtered_current_a(self) -> np.ndarray:
+        """The bandwidth filter's state (A, shape (n,)), a copy."""
+        return self._state[0].copy()
+
+    @filtered_current_a.setter
+    def filtered_current_a(self, value) -> None:
+        self._state[0] = value
+
+    def _next_normals(self) -> np.ndarray:
+        """The next step's standard normals, shape (n,): row :attr:`_drawn` of :attr:`_normals`
+        (drawn now if the block is used up), not yet taken (:meth:`_draw` takes it)."""
+        if self._drawn == len(self._normals):
+            self._normals, self._drawn = self._rng.standard_normal((self._normals_ahead, self.n)), 0
+        return self._normals[self._drawn]
+
+    def _draw(self) -> np.ndarray:
+        """The next step's standard normals, shape (n,), taken."""
+        normals = self._next_normals()
+        self._drawn += 1
+        return normals
 
     @property
     def voltage_v(self) -> np.ndarray:
         return (self.zero_current_v + self.zero_offset_v
-                + self.sensitivity_v_a * self.sensitivity_scale * self.filtered_current_a + self._noise_v)
+                + self.sensitivity_v_a * self.sensitivity_scale * self._state[0] + self._noise_v)
 
     def advance(self, current_a, dt_s: float) -> None:
         """Advance filter and noise by ``dt_s`` (s) with ``current_a`` (A) held over the step."""
         current = _vector(current_a, self.n, "motor current (A)")
         decay, noise_scale = self._step(dt_s)
-        filtered, noise = np.empty(self.n), np.empty(self.n)
-        _hall_step(current, self.filtered_current_a, self._noise_v, decay, noise_scale,
-                   self._rng.standard_normal(self.n), filtered, noise)
-        self.filtered_current_a, self._noise_v = filtered, noise
+        state = self._state
+        _hall_step(current, state[0], state[1], decay, noise_scale, self._draw(), state[0], state[1])
 
     def _step(self, dt_s) -> tuple[np.ndarray, np.ndarray]:
         """(decay, noise scale) of a step of ``dt_s`` (s), checked; the same step repeats every
@@ -479,7 +509,8 @@ class JointSensors:
 
     def reset(self, current_a=None, q_rad=None) -> None:
         self.hall.reset(current_a)
-        self._q = np.zeros(self.n) if q_rad is None else _vector(q_rad, self.n, "joint angle (rad)").copy()
+        # in place: the array stays the sensors' own for their life
+        self._q[:] = 0.0 if q_rad is None else _vector(q_rad, self.n, "joint angle (rad)")
 
     def advance(self, current_a, q_rad, dt_s: float) -> None:
         """The plant moved by ``dt_s`` (s) with motor currents ``current_a`` (A) to ``q_rad`` (rad)."""
@@ -495,28 +526,58 @@ class JointSensors:
                 usable = self._compiled_step = False
             if usable:
                 decay, noise_scale = hall._step(dt_s)
-                filtered, noise, q = np.empty(n), np.empty(n), np.empty(n)
-                _sensors_step(current_a, q_rad, hall.filtered_current_a, hall._noise_v, decay, noise_scale,
-                              hall._rng.standard_normal(n), filtered, noise, q)
-                hall.filtered_current_a, hall._noise_v, self._q = filtered, noise, q
+                state = hall._state
+                _sensors_step(current_a, q_rad, state[0], state[1], decay, noise_scale, hall._draw(), state[0], state[1],
+                              self._q)
                 return
         q = _vector(q_rad, self.n, "joint angle (rad)")
         hall.advance(current_a, dt_s)
-        self._q = q.copy()
+        self._q[:] = q
+
+    def _read_arguments(self) -> tuple | None:
+        """:func:`_read_codes_and_counts`' inputs but the outputs (the Hall state as one array), or
+        None if the Hall offset is not one value per joint (then only the checked path reads).
+        Kept while the arrays they come from stay the same objects (the sensitivities are
+        read-only: their product is kept)."""
+        hall, adc = self.hall, self.adc
+        key = self.__dict__.get("_read_key")
+        if (key is not None and key[0] is hall.zero_offset_v and key[1] is hall.zero_current_v
+                and key[2] is hall.sensitivity_v_a and key[3] is hall.sensitivity_scale and key[4] is adc.lsb_v
+                and key[5] is adc.max_code):
+            return key[6]
+        offset = np.asarray(hall.zero_offset_v, dtype=float)
+        if offset.shape != (self.n,):
+            return None
+        arguments = (hall.zero_current_v, offset, hall.sensitivity_v_a * hall.sensitivity_scale, hall._state,
+                     adc.lsb_v, adc.max_code, self._q, self.encoder._counts_per_rad)
+        if offset is hall.zero_offset_v:          # an array of its own (not a conversion): kept
+            self._read_key = (offset, hall.zero_current_v, hall.sensitivity_v_a, hall.sensitivity_scale, adc.lsb_v,
+                              adc.max_code, arguments)
+        return arguments
 
     def read(self) -> tuple[np.ndarray, np.ndarray]:
         """(current ADC codes, encoder counts), both int64 (n,), as the FPGA samples them now."""
-        hall, codes, counts = self.hall, np.empty(self.n, dtype=np.int64), np.empty(self.n, dtype=np.int64)
-        offset = np.asarray(hall.zero_offset_v, dtype=float)
-        gain = self.__dict__.get("_volts_per_amp")
-        if gain is None or gain[0] is not hall.sensitivity_v_a or gain[1] is not hall.sensitivity_scale:
-            gain = self._volts_per_amp = (hall.sensitivity_v_a, hall.sensitivity_scale,
-                                          hall.sensitivity_v_a * hall.sensitivity_scale)
-        if offset.shape == (self.n,) and _read_codes_and_counts(
-                hall.zero_current_v, offset, gain[2], hall.filtered_current_a,
-                hall._noise_v, self.adc.lsb_v, self.adc.max_code, self._q, self.encoder._counts_per_rad, codes, counts):
-            return codes, counts
-        return self.adc.codes(hall.voltage_v), self.encoder.counts(self._q)   # non-finite: the checked path
+        codes, counts = np.empty(self.n, dtype=np.int64), np.empty(self.n, dtype=np.int64)
+        arguments = self._read_arguments()
+        if arguments is not None:
+            zero, offset, gain, state, lsb, max_code, q, counts_per_rad = arguments
+            if _read_codes_and_counts(zero, offset, gain, state[0], state[1], lsb, max_code, q, counts_per_rad, codes,
+                                      counts):
+                return codes, counts
+        return self.adc.codes(self.hall.voltage_v), self.encoder.counts(self._q)   # non-finite: the checked path
+
+    def read_with_velocity(self, velocity: "EdgeTimedVelocity", t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`read` and ``velocity.sample(t_s)`` (rad/s) in one compiled call: (codes, counts,
+        velocity).  A voltage or an angle that is not finite: :meth:`read`'s error, before the
+        velocity is sampled."""
+        n = self.n
+        codes, counts, out = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64), np.empty(n)
+        arguments = self._read_arguments()
+        if arguments is not None and _read_and_sample_edges(*arguments, codes, counts, float(t_s),
+                                                            velocity.rest_after_s, velocity._edges, out):
+            return codes, counts, out
+        codes, counts = self.read()                         # the checked path: its error (or its codes)
+        return codes, counts, velocity.sample(t_s)
 
     def sample(self, current_a, q_rad, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`advance` then :meth:`read`."""
@@ -565,20 +626,23 @@ class EdgeTimedVelocity:
         """At rest at ``q_rad`` (rad), time ``t_s`` (s)."""
         q = _vector(q_rad, self.n, "joint angle (rad)").tolist()
         x = [qj * c for qj, c in zip(q, self._cpr)]
-        self._count = np.array([math.floor(v + _COUNT_NUDGE) for v in x], dtype=np.int64)
-        # the float state in one (8, n) array (:data:`_EDGE_ROWS`; the kernels take it as one
-        # argument), these attributes its rows
-        edges = self._edges = np.zeros((len(_EDGE_ROWS), self.n))
-        for name, row in _EDGE_ROWS.items():
-            setattr(self, name, edges[row])
-        self._t = edges[_EDGE_ROWS["_t"], :1]
+        if "_edges" not in self.__dict__:
+            # the float state in one array, a row per :data:`_EDGE_ROWS` entry (the kernels take it
+            # as one argument), these attributes its rows (``_estimate``: the last sample's
+            # estimate); it and the counts are reset in place, the same arrays for the estimator's life
+            edges = self._edges = np.zeros((len(_EDGE_ROWS), self.n))
+            for name, row in _EDGE_ROWS.items():
+                setattr(self, name, edges[row])
+            self._t = edges[_EDGE_ROWS["_t"], :1]
+            self._count = np.zeros(self.n, dtype=np.int64)
+        self._edges[:] = 0.0
+        self._count[:] = [math.floor(v + _COUNT_NUDGE) for v in x]
         self._x[:] = x                                              # position in counts (float)
         self._t[0] = float(t_s)
         self._edge_count[:] = self._count                           # position of the last edge, counts
         self._edge_t[:] = float(t_s)
         self._sample_count[:] = self._edge_count                    # edge position and time at the last sample
         self._sample_t[:] = float(t_s)
-        self.velocity_rad_s = np.zeros(self.n)
         self._cpr_array[:] = self._cpr
         self._rad_array[:] = self._rad
 
@@ -592,10 +656,14 @@ class EdgeTimedVelocity:
 
     def sample(self, t_s: float) -> np.ndarray:
         """The estimate at sample time ``t_s`` (rad/s, shape (n,))."""
-        out = self.velocity_rad_s.copy()
+        out = np.empty(self.n)
         _sample_edge_rows(float(t_s), self.rest_after_s, self._edges, out)
-        self.velocity_rad_s = out
-        return out.copy()
+        return out
+
+    @property
+    def velocity_rad_s(self) -> np.ndarray:
+        """The last sample's estimate (rad/s, shape (n,)), a copy."""
+        return self._estimate.copy()
 
 
 @jit
@@ -645,11 +713,12 @@ def _sample_edges(t_s, rest_after_s, rad_per_count, edge_t, edge_count, sample_t
 
 #: EdgeTimedVelocity's float state: attribute -> row of its ``_edges`` array (``_t``: [0] of its row).
 _EDGE_ROWS = {"_x": 0, "_edge_t": 1, "_edge_count": 2, "_sample_t": 3, "_sample_count": 4, "_cpr_array": 5,
-              "_rad_array": 6, "_t": 7}
+              "_rad_array": 6, "_t": 7, "_estimate": 8}
 # the rows as the kernels below index them (numba takes module-level ints as constants)
 _ROW_X, _ROW_EDGE_T, _ROW_EDGE_COUNT = _EDGE_ROWS["_x"], _EDGE_ROWS["_edge_t"], _EDGE_ROWS["_edge_count"]
 _ROW_SAMPLE_T, _ROW_SAMPLE_COUNT = _EDGE_ROWS["_sample_t"], _EDGE_ROWS["_sample_count"]
 _ROW_CPR, _ROW_RAD, _ROW_T = _EDGE_ROWS["_cpr_array"], _EDGE_ROWS["_rad_array"], _EDGE_ROWS["_t"]
+_ROW_ESTIMATE = _EDGE_ROWS["_estimate"]
 
 
 @jit
@@ -661,9 +730,13 @@ def _track_edge_rows(q_steps, t_steps, tick_s, edges, count_state):
 
 @jit
 def _sample_edge_rows(t_s, rest_after_s, edges, out):
-    """:func:`_sample_edges` on EdgeTimedVelocity's ``_edges`` rows (:data:`_EDGE_ROWS`)."""
+    """:func:`_sample_edges` on EdgeTimedVelocity's ``_edges`` rows (:data:`_EDGE_ROWS`): the
+    estimate row moves on, ``out`` gets a copy of it."""
+    estimate = edges[_ROW_ESTIMATE]
     _sample_edges(t_s, rest_after_s, edges[_ROW_RAD], edges[_ROW_EDGE_T], edges[_ROW_EDGE_COUNT], edges[_ROW_SAMPLE_T],
-                  edges[_ROW_SAMPLE_COUNT], out)
+                  edges[_ROW_SAMPLE_COUNT], estimate)
+    for j in range(out.shape[0]):
+        out[j] = estimate[j]
 
 
 @jit
@@ -734,4 +807,16 @@ def _read_codes_and_counts(zero_v, offset_v, volts_per_amp, filtered_a, noise_v,
             return False
         codes[j] = int(min(max(math.floor(volts / lsb_v[j]), 0), max_code[j]))
         counts[j] = math.floor(q_rad[j] * counts_per_rad[j] + _COUNT_NUDGE)
+    return True
+
+
+@jit
+def _read_and_sample_edges(zero_v, offset_v, volts_per_amp, hall_state, lsb_v, max_code, q_rad, counts_per_rad, codes,
+                           counts, t_s, rest_after_s, edges, velocity):
+    """JointSensors.read_with_velocity: :func:`_read_codes_and_counts` (the Hall state's rows:
+    filtered current, noise), then, if it read, :func:`_sample_edge_rows` into ``velocity``."""
+    if not _read_codes_and_counts(zero_v, offset_v, volts_per_amp, hall_state[0], hall_state[1], lsb_v, max_code,
+                                  q_rad, counts_per_rad, codes, counts):
+        return False
+    _sample_edge_rows(t_s, rest_after_s, edges, velocity)
     return True

@@ -1,8 +1,11 @@
 """sim.closed_loop: the paper's experiment and its claims, on the 2R arm and the UR5."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
+from jointguard.sim import kernels
 from jointguard.sim.closed_loop import SimulationSettings, simulate
 from jointguard.sim.dynamics import Dynamics
 from jointguard.sim.observer_config import PAPER_SETTING
@@ -205,6 +208,7 @@ def test_compiled_recording_is_numpys_stores(monkeypatch, paper):
     assert checked == []                                  # the compiled recorder took every tick
     monkeypatch.setattr(closed_loop, "_record_tick", lambda *a: False)
     stores = closed_loop.ClosedLoop(settings, open_ended=True)
+    stores._tick = None                                   # the steps one by one (the compiled tick records too)
     _tick(stores, _float_observer(stores), 2400)
     assert len(checked) == 2400
     ours, theirs = compiled.result(), stores.result()
@@ -266,3 +270,88 @@ def test_a_given_reference_of_any_array_like_is_recorded(paper):
     assert np.array_equal(series[0]["q_ref_rad"][:, 0], np.arange(20.0))
     for name in series[0]:
         assert np.array_equal(series[0][name], series[1][name]) and np.array_equal(series[0][name], series[2][name])
+
+
+class _Passthrough:
+    """The emulator's kind of controller: it returns commands set from outside (A)."""
+
+    def __init__(self, n):
+        self.current_a = np.zeros(n)
+
+    def trigger(self, t_s, q_meas):
+        pass
+
+    def command_a(self, t_s, q_meas, qd_est, reference_now, residual_nm, period_s):
+        return self.current_a
+
+
+@pytest.mark.parametrize("robot_name, scenario, analog", [
+    ("paper-2r", "paper-sheet", True), ("paper-2r", "iso-hand", False), ("paper-2r", "clamp", False),
+    ("paper-2r", "sensor-offset", True), ("paper-2r", "torque-loss", False), ("ur5", "stiff-hit", False)])
+def test_compiled_tick_is_the_steps_one_by_one(robot_name, scenario, analog):
+    """The compiled tick (record, plant, edge tracking and sensor step in one call, the contact's
+    Python steps where the kernel stops) and the steps one by one (``_tick = None``): the same
+    columns, analog records and final state bit for bit, with the float controller and with a
+    passthrough given ``q_ref_rad`` (the emulator's way), through contacts and faults."""
+    from jointguard.sim.closed_loop import ClosedLoop
+    settings = SimulationSettings.for_robot(load_robot(robot_name), scenario=scenario, duration_s=1.6)
+    for passthrough in (False, True):
+        loops = [ClosedLoop(settings, record_analog=analog) for _ in range(2)]
+        loops[1]._tick = None
+        assert loops[0]._tick is not None or not kernels.JIT_ENABLED
+        for loop in loops:
+            observer = _float_observer(loop)
+            if passthrough:
+                loop.set_controller(_Passthrough(loop.robot.n_dof), "test")
+                drive = np.random.default_rng(3)
+            while not loop.done:
+                out = observer.update(*loop.sample())
+                if passthrough:
+                    loop.controller.current_a = (loop.plant.current_a + drive.normal(0.0, 0.3, loop.robot.n_dof))
+                    loop.advance(out, observer, q_ref_rad=loop.plant.state_rows[0].copy())
+                else:
+                    loop.advance(out, observer)
+        ours, theirs = (loop.result() for loop in loops)
+        assert ours.summary == theirs.summary
+        for name, values in theirs.series.items():
+            assert np.array_equal(ours.series[name], values), name
+        assert np.array_equal(loops[0].plant.state_rows, loops[1].plant.state_rows)
+        assert np.array_equal(np.array(loops[0].hall_v), np.array(loops[1].hall_v))
+        assert np.array_equal(np.array(loops[0].q_steps), np.array(loops[1].q_steps))
+
+
+def test_compiled_tick_refuses_as_the_steps_do(paper):
+    """A non-finite command (the plant's state turns NaN): the compiled tick records the row,
+    moves the plant and refuses the sensor step with the sensors' own error, as the steps one
+    by one do; a type the kernel does not take (a list) is recorded by the steps one by one."""
+    from jointguard.sim.closed_loop import ClosedLoop
+    settings = SimulationSettings.for_robot(paper, scenario="free", duration_s=0.05)
+    errors, rows = [], []
+    for one_by_one in (False, True):
+        loop = ClosedLoop(settings)
+        if one_by_one:
+            loop._tick = None
+        controller = _Passthrough(2)
+        loop.set_controller(controller, "test")
+        observer = _float_observer(loop)
+        for _ in range(3):
+            loop.advance(observer.update(*loop.sample()), observer)
+        controller.current_a = np.array([np.nan, 0.0])
+        with pytest.raises(ValueError) as error:
+            loop.advance(observer.update(*loop.sample()), observer)
+        errors.append(str(error.value))
+        rows.append(loop._rows[:4].copy())
+    assert errors[0] == errors[1] and errors[0].startswith("joint angle (rad) = [nan")
+    assert np.array_equal(rows[0], rows[1], equal_nan=True) and np.isnan(rows[0][3]).any()
+    loops = [ClosedLoop(settings) for _ in range(2)]
+    loops[1]._tick = None
+    for loop in loops:
+        observer = _float_observer(loop)
+        for k in range(6):
+            out = observer.update(*loop.sample())
+            if k == 2:
+                out = dataclasses.replace(out, contact=tuple(out.contact.tolist()))
+            loop.advance(out, observer)
+    assert loops[0]._tick is None or not kernels.JIT_ENABLED          # the tuple: the steps one by one from then on
+    for name, values in loops[1].result().series.items():
+        assert np.array_equal(loops[0].result().series[name], values), name

@@ -322,3 +322,50 @@ def test_compiled_joint_sensor_step_is_the_checked_path(robot):
         compiled.advance(np.zeros(2), np.zeros(3), 1e-3)
     with pytest.raises(ValueError, match=r"^time step 0.0 s; expected a finite value > 0$"):
         compiled.advance(np.zeros(2), np.zeros(2), 0.0)
+
+
+def test_hall_noise_drawn_in_blocks_is_the_per_step_draw(robot):
+    """The Hall noise drawn ahead in blocks (a seed of its own) is the noise of one draw per
+    step (a shared Generator: drawn step by step), bit for bit, across several blocks and a reset."""
+    from jointguard.sim.sensors import _NORMALS_AHEAD
+    blocks, shared = HallCurrentSensor.from_robot(robot, seed=11), HallCurrentSensor.from_robot(
+        robot, seed=np.random.default_rng(11))
+    assert blocks._normals_ahead == _NORMALS_AHEAD > 1 and shared._normals_ahead == 1
+    rng = np.random.default_rng(2)
+    for k in range(3 * _NORMALS_AHEAD + 5):
+        current = rng.normal(0.0, 2.0, 2)
+        blocks.advance(current, 1e-3)
+        shared.advance(current.tolist(), 1e-3)
+        if k == _NORMALS_AHEAD + 3:
+            blocks.reset([0.1, 0.2])
+            shared.reset([0.1, 0.2])
+        assert np.array_equal(blocks.voltage_v, shared.voltage_v), k
+        assert np.array_equal(blocks.filtered_current_a, shared.filtered_current_a)
+
+
+def test_read_with_velocity_is_read_then_sample(robot):
+    """``JointSensors.read_with_velocity`` (one compiled call) gives ``read()`` and
+    ``EdgeTimedVelocity.sample`` bit for bit; a non-finite angle gets read()'s error and leaves
+    the velocity unsampled."""
+    fused, single = JointSensors(robot, seed=4), JointSensors(robot, seed=4)
+    velocities = [EdgeTimedVelocity.from_robot(robot) for _ in range(2)]
+    for sensors, velocity in zip((fused, single), velocities):
+        sensors.reset([0.2, -0.1], [0.1, 0.2])
+        velocity.reset([0.1, 0.2], 0.0)
+    rng = np.random.default_rng(8)
+    q = np.array([0.1, 0.2])
+    for k in range(1, 200):
+        q = q + rng.normal(0.0, 2e-4, 2)
+        current = rng.normal(0.0, 2.0, 2)
+        for sensors, velocity in zip((fused, single), velocities):
+            sensors.advance(current, q, 1e-3)
+            velocity.track_steps(np.linspace(q - 1e-5, q, 10), np.linspace((k - 0.9) * 1e-3, k * 1e-3, 10))
+        codes, counts, v = fused.read_with_velocity(velocities[0], k * 1e-3)
+        for ours, theirs in zip((codes, counts, v), (*single.read(), velocities[1].sample(k * 1e-3))):
+            assert ours.dtype == theirs.dtype and np.array_equal(ours, theirs), k
+        assert np.array_equal(velocities[0].velocity_rad_s, v) and velocities[0].velocity_rad_s is not v
+    fused._q[0] = np.nan
+    before = velocities[0]._edges.copy()
+    with pytest.raises(ValueError, match=r"^joint angle \(rad\) = \[nan, .*\]; expected finite numbers$"):
+        fused.read_with_velocity(velocities[0], 1.0)
+    assert np.array_equal(velocities[0]._edges, before)
