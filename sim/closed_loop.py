@@ -25,7 +25,8 @@ from .observer_config import ObserverConfig
 from .plant import Plant, PlantConfig
 from .robot import Robot
 from .scenarios import SCENARIOS, Sheet, build_scenario
-from .sensors import CurrentDecoder, EdgeTimedVelocity, JointSensors, _decode_codes, _vector
+from .sensors import (_EDGE_ROWS, CurrentDecoder, EdgeTimedVelocity, JointSensors, _decode_codes, _read_codes_and_counts,
+                      _sample_edge_rows, _vector)
 
 __all__ = ["SimulationSettings", "SimulationResult", "ClosedLoop", "simulate", "run_loop", "calibrate_thresholds",
            "thresholds_from_peak", "CALIBRATION", "CALIBRATION_MARGINS", "OBSERVER_KINDS"]
@@ -166,10 +167,10 @@ class ClosedLoop:
         self._zeros.setflags(write=False)
         self._compiled_record = True
         # the compiled tick (:data:`_TICK_SOURCE`; run as Python, the steps one by one) and the
-        # plant steps' buffers it fills
+        # state it advances, in one buffer (numba's call costs about 0.1 µs per array)
         self._tick = _tick_kernel(self.plant).tick if kernels.JIT_ENABLED else None
-        self._q_steps, self._t_steps = np.empty((self.substeps, n)), np.empty(self.substeps)
-        self._tick_arguments = (None, None, None, ())
+        self._allocate_tick_buffer()
+        self._tick_arguments = None
 
     def set_controller(self, controller, kind: str) -> None:
         """Control with ``controller`` (``trigger`` and ``command_a`` as
@@ -210,13 +211,22 @@ class ClosedLoop:
 
     def sample(self):
         """(current ADC codes, encoder counts, edge-timed velocity rad/s) at this tick."""
-        if not self._sensor_faults:
-            codes, counts, velocity = self.sensors.read_with_velocity(self.velocity, self.k * self.period)
-            self._codes = codes
-            if self.record_analog:
-                self.hall_v.append(self.sensors.hall.voltage_v.copy())
-            return codes, counts, velocity
-        codes, counts = self.sensors.read()
+        fixed = self._tick_arguments
+        if (self._tick is not None and not self._sensor_faults and fixed is not None and fixed[1] is self.sensors
+                and fixed[2] is self.velocity):
+            # read and velocity sample in one compiled call on the tick's buffer (:func:`_sample_tick`)
+            read = self.sensors._read_arguments()
+            if read is not None:
+                n = self.robot.n_dof
+                codes, counts, velocity = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64), np.empty(n)
+                if _sample_tick(read[0], read[1], read[2], read[4], read[5], read[7], self._tick_buffer, n,
+                                len(_EDGE_ROWS), self.k * self.period, self.velocity.rest_after_s, codes, counts,
+                                velocity):
+                    self._codes = codes
+                    if self.record_analog:
+                        self.hall_v.append(self.sensors.hall.voltage_v.copy())
+                    return codes, counts, velocity
+        codes, counts = self.sensors.read()                # (a non-finite value: its error)
         for fault in self._sensor_faults:
             codes, counts = fault.corrupt(self.k * self.period, codes, counts)
         self._codes = codes
@@ -271,9 +281,11 @@ class ClosedLoop:
             # sensor step) goes on as below
             sensors, velocity = self.sensors, self.velocity
             fixed = self._tick_arguments
-            if fixed[0] is not plant or fixed[1] is not sensors or fixed[2] is not velocity:
+            if fixed is None or fixed[0] is not plant or fixed[1] is not sensors or fixed[2] is not velocity:
                 fixed = self._tick_arguments = self._fixed_tick_arguments()
-            if plant.contact is None:
+            if fixed is None:
+                mode = -1.0
+            elif plant.contact is None:
                 mode = 0.0
             else:
                 mode = plant._contact[0] = plant._contact_mode()
@@ -331,15 +343,37 @@ class ClosedLoop:
         sensors.advance(state[2], state[0], period)
         self.k = k + 1
 
+    def _allocate_tick_buffer(self) -> None:
+        """The compiled tick's buffer (:data:`_TICK_SOURCE`'s layout): the plant's, the sensors'
+        and the edge-timed velocity's states move into it (``_move_state``), the plant steps'
+        angles and times (:attr:`_q_steps`, :attr:`_t_steps`), zero torque, the Hall step of one
+        period."""
+        n, steps, rows = self.robot.n_dof, self.substeps, len(_EDGE_ROWS)
+        buffer = self._tick_buffer = np.zeros((4 + 3 + rows + steps + 3) * n + steps)
+        views, start = [], 0
+        for shape in ((4, n), (3, n), (rows, n), (steps, n), (steps,), (n,), (n,), (n,)):
+            size = math.prod(shape)
+            views.append(buffer[start:start + size].reshape(shape))
+            start += size
+        plant_state, sensor_state, edges, self._q_steps, self._t_steps, _, decay, noise_scale = views
+        self.plant._move_state(plant_state)
+        self.sensors._move_state(sensor_state)
+        self.velocity._move_state(edges)
+        decay[:], noise_scale[:] = self.sensors.hall._step(self.period)
+        self._tick_owners = (self.plant, self.sensors, self.velocity)
+
     def _fixed_tick_arguments(self) -> tuple:
-        """(plant, sensors, velocity, the compiled tick's arguments from ``state`` on): arrays that
-        stay the same objects for the life of these three (the plant's state and buffer, the
-        edge state, the Hall state, the sensors' angles) and the Hall step of one period."""
+        """(plant, sensors, velocity, the compiled tick's arguments from ``buffer`` on) while the
+        three are the ones whose states are in the buffer, else None (the steps one by one)."""
         plant, sensors, velocity = self.plant, self.sensors, self.velocity
-        decay, noise_scale = sensors.hall._step(self.period)
+        owners = self._tick_owners
+        if (owners[0] is not plant or owners[1] is not sensors or owners[2] is not velocity
+                or plant._state.base is not self._tick_buffer or velocity._edges.base is not self._tick_buffer
+                or sensors._q.base is not self._tick_buffer or sensors.hall._state.base is not self._tick_buffer):
+            return None
         return (plant, sensors, velocity,
-                (plant.state_rows, plant._pack, plant._n_faults, plant._no_torque, self._q_steps, self._t_steps,
-                 velocity._edges, velocity._count, sensors.hall._state, sensors._q, decay, noise_scale))
+                (self._tick_buffer, plant.n, self.substeps, len(_EDGE_ROWS), plant._pack, plant._n_faults,
+                 velocity._count))
 
     def _record_checked(self, k, t, state, q_meas, qd_est, q_ref, command, residual, out) -> None:
         """Tick ``k``'s row by numpy's stores (any input numpy takes; its errors, and the
@@ -444,6 +478,23 @@ def _record_tick(rows, flags, k, t, state, q_meas, qd_est, q_ref, command, codes
     return True
 
 
+@jit
+def _sample_tick(zero_v, offset_v, volts_per_amp, lsb_v, max_code, counts_per_rad, buffer, n, edge_rows, t_s,
+                 rest_after_s, codes, counts, velocity):
+    """ClosedLoop.sample on the tick's buffer (``ClosedLoop._allocate_tick_buffer``): the
+    sensors' read (``_read_codes_and_counts``, the Hall state and angles of the buffer) into
+    ``codes`` and ``counts``, then, if it read, the edge-timed velocity's sample at ``t_s``
+    (``_sample_edge_rows``) into ``velocity``.  False (nothing sampled) if a voltage or an angle
+    is not finite."""
+    sensors = buffer[4 * n:7 * n].reshape((3, n))
+    edges = buffer[7 * n:(7 + edge_rows) * n].reshape((edge_rows, n))
+    if not _read_codes_and_counts(zero_v, offset_v, volts_per_amp, sensors[0], sensors[1], lsb_v, max_code, sensors[2],
+                                  counts_per_rad, codes, counts):
+        return False
+    _sample_edge_rows(t_s, rest_after_s, edges, velocity)
+    return True
+
+
 #: One control tick after the controller, compiled per robot with the plant's ``integrate_packed``
 #: (``sim.plant``; its generated module is named in the source): ``ClosedLoop.advance``'s row
 #: (:func:`_record_tick`), the plant's steps, the edge tracking over them and the sensors' step,
@@ -452,30 +503,44 @@ _TICK_SOURCE = '''
 @jit
 def tick(rows, flags, k, t, q_meas, qd_est, q_ref, command, codes, max_code, amps_per_code, zero_code, offset_a,
          tau_ext, residual, friction, contact_force, contact, collision, stop, check_reference, tick_s, normals, drawn,
-         state, pack, n_faults, no_torque, q_steps, t_steps, edges, count_state, hall_state, q_sensors, decay,
-         noise_scale):
-    """Tick ``k``: ``_record_tick``; the plant's ``t_steps.shape[0]`` steps (``integrate_packed``,
-    the command clamped; ``state`` and ``pack`` the plant's) into ``q_steps``, ``t_steps``;
-    ``_track_edge_rows`` over them (EdgeTimedVelocity's ``edges``, ``count_state``); the Hall
-    sensors' step (``_sensors_step`` in place on ``hall_state`` (filtered current, noise) and
-    the sensors' angles ``q_sensors``, with the normals of row ``drawn``).  Returns the plant
-    steps done: −1 nothing done (the row refused), fewer than the steps (the kernel stopped at a
-    contact: nothing after the plant done), the steps (all done) or one more (the sensor step
-    refused: a current or an angle not finite)."""
+         buffer, n, steps, edge_rows, pack, n_faults, count_state):
+    """Tick ``k``: ``_record_tick``; the plant's ``steps`` steps (``integrate_packed``, the
+    command clamped, on the plant's ``pack``) into the buffer's plant steps; ``_track_edge_rows``
+    over them (and ``count_state``); the Hall sensors' step (``_sensors_step`` in place, with the
+    normals of row ``drawn``).  ``buffer``: ``ClosedLoop._allocate_tick_buffer``'s, in its order:
+    the plant's state (4, n), the Hall state and the sensors' angles (3, n), the edge state
+    (edge_rows, n), the steps' angles (steps, n) and times (steps), zero torque (n), the Hall
+    decay (n) and noise scale (n) of one period.  Returns the plant steps done: −1 nothing done
+    (the row refused), fewer than ``steps`` (the kernel stopped at a contact: nothing after the
+    plant done), ``steps`` (all done) or one more (the sensor step refused: a current or an
+    angle not finite)."""
+    o = 0
+    state = buffer[o:o + 4 * n].reshape((4, n))
+    o += 4 * n
+    sensors = buffer[o:o + 3 * n].reshape((3, n))
+    o += 3 * n
+    edges = buffer[o:o + edge_rows * n].reshape((edge_rows, n))
+    o += edge_rows * n
+    q_steps = buffer[o:o + steps * n].reshape((steps, n))
+    o += steps * n
+    t_steps = buffer[o:o + steps]
+    o += steps
+    no_torque = buffer[o:o + n]
+    decay = buffer[o + n:o + 2 * n]
+    noise_scale = buffer[o + 2 * n:o + 3 * n]
     if not _record_tick(rows, flags, k, t, state, q_meas, qd_est, q_ref, command, codes, max_code, amps_per_code,
                         zero_code, offset_a, tau_ext, residual, friction, contact_force, contact, collision, stop,
                         check_reference):
         return -1
-    steps = t_steps.shape[0]
     ran = integrate_packed(state, command, no_torque, steps, pack, n_faults, True, q_steps, t_steps)
     if ran < steps:
         return ran
     _track_edge_rows(q_steps, t_steps, tick_s, edges, count_state)
     current, q = state[2], state[0]
-    if not _joint_vectors_finite(current, q, q.shape[0]):
+    if not _joint_vectors_finite(current, q, n):
         return steps + 1
-    _sensors_step(current, q, hall_state[0], hall_state[1], decay, noise_scale, normals[drawn], hall_state[0],
-                  hall_state[1], q_sensors)
+    _sensors_step(current, q, sensors[0], sensors[1], decay, noise_scale, normals[drawn], sensors[0], sensors[1],
+                  sensors[2])
     return steps
 '''
 

@@ -305,6 +305,12 @@ class Plant:
         self._n_faults = self._faults.shape[0]
         self._shape = (n,)
 
+    def _move_state(self, state: np.ndarray) -> None:
+        """Keep the integrator's state in ``state`` (shape (4, n), e.g. a view of a closed loop's
+        buffer) from now on, its values copied."""
+        state[...] = self._state
+        self._state = state
+
     @property
     def t_s(self) -> float:
         return float(self._state[3, 0])

@@ -144,7 +144,8 @@ class HallCurrentSensor:
         # step), unless the generator is shared (``seed`` a Generator): then one step at a time.
         self._normals_ahead = 1 if isinstance(seed, np.random.Generator) else _NORMALS_AHEAD
         self._normals, self._drawn = np.empty((0, n)), 0
-        # the state in one (2, n) array: filtered current (A), noise (V); advanced in place
+        # the state in one (2, n) array: filtered current (A), noise (V); advanced in place (the
+        # same array until _move_state)
         self._state = np.zeros((2, n))
         self._noise_v = self._state[1]
         self.reset()
@@ -162,6 +163,12 @@ class HallCurrentSensor:
         current = np.zeros(self.n) if current_a is None else _vector(current_a, self.n, "motor current (A)")
         self._state[0] = current
         np.multiply(self.noise_v_rms, self._draw(), out=self._noise_v)
+
+    def _move_state(self, state: np.ndarray) -> None:
+        """Keep the state in ``state`` (shape (2, n): filtered current, noise; e.g. a view of a
+        closed loop's buffer) from now on, its values copied."""
+        state[...] = self._state
+        self._state, self._noise_v = state, state[1]
 
     @property
     def filtered_current_a(self) -> np.ndarray:
@@ -509,7 +516,7 @@ class JointSensors:
 
     def reset(self, current_a=None, q_rad=None) -> None:
         self.hall.reset(current_a)
-        # in place: the array stays the sensors' own for their life
+        # in place: the same array until _move_state
         self._q[:] = 0.0 if q_rad is None else _vector(q_rad, self.n, "joint angle (rad)")
 
     def advance(self, current_a, q_rad, dt_s: float) -> None:
@@ -533,6 +540,14 @@ class JointSensors:
         q = _vector(q_rad, self.n, "joint angle (rad)")
         hall.advance(current_a, dt_s)
         self._q[:] = q
+
+    def _move_state(self, state: np.ndarray) -> None:
+        """Keep the state in ``state`` (shape (3, n): the Hall state's two rows, the joint angles;
+        e.g. a view of a closed loop's buffer) from now on, its values copied."""
+        self.hall._move_state(state[:2])
+        state[2] = self._q
+        self._q = state[2]
+        self.__dict__.pop("_read_key", None)
 
     def _read_arguments(self) -> tuple | None:
         """:func:`_read_codes_and_counts`' inputs but the outputs (the Hall state as one array), or
@@ -565,19 +580,6 @@ class JointSensors:
                                       counts):
                 return codes, counts
         return self.adc.codes(self.hall.voltage_v), self.encoder.counts(self._q)   # non-finite: the checked path
-
-    def read_with_velocity(self, velocity: "EdgeTimedVelocity", t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`read` and ``velocity.sample(t_s)`` (rad/s) in one compiled call: (codes, counts,
-        velocity).  A voltage or an angle that is not finite: :meth:`read`'s error, before the
-        velocity is sampled."""
-        n = self.n
-        codes, counts, out = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64), np.empty(n)
-        arguments = self._read_arguments()
-        if arguments is not None and _read_and_sample_edges(*arguments, codes, counts, float(t_s),
-                                                            velocity.rest_after_s, velocity._edges, out):
-            return codes, counts, out
-        codes, counts = self.read()                         # the checked path: its error (or its codes)
-        return codes, counts, velocity.sample(t_s)
 
     def sample(self, current_a, q_rad, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`advance` then :meth:`read`."""
@@ -628,12 +630,9 @@ class EdgeTimedVelocity:
         x = [qj * c for qj, c in zip(q, self._cpr)]
         if "_edges" not in self.__dict__:
             # the float state in one array, a row per :data:`_EDGE_ROWS` entry (the kernels take it
-            # as one argument), these attributes its rows (``_estimate``: the last sample's
-            # estimate); it and the counts are reset in place, the same arrays for the estimator's life
-            edges = self._edges = np.zeros((len(_EDGE_ROWS), self.n))
-            for name, row in _EDGE_ROWS.items():
-                setattr(self, name, edges[row])
-            self._t = edges[_EDGE_ROWS["_t"], :1]
+            # as one argument); it and the counts are reset in place, the same arrays until
+            # _move_state
+            self._bind_rows(np.zeros((len(_EDGE_ROWS), self.n)))
             self._count = np.zeros(self.n, dtype=np.int64)
         self._edges[:] = 0.0
         self._count[:] = [math.floor(v + _COUNT_NUDGE) for v in x]
@@ -645,6 +644,20 @@ class EdgeTimedVelocity:
         self._sample_t[:] = float(t_s)
         self._cpr_array[:] = self._cpr
         self._rad_array[:] = self._rad
+
+    def _bind_rows(self, edges: np.ndarray) -> None:
+        """Use ``edges`` as the float state: the attributes of :data:`_EDGE_ROWS` are its rows
+        (``_estimate``: the last sample's estimate; ``_t``: [0] of its row)."""
+        self._edges = edges
+        for name, row in _EDGE_ROWS.items():
+            setattr(self, name, edges[row])
+        self._t = edges[_EDGE_ROWS["_t"], :1]
+
+    def _move_state(self, edges: np.ndarray) -> None:
+        """Keep the float state in ``edges`` (shape (len(_EDGE_ROWS), n), e.g. a view of a
+        closed loop's buffer) from now on, its values copied."""
+        edges[...] = self._edges
+        self._bind_rows(edges)
 
     def track(self, q_rad: list, t_s: float) -> None:
         """The plant reached ``q_rad`` (list of floats, rad) at ``t_s`` (s)."""
@@ -809,14 +822,3 @@ def _read_codes_and_counts(zero_v, offset_v, volts_per_amp, filtered_a, noise_v,
         counts[j] = math.floor(q_rad[j] * counts_per_rad[j] + _COUNT_NUDGE)
     return True
 
-
-@jit
-def _read_and_sample_edges(zero_v, offset_v, volts_per_amp, hall_state, lsb_v, max_code, q_rad, counts_per_rad, codes,
-                           counts, t_s, rest_after_s, edges, velocity):
-    """JointSensors.read_with_velocity: :func:`_read_codes_and_counts` (the Hall state's rows:
-    filtered current, noise), then, if it read, :func:`_sample_edge_rows` into ``velocity``."""
-    if not _read_codes_and_counts(zero_v, offset_v, volts_per_amp, hall_state[0], hall_state[1], lsb_v, max_code,
-                                  q_rad, counts_per_rad, codes, counts):
-        return False
-    _sample_edge_rows(t_s, rest_after_s, edges, velocity)
-    return True

@@ -355,3 +355,18 @@ def test_compiled_tick_refuses_as_the_steps_do(paper):
     assert loops[0]._tick is None or not kernels.JIT_ENABLED          # the tuple: the steps one by one from then on
     for name, values in loops[1].result().series.items():
         assert np.array_equal(loops[0].result().series[name], values), name
+
+
+def test_compiled_sample_refuses_as_the_read_does(paper):
+    """ClosedLoop.sample's compiled read and velocity sample (``_sample_tick``): a non-finite
+    angle gets ``JointSensors.read``'s error and leaves the edge-timed velocity unsampled."""
+    from jointguard.sim.closed_loop import ClosedLoop
+    loop = ClosedLoop(SimulationSettings.for_robot(paper, scenario="free", duration_s=0.05))
+    observer = _float_observer(loop)
+    for _ in range(3):
+        loop.advance(observer.update(*loop.sample()), observer)
+    loop.sensors._q[0] = np.nan
+    before = loop.velocity._edges.copy()
+    with pytest.raises(ValueError, match=r"^joint angle \(rad\) = \[nan, .*\]; expected finite numbers$"):
+        loop.sample()
+    assert np.array_equal(loop.velocity._edges, before)

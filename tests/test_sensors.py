@@ -342,30 +342,3 @@ def test_hall_noise_drawn_in_blocks_is_the_per_step_draw(robot):
         assert np.array_equal(blocks.voltage_v, shared.voltage_v), k
         assert np.array_equal(blocks.filtered_current_a, shared.filtered_current_a)
 
-
-def test_read_with_velocity_is_read_then_sample(robot):
-    """``JointSensors.read_with_velocity`` (one compiled call) gives ``read()`` and
-    ``EdgeTimedVelocity.sample`` bit for bit; a non-finite angle gets read()'s error and leaves
-    the velocity unsampled."""
-    fused, single = JointSensors(robot, seed=4), JointSensors(robot, seed=4)
-    velocities = [EdgeTimedVelocity.from_robot(robot) for _ in range(2)]
-    for sensors, velocity in zip((fused, single), velocities):
-        sensors.reset([0.2, -0.1], [0.1, 0.2])
-        velocity.reset([0.1, 0.2], 0.0)
-    rng = np.random.default_rng(8)
-    q = np.array([0.1, 0.2])
-    for k in range(1, 200):
-        q = q + rng.normal(0.0, 2e-4, 2)
-        current = rng.normal(0.0, 2.0, 2)
-        for sensors, velocity in zip((fused, single), velocities):
-            sensors.advance(current, q, 1e-3)
-            velocity.track_steps(np.linspace(q - 1e-5, q, 10), np.linspace((k - 0.9) * 1e-3, k * 1e-3, 10))
-        codes, counts, v = fused.read_with_velocity(velocities[0], k * 1e-3)
-        for ours, theirs in zip((codes, counts, v), (*single.read(), velocities[1].sample(k * 1e-3))):
-            assert ours.dtype == theirs.dtype and np.array_equal(ours, theirs), k
-        assert np.array_equal(velocities[0].velocity_rad_s, v) and velocities[0].velocity_rad_s is not v
-    fused._q[0] = np.nan
-    before = velocities[0]._edges.copy()
-    with pytest.raises(ValueError, match=r"^joint angle \(rad\) = \[nan, .*\]; expected finite numbers$"):
-        fused.read_with_velocity(velocities[0], 1.0)
-    assert np.array_equal(velocities[0]._edges, before)
