@@ -7,6 +7,13 @@ and the controller are objects given to the loop (:func:`simulate`'s ``make_obse
 ``make_controller``): the float observer and the float controller by default; the fixed-point and
 HDL ones are chosen by ``host_tools`` (``host_tools.runs``), which this module never imports.
 The observer's settings are one ``sim.observer_config.ObserverConfig``.
+
+Speed: after the controller, a tick is one compiled call (:data:`_TICK_SOURCE`, generated with
+the plant's integrator: the row, the plant's steps, the edge tracking, the Hall step) on one
+buffer that holds the plant's, the sensors' and the edge-timed velocity's states, and
+:meth:`ClosedLoop.sample` one more (:func:`_sample_tick`); what they do not take (other types, a
+contact evaluated in Python, sensor faults, refused values) goes the steps one by one, the
+reference the compiled calls equal bit for bit (``tests/test_closed_loop.py``).
 """
 
 from __future__ import annotations
