@@ -7,6 +7,13 @@ and the controller are objects given to the loop (:func:`simulate`'s ``make_obse
 ``make_controller``): the float observer and the float controller by default; the fixed-point and
 HDL ones are chosen by ``host_tools`` (``host_tools.runs``), which this module never imports.
 The observer's settings are one ``sim.observer_config.ObserverConfig``.
+
+Speed: after the controller, a tick is one compiled call (:data:`_TICK_SOURCE`, generated with
+the plant's integrator: the row, the plant's steps, the edge tracking, the Hall step) on one
+buffer that holds the plant's, the sensors' and the edge-timed velocity's states, and
+:meth:`ClosedLoop.sample` one more (:func:`_sample_tick`); what they do not take (other types, a
+contact evaluated in Python, sensor faults, refused values) goes the steps one by one, the
+reference the compiled calls equal bit for bit (``tests/test_closed_loop.py``).
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import kernels
 from .controller import JointController
 from .dynamics import Dynamics
 from .kernels import jit
@@ -24,7 +32,8 @@ from .observer_config import ObserverConfig
 from .plant import Plant, PlantConfig
 from .robot import Robot
 from .scenarios import SCENARIOS, Sheet, build_scenario
-from .sensors import CurrentDecoder, EdgeTimedVelocity, JointSensors, _decode_codes, _vector
+from .sensors import (_EDGE_ROWS, CurrentDecoder, EdgeTimedVelocity, JointSensors, _decode_codes, _read_codes_and_counts,
+                      _sample_edge_rows, _vector)
 
 __all__ = ["SimulationSettings", "SimulationResult", "ClosedLoop", "simulate", "run_loop", "calibrate_thresholds",
            "thresholds_from_peak", "CALIBRATION", "CALIBRATION_MARGINS", "OBSERVER_KINDS"]
@@ -42,7 +51,7 @@ ISOLATION_WINDOW_S = 0.05
 #: DIAGNOSIS_SPAN_S.
 DIAGNOSIS_DELAY_S = 0.03
 DIAGNOSIS_SPAN_S = 0.3
-_FLOAT64 = np.dtype(np.float64)
+_FLOAT64, _INT64 = np.dtype(np.float64), np.dtype(np.int64)
 #: The recorded columns, in their order: name -> (width: 1 or "n" joints, dtype).  The float
 #: columns are views of one (ticks, 2 + 11 n) block and the flags of one (ticks, 2 n + 1) block,
 #: so that a tick is recorded by one call (:func:`_record_tick`, in this order).
@@ -164,6 +173,11 @@ class ClosedLoop:
         self._zeros = np.zeros(n)
         self._zeros.setflags(write=False)
         self._compiled_record = True
+        # the compiled tick (:data:`_TICK_SOURCE`; run as Python, the steps one by one) and the
+        # state it advances, in one buffer (numba's call costs about 0.1 µs per array)
+        self._tick = _tick_kernel(self.plant).tick if kernels.JIT_ENABLED else None
+        self._allocate_tick_buffer()
+        self._tick_arguments = None
 
     def set_controller(self, controller, kind: str) -> None:
         """Control with ``controller`` (``trigger`` and ``command_a`` as
@@ -187,6 +201,7 @@ class ClosedLoop:
             places[name] = (widths[dtype], size, width == "n", dtype)
             widths[dtype] += size
         self._blocks = {dtype: np.zeros((ticks, width), dtype=dtype) for dtype, width in widths.items()}
+        self._rows, self._flags = self._blocks[float], self._blocks[bool]
         self.columns = {name: (self._blocks[dtype][:, start:start + size] if per_joint
                                else self._blocks[dtype][:, start])
                         for name, (start, size, per_joint, dtype) in places.items()}
@@ -203,7 +218,22 @@ class ClosedLoop:
 
     def sample(self):
         """(current ADC codes, encoder counts, edge-timed velocity rad/s) at this tick."""
-        codes, counts = self.sensors.read()
+        fixed = self._tick_arguments
+        if (self._tick is not None and not self._sensor_faults and fixed is not None and fixed[1] is self.sensors
+                and fixed[2] is self.velocity):
+            # read and velocity sample in one compiled call on the tick's buffer (:func:`_sample_tick`)
+            read = self.sensors._read_arguments()
+            if read is not None:
+                n = self.robot.n_dof
+                codes, counts, velocity = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64), np.empty(n)
+                if _sample_tick(read[0], read[1], read[2], read[4], read[5], read[7], self._tick_buffer, n,
+                                len(_EDGE_ROWS), self.k * self.period, self.velocity.rest_after_s, codes, counts,
+                                velocity):
+                    self._codes = codes
+                    if self.record_analog:
+                        self.hall_v.append(self.sensors.hall.voltage_v.copy())
+                    return codes, counts, velocity
+        codes, counts = self.sensors.read()                # (a non-finite value: its error)
         for fault in self._sensor_faults:
             codes, counts = fault.corrupt(self.k * self.period, codes, counts)
         self._codes = codes
@@ -222,7 +252,7 @@ class ClosedLoop:
         one finite value per joint is refused (ValueError) before the plant moves."""
         k, period = self.k, self.period
         t = k * period
-        if k >= len(self._blocks[float]):
+        if k >= len(self._rows):
             self._grow()
         plant, controller = self.plant, self.controller
         residual = out.external_torque_nm
@@ -250,6 +280,49 @@ class ClosedLoop:
         friction, contact, collision = out.friction_torque_nm, out.contact, out.collision
         codes, decoder, tau_ext = self._codes, self.decoder, plant.tau_ext_nm
         nd = np.ndarray
+        tick = self._tick
+        if (tick is not None and type(command) is nd and command.dtype is _FLOAT64 and command.shape == self._zeros.shape
+                and type(codes) is nd and codes.dtype is _INT64):
+            # the whole tick in one compiled call (:data:`_TICK_SOURCE`; a type it does not take
+            # fails before it runs); what it leaves undone (a refused row, a contact step, a refused
+            # sensor step) goes on as below
+            sensors, velocity = self.sensors, self.velocity
+            fixed = self._tick_arguments
+            if fixed is None or fixed[0] is not plant or fixed[1] is not sensors or fixed[2] is not velocity:
+                fixed = self._tick_arguments = self._fixed_tick_arguments()
+            if fixed is None:
+                mode = -1.0
+            elif plant.contact is None:
+                mode = 0.0
+            else:
+                mode = plant._contact[0] = plant._contact_mode()
+            if mode >= 0.0:
+                hall = sensors.hall
+                if hall._drawn == len(hall._normals):
+                    hall._next_normals()
+                try:
+                    status = tick(self._rows, self._flags, k, t, q_meas, qd_est, q_ref, command, codes, decoder.max_code,
+                                  decoder.amps_per_code_gained(), decoder.zero_code, decoder.offset_a, tau_ext, residual,
+                                  friction, float(plant.contact_force_n), contact, collision, bool(stop),
+                                  check_reference, 1.0 / velocity.clock_hz, hall._normals, hall._drawn, *fixed[3])
+                except kernels.ARGUMENT_ERRORS:     # e.g. a list or a 2-D array: the steps one by one
+                    status, self._tick = -1, None
+                if status >= 0:
+                    steps = self.substeps
+                    if status:
+                        plant._no_contact_force()
+                    if status < steps:          # the kernel stopped at a contact: the plant's Python steps
+                        plant._advance_contact(steps, self._q_steps, self._t_steps, status, stopped=True)
+                        velocity.track_steps(self._q_steps, self._t_steps)
+                    if self.record_analog:
+                        self.q_steps.extend(self._q_steps.tolist())
+                    hall.zero_offset_v = plant.hall_voltage_offset_v()
+                    if status == steps:
+                        hall._drawn += 1
+                    else:                       # the sensors' own step (the error of a refused one)
+                        sensors.advance(state[2], state[0], period)
+                    self.k = k + 1
+                    return
         recorded = False
         if (self._compiled_record and type(q_meas) is nd and type(qd_est) is nd and type(q_ref) is nd
                 and type(command) is nd and type(codes) is nd and codes.dtype == np.int64 and type(tau_ext) is nd
@@ -276,6 +349,38 @@ class ClosedLoop:
         sensors.hall.zero_offset_v = plant.hall_voltage_offset_v()
         sensors.advance(state[2], state[0], period)
         self.k = k + 1
+
+    def _allocate_tick_buffer(self) -> None:
+        """The compiled tick's buffer (:data:`_TICK_SOURCE`'s layout): the plant's, the sensors'
+        and the edge-timed velocity's states move into it (``_move_state``), the plant steps'
+        angles and times (:attr:`_q_steps`, :attr:`_t_steps`), zero torque, the Hall step of one
+        period."""
+        n, steps, rows = self.robot.n_dof, self.substeps, len(_EDGE_ROWS)
+        buffer = self._tick_buffer = np.zeros((4 + 3 + rows + steps + 3) * n + steps)
+        views, start = [], 0
+        for shape in ((4, n), (3, n), (rows, n), (steps, n), (steps,), (n,), (n,), (n,)):
+            size = math.prod(shape)
+            views.append(buffer[start:start + size].reshape(shape))
+            start += size
+        plant_state, sensor_state, edges, self._q_steps, self._t_steps, _, decay, noise_scale = views
+        self.plant._move_state(plant_state)
+        self.sensors._move_state(sensor_state)
+        self.velocity._move_state(edges)
+        decay[:], noise_scale[:] = self.sensors.hall._step(self.period)
+        self._tick_owners = (self.plant, self.sensors, self.velocity)
+
+    def _fixed_tick_arguments(self) -> tuple:
+        """(plant, sensors, velocity, the compiled tick's arguments from ``buffer`` on) while the
+        three are the ones whose states are in the buffer, else None (the steps one by one)."""
+        plant, sensors, velocity = self.plant, self.sensors, self.velocity
+        owners = self._tick_owners
+        if (owners[0] is not plant or owners[1] is not sensors or owners[2] is not velocity
+                or plant._state.base is not self._tick_buffer or velocity._edges.base is not self._tick_buffer
+                or sensors._q.base is not self._tick_buffer or sensors.hall._state.base is not self._tick_buffer):
+            return None
+        return (plant, sensors, velocity,
+                (self._tick_buffer, plant.n, self.substeps, len(_EDGE_ROWS), plant._pack, plant._n_faults,
+                 velocity._count))
 
     def _record_checked(self, k, t, state, q_meas, qd_est, q_ref, command, residual, out) -> None:
         """Tick ``k``'s row by numpy's stores (any input numpy takes; its errors, and the
@@ -378,6 +483,84 @@ def _record_tick(rows, flags, k, t, state, q_meas, qd_est, q_ref, command, codes
         flag[n + j] = collision[j]
     flag[2 * n] = stop
     return True
+
+
+@jit
+def _sample_tick(zero_v, offset_v, volts_per_amp, lsb_v, max_code, counts_per_rad, buffer, n, edge_rows, t_s,
+                 rest_after_s, codes, counts, velocity):
+    """ClosedLoop.sample on the tick's buffer (``ClosedLoop._allocate_tick_buffer``): the
+    sensors' read (``_read_codes_and_counts``, the Hall state and angles of the buffer) into
+    ``codes`` and ``counts``, then, if it read, the edge-timed velocity's sample at ``t_s``
+    (``_sample_edge_rows``) into ``velocity``.  False (nothing sampled) if a voltage or an angle
+    is not finite."""
+    sensors = buffer[4 * n:7 * n].reshape((3, n))
+    edges = buffer[7 * n:(7 + edge_rows) * n].reshape((edge_rows, n))
+    if not _read_codes_and_counts(zero_v, offset_v, volts_per_amp, sensors[0], sensors[1], lsb_v, max_code, sensors[2],
+                                  counts_per_rad, codes, counts):
+        return False
+    _sample_edge_rows(t_s, rest_after_s, edges, velocity)
+    return True
+
+
+#: One control tick after the controller, compiled per robot with the plant's ``integrate_packed``
+#: (``sim.plant``; its generated module is named in the source): ``ClosedLoop.advance``'s row
+#: (:func:`_record_tick`), the plant's steps, the edge tracking over them and the sensors' step,
+#: in one call instead of four.
+_TICK_SOURCE = '''
+@jit
+def tick(rows, flags, k, t, q_meas, qd_est, q_ref, command, codes, max_code, amps_per_code, zero_code, offset_a,
+         tau_ext, residual, friction, contact_force, contact, collision, stop, check_reference, tick_s, normals, drawn,
+         buffer, n, steps, edge_rows, pack, n_faults, count_state):
+    """Tick ``k``: ``_record_tick``; the plant's ``steps`` steps (``integrate_packed``, the
+    command clamped, on the plant's ``pack``) into the buffer's plant steps; ``_track_edge_rows``
+    over them (and ``count_state``); the Hall sensors' step (``_sensors_step`` in place, with the
+    normals of row ``drawn``).  ``buffer``: ``ClosedLoop._allocate_tick_buffer``'s, in its order:
+    the plant's state (4, n), the Hall state and the sensors' angles (3, n), the edge state
+    (edge_rows, n), the steps' angles (steps, n) and times (steps), zero torque (n), the Hall
+    decay (n) and noise scale (n) of one period.  Returns the plant steps done: −1 nothing done
+    (the row refused), fewer than ``steps`` (the kernel stopped at a contact: nothing after the
+    plant done), ``steps`` (all done) or one more (the sensor step refused: a current or an
+    angle not finite)."""
+    o = 0
+    state = buffer[o:o + 4 * n].reshape((4, n))
+    o += 4 * n
+    sensors = buffer[o:o + 3 * n].reshape((3, n))
+    o += 3 * n
+    edges = buffer[o:o + edge_rows * n].reshape((edge_rows, n))
+    o += edge_rows * n
+    q_steps = buffer[o:o + steps * n].reshape((steps, n))
+    o += steps * n
+    t_steps = buffer[o:o + steps]
+    o += steps
+    no_torque = buffer[o:o + n]
+    decay = buffer[o + n:o + 2 * n]
+    noise_scale = buffer[o + 2 * n:o + 3 * n]
+    if not _record_tick(rows, flags, k, t, state, q_meas, qd_est, q_ref, command, codes, max_code, amps_per_code,
+                        zero_code, offset_a, tau_ext, residual, friction, contact_force, contact, collision, stop,
+                        check_reference):
+        return -1
+    ran = integrate_packed(state, command, no_torque, steps, pack, n_faults, True, q_steps, t_steps)
+    if ran < steps:
+        return ran
+    _track_edge_rows(q_steps, t_steps, tick_s, edges, count_state)
+    current, q = state[2], state[0]
+    if not _joint_vectors_finite(current, q, n):
+        return steps + 1
+    _sensors_step(current, q, sensors[0], sensors[1], decay, noise_scale, normals[drawn], sensors[0], sensors[1],
+                  sensors[2])
+    return steps
+'''
+
+
+def _tick_kernel(plant: Plant):
+    """The compiled module of :data:`_TICK_SOURCE` for ``plant``'s integrator."""
+    from . import sensors
+    source = ("# Generated by jointguard.sim.closed_loop: one control tick; do not edit.\n"
+              "from jointguard.sim.closed_loop import _record_tick\n"
+              "from jointguard.sim.kernels import jit\n"
+              "from jointguard.sim.sensors import _joint_vectors_finite, _sensors_step, _track_edge_rows\n"
+              f"from {plant._kernel.__name__} import integrate_packed\n\n" + _TICK_SOURCE)
+    return kernels.load_module(f"tick_{plant.n}dof", source, depends_on=(__file__, sensors.__file__, kernels.__file__))
 
 
 def _summarise(settings, scenario, columns, controller, plant, diagnosis) -> dict:

@@ -322,3 +322,23 @@ def test_compiled_joint_sensor_step_is_the_checked_path(robot):
         compiled.advance(np.zeros(2), np.zeros(3), 1e-3)
     with pytest.raises(ValueError, match=r"^time step 0.0 s; expected a finite value > 0$"):
         compiled.advance(np.zeros(2), np.zeros(2), 0.0)
+
+
+def test_hall_noise_drawn_in_blocks_is_the_per_step_draw(robot):
+    """The Hall noise drawn ahead in blocks (a seed of its own) is the noise of one draw per
+    step (a shared Generator: drawn step by step), bit for bit, across several blocks and a reset."""
+    from jointguard.sim.sensors import _NORMALS_AHEAD
+    blocks, shared = HallCurrentSensor.from_robot(robot, seed=11), HallCurrentSensor.from_robot(
+        robot, seed=np.random.default_rng(11))
+    assert blocks._normals_ahead == _NORMALS_AHEAD > 1 and shared._normals_ahead == 1
+    rng = np.random.default_rng(2)
+    for k in range(3 * _NORMALS_AHEAD + 5):
+        current = rng.normal(0.0, 2.0, 2)
+        blocks.advance(current, 1e-3)
+        shared.advance(current.tolist(), 1e-3)
+        if k == _NORMALS_AHEAD + 3:
+            blocks.reset([0.1, 0.2])
+            shared.reset([0.1, 0.2])
+        assert np.array_equal(blocks.voltage_v, shared.voltage_v), k
+        assert np.array_equal(blocks.filtered_current_a, shared.filtered_current_a)
+
