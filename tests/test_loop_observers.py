@@ -38,3 +38,26 @@ def test_front_end_codes_match_the_nominal_decoder():
     assert np.array(currents) * 2.0 ** -11 == __import__("pytest").approx(expected, abs=2.0 ** -11)
     cps = 0.5 * robot.joints[0].counts_per_joint_rev / (2 * np.pi)
     assert abs(velocities[0] / 256 - cps) <= 1 / 256
+
+
+def test_front_end_codes_are_numpys_products_and_refuse_a_wrong_length():
+    """The velocity codes are VELOCITY_CPS of numpy's float64 product counts/rad · rad/s (bit for
+    bit, array or list input, int64 or Python-int ADC codes); one value per joint or a ValueError
+    naming the counts."""
+    import pytest
+    from jointguard.hdl.qformat import VELOCITY_CPS
+    from jointguard.host_tools.loop_observers import FrontEndCodes
+    robot = load_robot("paper-2r")
+    front = FrontEndCodes(robot)
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        velocity = rng.normal(0, 2, 2)
+        codes = rng.integers(0, 4096, 2)
+        cps = np.asarray(robot.counts_per_rad(), dtype=float) * velocity
+        expected = [VELOCITY_CPS.to_int(v, saturate=True) for v in cps]
+        assert front(codes, velocity) == front(codes.tolist(), list(velocity)) == front_end_codes(robot, codes, velocity)
+        assert front(codes, velocity)[1] == expected
+    with pytest.raises(ValueError, match="2 current codes and 1 velocities; expected 2 of each"):
+        front([100, 2048], [0.5])
+    with pytest.raises(ValueError, match="3 current codes and 2 velocities"):
+        front([100, 2048, 7], [0.5, 0.1])
