@@ -294,8 +294,8 @@ class BitExactNode:
         codes = {1: "B", 2: "H", 4: "I", 8: "Q"}
         for entry in entries:
             if entry.size not in codes or entry.bits > 8 * entry.size:
-                raise ValueError(f"object 0x{entry.index:04X}.{entry.subindex}: {entry.bits} bits in {entry.size} bytes; "
-                                 "expected a PDO entry of 1, 2, 4 or 8 bytes")
+                raise ValueError(f"object 0x{entry.index:04X}.{entry.subindex}: {entry.bits} bits in "
+                                 f"{entry.size} bytes; expected a PDO entry of 1, 2, 4 or 8 bytes")
         return (struct.Struct("<" + "".join(codes[e.size] for e in entries)),
                 tuple((self._value_of(e), (1 << e.bits) - 1) for e in entries))
 

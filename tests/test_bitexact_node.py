@@ -371,3 +371,22 @@ def test_only_valid_sdo_writes_change_the_configuration(data):
         node.receive(0x601, sdo_upload(entry.index, entry.subindex))
         back = node.take()[-1][1]
         assert entry.raw_of(back[4:]) == raw
+
+
+def test_pdo_packing_is_bytes_of_and_refuses_an_odd_size():
+    """Each TPDO's payload is its entries' ``bytes_of`` of the values the node reads, in frame
+    order; an entry that is not 1, 2, 4 or 8 whole bytes is refused at construction, naming it."""
+    from types import SimpleNamespace
+    dev = device("paper-2r")
+    node = BitExactNode(dev.profile, make_top(dev), CLOCK_HZ)
+    for k in range(5):            # non-zero, signed values in the mapped registers
+        node.update([300 - 200 * k, -150 * k], [1000 * k - 2500, 40_000 - 700 * k], [9000 * k - 20_000, -3000 * k])
+    values = [node._read(dev.profile.entry(i, s)) for pdo in dev.profile.tpdos for i, s in pdo.entries]
+    assert any(v < 0 for v in values) and sum(v != 0 for v in values) >= 8
+    for pdo in (*dev.profile.tpdos, dev.profile.event_tpdo):
+        entries = [dev.profile.entry(i, s) for i, s in pdo.entries]
+        expected = b"".join(e.bytes_of(node._read(e)) for e in entries)
+        assert node._pdo_payload(pdo) == expected and len(expected) == pdo.dlc
+    odd = SimpleNamespace(index=0x2050, subindex=1, bits=12, size=1, where=REGISTER, address=0)
+    with pytest.raises(ValueError, match=r"object 0x2050\.1: 12 bits in 1 bytes; expected a PDO entry of 1, 2, 4 or 8"):
+        node._packer([odd])

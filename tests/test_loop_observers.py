@@ -55,7 +55,8 @@ def test_front_end_codes_are_numpys_products_and_refuse_a_wrong_length():
         codes = rng.integers(0, 4096, 2)
         cps = np.asarray(robot.counts_per_rad(), dtype=float) * velocity
         expected = [VELOCITY_CPS.to_int(v, saturate=True) for v in cps]
-        assert front(codes, velocity) == front(codes.tolist(), list(velocity)) == front_end_codes(robot, codes, velocity)
+        assert front(codes, velocity) == front(codes.tolist(), list(velocity))
+        assert front(codes, velocity) == front_end_codes(robot, codes, velocity)
         assert front(codes, velocity)[1] == expected
     with pytest.raises(ValueError, match="2 current codes and 1 velocities; expected 2 of each"):
         front([100, 2048], [0.5])
