@@ -227,8 +227,8 @@ class ClosedLoop:
                 n = self.robot.n_dof
                 codes, counts, velocity = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64), np.empty(n)
                 if _sample_tick(read[0], read[1], read[2], read[4], read[5], read[7], self._tick_buffer, n,
-                                len(_EDGE_ROWS), self.k * self.period, self.velocity.rest_after_s, codes, counts,
-                                velocity):
+                                self.substeps, len(_EDGE_ROWS), self.k * self.period, self.velocity.rest_after_s,
+                                codes, counts, velocity):
                     self._codes = codes
                     if self.record_analog:
                         self.hall_v.append(self.sensors.hall.voltage_v.copy())
@@ -351,17 +351,13 @@ class ClosedLoop:
         self.k = k + 1
 
     def _allocate_tick_buffer(self) -> None:
-        """The compiled tick's buffer (:data:`_TICK_SOURCE`'s layout): the plant's, the sensors'
+        """The compiled tick's buffer (:func:`_tick_views`' layout): the plant's, the sensors'
         and the edge-timed velocity's states move into it (``_move_state``), the plant steps'
         angles and times (:attr:`_q_steps`, :attr:`_t_steps`), zero torque, the Hall step of one
         period."""
         n, steps, rows = self.robot.n_dof, self.substeps, len(_EDGE_ROWS)
-        buffer = self._tick_buffer = np.zeros((4 + 3 + rows + steps + 3) * n + steps)
-        views, start = [], 0
-        for shape in ((4, n), (3, n), (rows, n), (steps, n), (steps,), (n,), (n,), (n,)):
-            size = math.prod(shape)
-            views.append(buffer[start:start + size].reshape(shape))
-            start += size
+        buffer = self._tick_buffer = np.zeros(_tick_buffer_size(n, steps, rows))
+        views = getattr(_tick_views, "py_func", _tick_views)(buffer, n, steps, rows)    # numpy's views of it
         plant_state, sensor_state, edges, self._q_steps, self._t_steps, _, decay, noise_scale = views
         self.plant._move_state(plant_state)
         self.sensors._move_state(sensor_state)
@@ -486,20 +482,45 @@ def _record_tick(rows, flags, k, t, state, q_meas, qd_est, q_ref, command, codes
 
 
 @jit
-def _sample_tick(zero_v, offset_v, volts_per_amp, lsb_v, max_code, counts_per_rad, buffer, n, edge_rows, t_s,
+def _sample_tick(zero_v, offset_v, volts_per_amp, lsb_v, max_code, counts_per_rad, buffer, n, steps, edge_rows, t_s,
                  rest_after_s, codes, counts, velocity):
     """ClosedLoop.sample on the tick's buffer (``ClosedLoop._allocate_tick_buffer``): the
     sensors' read (``_read_codes_and_counts``, the Hall state and angles of the buffer) into
     ``codes`` and ``counts``, then, if it read, the edge-timed velocity's sample at ``t_s``
     (``_sample_edge_rows``) into ``velocity``.  False (nothing sampled) if a voltage or an angle
     is not finite."""
-    sensors = buffer[4 * n:7 * n].reshape((3, n))
-    edges = buffer[7 * n:(7 + edge_rows) * n].reshape((edge_rows, n))
+    _, sensors, edges, _, _, _, _, _ = _tick_views(buffer, n, steps, edge_rows)
     if not _read_codes_and_counts(zero_v, offset_v, volts_per_amp, sensors[0], sensors[1], lsb_v, max_code, sensors[2],
                                   counts_per_rad, codes, counts):
         return False
     _sample_edge_rows(t_s, rest_after_s, edges, velocity)
     return True
+
+
+def _tick_buffer_size(n: int, steps: int, edge_rows: int) -> int:
+    """Floats of the compiled tick's buffer (:func:`_tick_views`)."""
+    return (4 + 3 + edge_rows + steps + 3) * n + steps
+
+
+@jit
+def _tick_views(buffer, n, steps, edge_rows):
+    """The compiled tick's buffer as its parts, in order (the one definition of its layout;
+    :func:`_tick_buffer_size` floats): the plant's state (4, n), the Hall state and the sensors'
+    angles (3, n), the edge state (edge_rows, n), the plant steps' angles (steps, n) and times
+    (steps), zero torque (n), the Hall decay (n) and noise scale (n) of one period."""
+    o = 0
+    state = buffer[o:o + 4 * n].reshape((4, n))
+    o += 4 * n
+    sensors = buffer[o:o + 3 * n].reshape((3, n))
+    o += 3 * n
+    edges = buffer[o:o + edge_rows * n].reshape((edge_rows, n))
+    o += edge_rows * n
+    q_steps = buffer[o:o + steps * n].reshape((steps, n))
+    o += steps * n
+    t_steps = buffer[o:o + steps]
+    o += steps
+    return (state, sensors, edges, q_steps, t_steps, buffer[o:o + n], buffer[o + n:o + 2 * n],
+            buffer[o + 2 * n:o + 3 * n])
 
 
 #: One control tick after the controller, compiled per robot with the plant's ``integrate_packed``
@@ -514,27 +535,12 @@ def tick(rows, flags, k, t, q_meas, qd_est, q_ref, command, codes, max_code, amp
     """Tick ``k``: ``_record_tick``; the plant's ``steps`` steps (``integrate_packed``, the
     command clamped, on the plant's ``pack``) into the buffer's plant steps; ``_track_edge_rows``
     over them (and ``count_state``); the Hall sensors' step (``_sensors_step`` in place, with the
-    normals of row ``drawn``).  ``buffer``: ``ClosedLoop._allocate_tick_buffer``'s, in its order:
-    the plant's state (4, n), the Hall state and the sensors' angles (3, n), the edge state
-    (edge_rows, n), the steps' angles (steps, n) and times (steps), zero torque (n), the Hall
-    decay (n) and noise scale (n) of one period.  Returns the plant steps done: −1 nothing done
+    normals of row ``drawn``).  ``buffer``: ``ClosedLoop._allocate_tick_buffer``'s
+    (:func:`_tick_views`).  Returns the plant steps done: −1 nothing done
     (the row refused), fewer than ``steps`` (the kernel stopped at a contact: nothing after the
     plant done), ``steps`` (all done) or one more (the sensor step refused: a current or an
     angle not finite)."""
-    o = 0
-    state = buffer[o:o + 4 * n].reshape((4, n))
-    o += 4 * n
-    sensors = buffer[o:o + 3 * n].reshape((3, n))
-    o += 3 * n
-    edges = buffer[o:o + edge_rows * n].reshape((edge_rows, n))
-    o += edge_rows * n
-    q_steps = buffer[o:o + steps * n].reshape((steps, n))
-    o += steps * n
-    t_steps = buffer[o:o + steps]
-    o += steps
-    no_torque = buffer[o:o + n]
-    decay = buffer[o + n:o + 2 * n]
-    noise_scale = buffer[o + 2 * n:o + 3 * n]
+    state, sensors, edges, q_steps, t_steps, no_torque, decay, noise_scale = _tick_views(buffer, n, steps, edge_rows)
     if not _record_tick(rows, flags, k, t, state, q_meas, qd_est, q_ref, command, codes, max_code, amps_per_code,
                         zero_code, offset_a, tau_ext, residual, friction, contact_force, contact, collision, stop,
                         check_reference):
@@ -556,7 +562,7 @@ def _tick_kernel(plant: Plant):
     """The compiled module of :data:`_TICK_SOURCE` for ``plant``'s integrator."""
     from . import sensors
     source = ("# Generated by jointguard.sim.closed_loop: one control tick; do not edit.\n"
-              "from jointguard.sim.closed_loop import _record_tick\n"
+              "from jointguard.sim.closed_loop import _record_tick, _tick_views\n"
               "from jointguard.sim.kernels import jit\n"
               "from jointguard.sim.sensors import _joint_vectors_finite, _sensors_step, _track_edge_rows\n"
               f"from {plant._kernel.__name__} import integrate_packed\n\n" + _TICK_SOURCE)
