@@ -30,8 +30,8 @@ vector starts at length √2·start_code; each micro-rotation lengthens it by �
 two truncations move it by less than √2 LSB) and z within ``2^(Fz−3) + Σ atan_table``: the
 generator picks int64 where both bounds are below 2^62 (every program the compiler emits:
 P = 32, Fz = 37, FI = 37: x, y below 2^37.0, z below 2^35.7), ``__int128`` where they are
-below 2^126, and refuses the program otherwise (or where the atan table leaves int64).  So one C call runs the whole update, sin/cos included: its result is
-this update's flag word (negative: refused), and it also writes the exports' codes and the
+below 2^126, and refuses the program otherwise (or where the atan table leaves int64).  So one
+C call runs the whole update, sin/cos included: its result is this update's flag word (negative: refused), and it also writes the exports' codes and the
 same in N·m (``code * lsb`` in double, what Python's ``int * float`` gives).
 """
 
@@ -176,13 +176,12 @@ static inline void jg_sincos(int64_t phase, int64_t *sin_out, int64_t *cos_out) 
 
 
 def _check_program(program: ObserverProgram) -> None:
-    """Raise :class:`KernelUnavailable` where the int64/__int128 arithmetic would not be exact."""
+    """Raise :class:`KernelUnavailable` where the int64/__int128 arithmetic would not be exact (the
+    CORDIC's own limits: :func:`_cordic_types`)."""
     if program.alu_width > _ALU_MAX or program.word_width > _WORD_MAX:
         raise KernelUnavailable(f"ALU {program.alu_width} bits / words {program.word_width} bits: the compiled "
                                 f"step holds ALU values in __int128 (at most {_ALU_MAX}) and words in int64 "
                                 f"(at most {_WORD_MAX})")
-    if program.cordic.phase_bits > 62:
-        raise KernelUnavailable(f"phase_bits = {program.cordic.phase_bits}; the compiled step takes at most 62")
     word = 1 << _WORD_MAX
     for what, codes in (("register init", program.register_init), ("parameter init", program.initial_params())):
         for code in codes:
