@@ -685,12 +685,16 @@ def _track_edges(q_steps, t_steps, counts_per_rad, tick_s, x_state, count_state,
 
     For each step and joint: the count floor(q·counts_per_rad); on a change, the last count
     boundary crossed is timed by linear interpolation within the step and quantized to the
-    timestamp clock (``tick_s``).
+    timestamp clock (``tick_s``).  A non-finite angle leaves that joint's state as it was (no
+    count of it exists: compiled, its floor would be an undefined integer; as Python, an error
+    before the sensors' own refusal of the angle).
     """
     for s in range(q_steps.shape[0]):
         t_s = t_steps[s]
         for j in range(q_steps.shape[1]):
             x = q_steps[s, j] * counts_per_rad[j]
+            if not math.isfinite(x):
+                continue
             count = math.floor(x + _COUNT_NUDGE)
             if count != count_state[j]:
                 x0 = x_state[j]
@@ -821,4 +825,3 @@ def _read_codes_and_counts(zero_v, offset_v, volts_per_amp, filtered_a, noise_v,
         codes[j] = int(min(max(math.floor(volts / lsb_v[j]), 0), max_code[j]))
         counts[j] = math.floor(q_rad[j] * counts_per_rad[j] + _COUNT_NUDGE)
     return True
-

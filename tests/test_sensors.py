@@ -342,3 +342,25 @@ def test_hall_noise_drawn_in_blocks_is_the_per_step_draw(robot):
         assert np.array_equal(blocks.voltage_v, shared.voltage_v), k
         assert np.array_equal(blocks.filtered_current_a, shared.filtered_current_a)
 
+
+
+def test_edge_tracking_leaves_a_non_finite_angle_out():
+    """A step whose angle is NaN or inf leaves that joint's edge state as it was (compiled or
+    not); the other joint's edges are tracked as without it."""
+    from jointguard.sim.sensors import _EDGE_ROWS
+    robot = load_robot("paper-2r")
+    with_bad, clean = EdgeTimedVelocity.from_robot(robot), EdgeTimedVelocity.from_robot(robot)
+    t = np.array([1e-4, 2e-4, 3e-4])
+    q = np.array([[0.0, 0.0], [0.01, 0.02], [0.02, 0.04]])
+    for bad in (np.nan, np.inf):
+        q_bad = q.copy()
+        q_bad[1:, 0] = bad
+        before = with_bad._edges.copy(), with_bad._count.copy()
+        with_bad.track_steps(q_bad, t)
+        clean.track_steps(q, t)
+        joint_rows = [row for name, row in _EDGE_ROWS.items() if name != "_t"]     # _t: the last step's time
+        assert np.array_equal(with_bad._edges[joint_rows, 0], before[0][joint_rows, 0])
+        assert with_bad._count[0] == before[1][0]
+        assert with_bad._count[1] == clean._count[1] and with_bad._edge_t[1] == clean._edge_t[1]
+        with_bad.reset(np.zeros(2), 0.0)
+        clean.reset(np.zeros(2), 0.0)
