@@ -73,6 +73,9 @@ class BitExactTop:
         self._readers: dict = {}            # address -> (register, its value's reader): the routes are static
         self._mask_cache = (None, (0, 0))   # (engine flags, their masks)
         self._home_keys = [("home_offset", j) for j in range(n)]
+        half = 1 << (POSITION_COUNTS.width - 1)
+        self._wrap = (half, (half << 1) - 1)   # POSITION_COUNTS.wrap's (half range, mask)
+        self._no_flags = (0,) * n              # the sample's sensor flags when none are given
         self._cycles = program.cycles_per_update()
 
     # ----------------------------------------------------------------- bus
@@ -186,14 +189,14 @@ class BitExactTop:
         """One update from a front-end sample: currents (CURRENT_A), encoder positions (counts,
         before the homing offset), velocities (VELOCITY_CPS), sensor flags (4-bit codes); the
         ``fault`` attribute is the fault input's level."""
-        n, held = self.n, self.held
+        held, sample = self.held, self.sample
         # POSITION_COUNTS.wrap (two's complement, signed), as one expression per joint
-        half = 1 << (POSITION_COUNTS.width - 1)
-        mask = (half << 1) - 1
-        homed = [((int(q) + held[key] + half) & mask) - half for q, key in zip(position_counts, self._home_keys)]
-        current, velocity = [int(c) for c in current_codes], [int(v) for v in velocity_codes]
-        self.sample = {"position": homed, "velocity": velocity, "current": current,
-                       "sensor_flags": [int(f) for f in sensor_flags] if sensor_flags is not None else [0] * n}
+        half, mask = self._wrap
+        homed = sample["position"] = [((int(q) + held[key] + half) & mask) - half
+                                      for q, key in zip(position_counts, self._home_keys)]
+        current = sample["current"] = [int(c) for c in current_codes]
+        velocity = sample["velocity"] = [int(v) for v in velocity_codes]
+        sample["sensor_flags"] = [int(f) for f in sensor_flags] if sensor_flags is not None else self._no_flags
         out = self.observer.update(current, homed, velocity)
         contact, collision = self._masks()
         control = self.control

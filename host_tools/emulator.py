@@ -198,12 +198,15 @@ class Emulator:
         self._counts_per_rad = robot.counts_per_rad()           # Robot.to_rad's divisor, computed once
         # setpoint codes (counts << 16) per radian
         self._setpoint_per_rad = np.asarray(self._counts_per_rad, dtype=float) * (1 << _FRAC_SETPOINT)
-        # (multipliers, divisors) of one update's codes to SI, in _update's block order: current
-        # commands CURRENT_A → A, residuals (the program's format) → N·m, counts → rad, setpoints → rad
-        ones = np.ones(robot.n_dof)
-        self._to_si = (np.concatenate([ones * CURRENT_A.lsb, ones * self._lsb, ones, ones]),
-                       np.concatenate([ones, ones, np.asarray(self._counts_per_rad, dtype=float),
-                                       self._setpoint_per_rad]))
+        # _update's block of one update's codes in SI, (multipliers, divisors) of its codes and its
+        # four parts: current commands CURRENT_A → A, residuals (the program's format) → N·m,
+        # counts → rad, setpoints → rad
+        n, ones = robot.n_dof, np.ones(robot.n_dof)
+        block = np.zeros(4 * n)
+        self._block = (block, (np.concatenate([ones * CURRENT_A.lsb, ones * self._lsb, ones, ones]),
+                               np.concatenate([ones, ones, np.asarray(self._counts_per_rad, dtype=float),
+                                               self._setpoint_per_rad])),
+                       tuple(block[i * n:(i + 1) * n] for i in range(4)))
         # row m: joint j's bit of the flag mask m (read-only rows the loop copies into its columns)
         masks = np.arange(1 << robot.n_dof)
         self._mask_bits = (masks[:, None] >> np.arange(robot.n_dof)[None, :] & 1).astype(bool)
@@ -345,7 +348,8 @@ class Emulator:
         """One FPGA update: the node's clock to this update, the sample through the front end's
         conversions, the top's update, then the plant to the next one."""
         loop, node = self.loop, self.node
-        self._check_fault_pose()
+        if self._fault_pose is not None:
+            self._check_fault_pose()
         codes, counts, velocity = loop.sample()
         currents, velocities = self._front_end(codes, velocity)
         node.advance(self.cycles_per_update)           # update k comes at clock (k + 1)·P (module docstring)
@@ -353,17 +357,19 @@ class Emulator:
         out = node.update(currents, counts_list, velocities)
         # the reference recorded is the FPGA's own setpoint of this update (its trajectory's)
         position = node.setpoints() if self.top is None else self.top.control.trajectory.position
-        # the codes to SI in one pass over one block (_to_si: ×1 and /1 are exact): current
-        # commands (A), residuals (N·m), positions (rad, Robot.to_rad), setpoints (rad)
-        n = self.robot.n_dof
-        block = np.array((*out.current_command, *out.residual_codes, *counts_list, *position),
-                         dtype=float) * self._to_si[0] / self._to_si[1]
-        self.commands.current_a = block[:n]
+        # the codes to SI in one pass over one block (×1 and /1 are exact): current commands (A),
+        # residuals (N·m), positions (rad, Robot.to_rad), setpoints (rad); the block is reused (the
+        # loop and the plant copy what they keep of it)
+        block, (multipliers, divisors), (command_a, residual_nm, position_rad, setpoint_rad) = self._block
+        block[:] = (*out.current_command, *out.residual_codes, *counts_list, *position)
+        np.multiply(block, multipliers, out=block)
+        np.divide(block, divisors, out=block)
+        self.commands.current_a = command_a
         record = LoopOutput(
-            external_torque_nm=block[n:2 * n], position_rad=block[2 * n:3 * n],
+            external_torque_nm=residual_nm, position_rad=position_rad,
             velocity_rad_s=np.asarray(velocity, dtype=float), friction_torque_nm=self._zero,
             contact=self._mask_bits[out.contact], collision=self._mask_bits[out.collision], stop=out.reaction != 0)
-        loop.advance(record, q_ref_rad=block[3 * n:])
+        loop.advance(record, q_ref_rad=setpoint_rad)
         self.stats["updates"] += 1
         self._send_pending()
 

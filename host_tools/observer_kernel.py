@@ -4,8 +4,8 @@ Owns :class:`ObserverKernel`: the program's instructions, and its sin/cos unit, 
 (compiled as C++ by the project's C++ compiler, ``host_tools.cxxrtl.find_compiler``), built once
 per program into a shared library in the kernel cache (``sim.kernels.cache_dir``; the file name
 hashes the source, the compiler's identity and its flags, so a program is compiled once per
-machine; deleting the files is safe), loaded with ctypes, and the int64 buffer it works on in
-place (registers, run-time parameters, inputs, outputs).  When to build is
+machine; deleting the files is safe), loaded with ctypes (``PyDLL``: calls keep the GIL), and
+the int64 buffer it works on in place (registers, run-time parameters, inputs, outputs).  When to build is
 ``host_tools.bitexact``'s choice (``BitExactObserver(compiled=...)``).  It must compute exactly
 what ``host_tools.bitexact``'s generated Python step computes (that step is the reference;
 ``tests/test_observer_kernel.py`` compares them bit for bit) and holds no arithmetic of its own
@@ -359,7 +359,7 @@ class Int64Registers:
 _libraries: dict = {}
 
 
-def _library(source: str, build: bool) -> tuple[ctypes.CDLL, float]:
+def _library(source: str, build: bool) -> tuple[ctypes.PyDLL, float]:
     """The compiled library of ``source`` (from the cache, or built if ``build``) and the build
     time (s, 0 when cached).  Raises :class:`KernelUnavailable` without a compiler,
     :class:`KernelNotBuilt` when it is not cached and ``build`` is False."""
@@ -396,7 +396,11 @@ def _library(source: str, build: bool) -> tuple[ctypes.CDLL, float]:
             raise RuntimeError(f"{compiler} failed on the observer kernel {source_path} (exit {result.returncode}):\n  {tail}")
         os.replace(tmp, path)     # atomic: a concurrent run never loads a half-written library
         build_s = time.perf_counter() - start
-    library = ctypes.CDLL(str(path))
+    # PyDLL, not CDLL: a call keeps the GIL.  A kernel runs for a few microseconds; releasing the
+    # GIL and taking it back around it costs more than that while another thread is alive (the
+    # emulator's CAN notifier, blocked in its receive): an engine update in the emulator took
+    # 12-15 µs through CDLL, 7 µs through CDLL with the notifier stopped and 7 µs through PyDLL
+    library = ctypes.PyDLL(str(path))
     _libraries[key] = library
     return library, build_s
 
