@@ -86,9 +86,8 @@ class BitExactNode:
         # the statusword's registers, by their code readers (:meth:`_statusword`)
         self._status_readers = tuple(top.code_reader(profile.register_map[name].address)
                                      for name in ("reaction", "reaction_level", "contact_mask"))
-        # per PDO, its entries' (value of no argument, bit mask) and the little-endian unsigned
-        # layout of their sizes: the objects a PDO maps are fixed, so is where each value comes
-        # from (:meth:`_value_of`)
+        # per PDO, its payload as a function of no argument (:meth:`_packer`): the objects a PDO
+        # maps are fixed, so is where each value comes from (:meth:`_value_of`)
         self._packers = {pdo.number: self._packer([profile.entry(i, s) for i, s in pdo.entries])
                          for pdo in (*profile.tpdos, profile.event_tpdo)}
         self._sync_tpdos = tuple((pdo, f"tpdo{pdo.number}_cob_id", f"tpdo{pdo.number}_transmission")
@@ -286,18 +285,23 @@ class BitExactNode:
     def _pdo_payload(self, pdo) -> bytes:
         """The PDO's mapped objects as :meth:`_read` gives them, packed as ``entry.bytes_of``
         (each value's low ``entry.bits`` bits, little-endian, ``entry.size`` bytes)."""
-        layout, values = self._packers[pdo.number]
-        return layout.pack(*[value() & mask for value, mask in values])
+        return self._packers[pdo.number]()
 
-    def _packer(self, entries) -> tuple:
-        """(``struct.Struct`` of the entries' sizes, ((value of no argument, bit mask), ...))."""
+    def _packer(self, entries):
+        """The payload of a PDO mapping ``entries``, as a function of no argument: one expression
+        ``pack(v0() & m0, v1() & m1, ...)`` of the entries' values (:meth:`_value_of`) and bit
+        masks, ``pack`` the little-endian unsigned ``struct`` layout of their sizes."""
         codes = {1: "B", 2: "H", 4: "I", 8: "Q"}
         for entry in entries:
             if entry.size not in codes or entry.bits > 8 * entry.size:
                 raise ValueError(f"object 0x{entry.index:04X}.{entry.subindex}: {entry.bits} bits in "
                                  f"{entry.size} bytes; expected a PDO entry of 1, 2, 4 or 8 bytes")
-        return (struct.Struct("<" + "".join(codes[e.size] for e in entries)),
-                tuple((self._value_of(e), (1 << e.bits) - 1) for e in entries))
+        names = {"pack": struct.Struct("<" + "".join(codes[e.size] for e in entries)).pack}
+        terms = []
+        for k, entry in enumerate(entries):
+            names[f"v{k}"] = self._value_of(entry)
+            terms.append(f"v{k}() & {(1 << entry.bits) - 1}")
+        return eval(f"lambda: pack({', '.join(terms)})", names)      # noqa: S307 - our own expression
 
     def _statusword(self) -> int:
         """Object 0x6041: the CiA 402 state and the reaction status, from the registers' bus
