@@ -13,7 +13,6 @@ Also: the fallback to Amaranth without a compiler, the model cache, the VCD wind
 Compiled models go to one temporary cache per session (each design compiles once, 5-30 s).
 """
 
-import os
 import re
 import shutil
 
@@ -51,19 +50,6 @@ def _compiler_present() -> bool:
 
 
 pytestmark = pytest.mark.skipif(not _compiler_present(), reason="no C++ compiler (g++, c++ or $CXX)")
-
-
-@pytest.fixture(scope="session", autouse=True)
-def model_cache(tmp_path_factory):
-    """One compiled-model cache for the session (the user's cache is left alone)."""
-    path = tmp_path_factory.mktemp("cxxrtl-cache")
-    saved = os.environ.get(cxxrtl.CACHE_ENV)
-    os.environ[cxxrtl.CACHE_ENV] = str(path)
-    yield path
-    if saved is None:
-        del os.environ[cxxrtl.CACHE_ENV]
-    else:
-        os.environ[cxxrtl.CACHE_ENV] = saved
 
 
 # ------------------------------------------------------------------------------------ a probe design
