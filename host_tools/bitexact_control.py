@@ -13,10 +13,22 @@ program (within ``program.gravity_error_bound_nm``) at the *measured* position, 
 reference is the FPGA's own quintic segments, (4) the gains are per count and rounded to their
 formats, (5) a reaction holds the position through the trajectory (stop) and needs an explicit
 reset, and (6) the admittance reaction is not in hardware.
+
+State and speed.  The state of both models (gains, reactions, the trajectory's joints and
+setpoints) lives in one int64 buffer (``host_tools.control_kernel``); the attributes read and
+write it (list-like views, properties; a value beyond int64 raises OverflowError).  The code
+below is the reference.  Where a C++ compiler is found (``host_tools.cxxrtl.find_compiler``)
+and ``JOINTGUARD_NO_JIT`` is not set, :meth:`BitExactJointControl.update` is one call of the
+same update compiled as C (``control_kernel``: one library for every configuration, built
+once per machine), with the same results bit for bit (``tests/test_control_kernel.py``); an
+update the C does not take (inputs that are not n int64 integers, values beyond its bounds)
+runs this Python code.  ``benchmarks/bench_joint_control.py`` prints both costs.
 """
 
 from __future__ import annotations
 
+import ctypes
+import warnings
 from dataclasses import replace
 
 from jointguard.hdl.joint_control import (INV_KT_FORMAT, KD_FORMAT, KP_FORMAT, KR_FORMAT, LEVEL_COLLISION,
@@ -28,6 +40,10 @@ from jointguard.hdl.trajectory import (ACCEL_PEAK_Q16, REFUSE_ACCELERATION, REFU
                                        REFUSE_JOINT, REFUSE_NONE, REFUSE_POSITION, REFUSE_QUEUE_FULL,
                                        REFUSE_VELOCITY)
 
+from . import control_kernel
+from .bitexact import _codes_property, _compiled_step_wanted
+from .observer_kernel import Int64Registers, KernelUnavailable
+
 __all__ = ["BitExactTrajectory", "BitExactJointControl"]
 
 _FRAC = 32
@@ -35,13 +51,49 @@ _HALF = _FRAC - 1                # _rnd(x, _FRAC)'s first shift
 _ONE = 1 << _FRAC
 
 
-class _Joint:
-    __slots__ = ("hold", "start", "delta", "inv", "rate", "length", "k", "active", "queued", "q_target", "q_length")
+def _word_property(index: int, flag: bool, doc: str) -> property:
+    """Word ``index`` of ``self._words`` (a ctypes int64 array over the buffer) as an int, or as
+    a bool for a ``flag``."""
+    fits = Int64Registers._fits
+    if flag:
+        def get(self):
+            return bool(self._words[index])
 
-    def __init__(self):
-        self.hold = self.start = self.delta = self.inv = self.rate = self.length = self.k = 0
-        self.active = self.queued = False
-        self.q_target = self.q_length = 0
+        def put(self, value) -> None:
+            self._words[index] = 1 if value else 0
+    else:
+        def get(self):
+            return self._words[index]
+
+        def put(self, value) -> None:
+            self._words[index] = fits(int(value))
+    return property(get, put, doc=doc)
+
+
+def _words(buffer, start: int, count: int):
+    return (ctypes.c_int64 * count).from_buffer(buffer, 8 * start)
+
+
+class _Joint:
+    """One joint's trajectory state (``control_kernel.JOINT_FIELDS``): words of the buffer."""
+
+    __slots__ = ("_words",)
+
+    def __init__(self, words):
+        self._words = words
+
+
+for _index, _name in enumerate(control_kernel.JOINT_FIELDS):
+    setattr(_Joint, _name, _word_property(_index, _name in ("active", "queued"), f"the segment's {_name}"))
+
+
+_PREV_CONTACT, _PREV_COLLISION, _PREV_FAULT = (control_kernel.SCALARS.index(name) for name in
+                                               ("prev_contact", "prev_collision", "prev_fault"))
+
+
+def _scalar(name: str, flag: bool = False) -> property:
+    """Header word ``name`` of the buffer (``control_kernel.SCALARS``)."""
+    return _word_property(control_kernel.SCALARS.index(name), flag, f"{name} (a word of the state buffer)")
 
 
 class BitExactTrajectory:
@@ -50,16 +102,33 @@ class BitExactTrajectory:
     Parameters
     ----------
     limits : per joint ``JointLimits``; update_hz : integer update rate.
+    storage : ``(buffer, layout)`` from ``control_kernel.allocate`` to keep the state in (the
+        joint control's); None: a buffer of its own.
+
+    Attributes
+    ----------
+    joints : per joint the segment state (``hold``, ``start`` ... ``q_length``).
+    position, velocity : the last setpoints (SETPOINT_COUNTS, VELOCITY_CPS), list-like.
+    status : the last push's ``REFUSE_*`` code.
     """
 
-    def __init__(self, limits, update_hz: int):
+    def __init__(self, limits, update_hz: int, storage=None):
         self.limits = list(limits)
+        n = self.n = len(self.limits)
+        buffer, lay = control_kernel.allocate(n) if storage is None else storage
+        self._words = _words(buffer, 0, len(control_kernel.SCALARS))
         self.update_hz = int(update_hz)
-        self.n = len(self.limits)
-        self.joints = [_Joint() for _ in range(self.n)]
+        at = lay.at["joints"]
+        width = len(control_kernel.JOINT_FIELDS)
+        self.joints = [_Joint(_words(buffer, at + j * width, width)) for j in range(n)]
         self.status = REFUSE_NONE
-        self.position = [0] * self.n
-        self.velocity = [0] * self.n
+        self._position = Int64Registers(buffer, lay.at["position"], n)
+        self._velocity = Int64Registers(buffer, lay.at["velocity"], n)
+
+    update_hz = _scalar("update_hz")
+    status = _scalar("status")
+    position = _codes_property("_position", "The last position setpoints (SETPOINT_COUNTS codes).")
+    velocity = _codes_property("_velocity", "The last velocity setpoints (VELOCITY_CPS codes).")
 
     def check(self, joint: int, target: int, duration: int, inhibit: bool = False) -> int:
         """Refusal reason of a segment (``REFUSE_*``), without queuing it."""
@@ -103,6 +172,7 @@ class BitExactTrajectory:
         """One update: ``(positions SETPOINT_COUNTS, velocities VELOCITY_CPS)``."""
         if abort:
             self.abort(hold_positions)
+        position, velocity = [0] * self.n, [0] * self.n     # copied into the buffer at the end
         for j, st in enumerate(self.joints):
             if not st.active and st.queued:
                 st.start, st.delta, st.hold = st.hold, st.q_target - st.hold, st.q_target
@@ -111,7 +181,7 @@ class BitExactTrajectory:
                 st.rate = _rnd(_rnd(st.delta * st.inv, 16) * self.update_hz, 8)
             if st.active and st.k + 1 >= st.length:
                 st.active, st.k = False, st.length
-                self.position[j], self.velocity[j] = st.hold << 16, 0
+                position[j], velocity[j] = st.hold << 16, 0
             elif st.active:
                 st.k += 1
                 s = st.k * st.inv
@@ -122,11 +192,12 @@ class BitExactTrajectory:
                 u = ((s * (_ONE - s) >> _HALF) + 1) >> 1
                 sq = ((u * u >> _HALF) + 1) >> 1
                 vel = (sq << 5) - (sq << 1)
-                self.position[j] = (st.start << 16) + (((st.delta * blend >> 15) + 1) >> 1)
-                self.velocity[j] = ((st.rate * vel >> _HALF) + 1) >> 1
+                position[j] = (st.start << 16) + (((st.delta * blend >> 15) + 1) >> 1)
+                velocity[j] = ((st.rate * vel >> _HALF) + 1) >> 1
             else:
-                self.position[j], self.velocity[j] = st.hold << 16, 0
-        return list(self.position), list(self.velocity)
+                position[j], velocity[j] = st.hold << 16, 0
+        self._position[:], self._velocity[:] = position, velocity
+        return position, velocity
 
     @property
     def moving(self):
@@ -143,12 +214,28 @@ class BitExactJointControl:
     Parameters
     ----------
     config : ``ControlConfig`` (the same object the HDL is built from).
+    compiled : True: the compiled update (built now if the kernel cache does not hold it;
+        raises ``observer_kernel.KernelUnavailable`` where it cannot be had).  False: the Python
+        update.  None (default): the compiled one where a compiler is found and
+        ``JOINTGUARD_NO_JIT`` is not set (a build that fails warns and keeps Python).  The
+        results are the same.
+
+    Attributes
+    ----------
+    kp, kd, kr : gain codes per joint (list-like; assigning copies in).
+    contact_reaction, collision_reaction, fault_reaction, reaction, reaction_level : codes.
+    current_command : the last update's current commands (CURRENT_A codes).
+    trajectory : the :class:`BitExactTrajectory` (its state in the same buffer).
+    kernel : the ``control_kernel.ControlKernel`` in use, or None.
     """
 
-    def __init__(self, config: ControlConfig):
+    def __init__(self, config: ControlConfig, compiled: bool | None = None):
         self.config = config
         n = self.n = config.n
-        self.trajectory = BitExactTrajectory(config.limits, config.update_hz)
+        storage = self._buffer, lay = control_kernel.allocate(n)
+        self._words = _words(self._buffer, 0, len(control_kernel.SCALARS))
+        self.trajectory = BitExactTrajectory(config.limits, config.update_hz, storage)
+        self._kp, self._kd, self._kr = (Int64Registers(self._buffer, lay.at[name], n) for name in ("kp", "kd", "kr"))
         self.kp, self.kd, self.kr = list(config.kp_init), list(config.kd_init), list(config.kr_init)
         self.contact_reaction, self.collision_reaction = config.reaction_init
         self.fault_reaction = config.fault_reaction_init
@@ -160,6 +247,44 @@ class BitExactJointControl:
         self._resume = False
         self.current_command = [0] * n
         self.updates = 0
+        self.kernel = None
+        if compiled or (compiled is None and _compiled_step_wanted()):
+            try:
+                control_kernel.check_config(config)
+                control_kernel.write_config(self._buffer, lay, config)
+                self.kernel = control_kernel.ControlKernel(self._buffer, lay, build=True)
+            except KernelUnavailable:
+                if compiled:
+                    raise
+            except (OSError, RuntimeError) as error:
+                if compiled:
+                    raise
+                warnings.warn(f"compiled joint control unavailable, running the Python update: {error}",
+                              RuntimeWarning, stacklevel=2)
+
+    kp = _codes_property("_kp", "Kp codes per joint (KP_FORMAT).")
+    kd = _codes_property("_kd", "Kd codes per joint (KD_FORMAT).")
+    kr = _codes_property("_kr", "K_R codes per joint (KR_FORMAT).")
+    contact_reaction = _scalar("contact_reaction")
+    collision_reaction = _scalar("collision_reaction")
+    fault_reaction = _scalar("fault_reaction")
+    reaction = _scalar("reaction")
+    reaction_level = _scalar("reaction_level")
+    updates = _scalar("updates")
+    _resume = _scalar("resume", flag=True)
+
+    @property
+    def _prev(self):
+        """(contact, collision, fault) of the last update."""
+        words = self._words
+        return words[_PREV_CONTACT], words[_PREV_COLLISION], bool(words[_PREV_FAULT])
+
+    @_prev.setter
+    def _prev(self, flags) -> None:
+        fits = Int64Registers._fits
+        contact, collision, fault = fits(int(flags[0])), fits(int(flags[1])), 1 if flags[2] else 0
+        words = self._words
+        words[_PREV_CONTACT], words[_PREV_COLLISION], words[_PREV_FAULT] = contact, collision, fault
 
     # ----------------------------------------------------------------- host side
     def write_register(self, address: int, code: int) -> bool:
@@ -201,9 +326,10 @@ class BitExactJointControl:
     def entering(self, contact: int, collision: int, fault: bool = False):
         """``(reaction, level)`` the next update enters for these flags and fault input (the
         rises since the last update), or None."""
-        rose_contact = bool(contact & ~self._prev[0])
-        rose_collision = bool(collision & ~self._prev[1])
-        rose_fault = bool(fault) and not self._prev[2]
+        words = self._words
+        rose_contact = bool(contact & ~words[_PREV_CONTACT])
+        rose_collision = bool(collision & ~words[_PREV_COLLISION])
+        rose_fault = bool(fault) and not words[_PREV_FAULT]
         if rose_fault and self.fault_reaction != REACTION_NONE and self.reaction_level != LEVEL_FAULT:
             return self.fault_reaction, LEVEL_FAULT
         if rose_collision and self.collision_reaction != REACTION_NONE and self.reaction_level < LEVEL_COLLISION:
@@ -230,6 +356,17 @@ class BitExactJointControl:
         """One update from the engine's outputs: positions (counts), velocities (VELOCITY_CPS),
         gravity and residual codes (program formats), latched flag vectors (bit j = joint j),
         the fault input.  Returns the current commands (CURRENT_A codes)."""
+        kernel = self.kernel
+        if kernel is not None:
+            out = kernel(position, velocity, gravity, residual, contact, collision, fault)
+            if out is not None:
+                self.current_command = out
+                return out
+        return self.update_python(position, velocity, gravity, residual, contact, collision, fault)
+
+    def update_python(self, position, velocity, gravity, residual, contact: int, collision: int,
+                      fault: bool = False) -> list[int]:
+        """:meth:`update` by the Python code (the reference of the compiled one)."""
         cfg, n = self.config, self.n
         fault = bool(fault)
         entering = self.entering(contact, collision, fault)
@@ -241,7 +378,7 @@ class BitExactJointControl:
             self.reaction, self.reaction_level, abort, self._resume = REACTION_NONE, 0, True, False
         sp_pos, sp_vel = self.trajectory.step(abort, position)
         tmax, elim = TORQUE_NM.max_int, POSITION_ERROR_LIMIT
-        reaction, kp, kd, kr = self.reaction, self.kp, self.kd, self.kr
+        reaction, kp, kd, kr = self.reaction, self.kp[:], self.kd[:], self.kr[:]
         residual_shift, gravity_shift = 16 + cfg.residual_frac - 20, cfg.gravity_frac - 20
         inv_kt, current_limit = cfg.inv_kt, cfg.current_limit
         out = []
