@@ -28,6 +28,7 @@ runs this Python code.  ``benchmarks/bench_joint_control.py`` prints both costs.
 from __future__ import annotations
 
 import ctypes
+import operator
 import warnings
 from dataclasses import replace
 
@@ -51,10 +52,45 @@ _HALF = _FRAC - 1                # _rnd(x, _FRAC)'s first shift
 _ONE = 1 << _FRAC
 
 
-def _word_property(index: int, flag: bool, doc: str) -> property:
-    """Word ``index`` of ``self._words`` (a ctypes int64 array over the buffer) as an int, or as
-    a bool for a ``flag``."""
-    fits = Int64Registers._fits
+_INT64 = 1 << 63
+
+
+def _checked(index: int):
+    """Setter of word ``index`` of an int64 array: an integer within int64 (OverflowError else;
+    ctypes itself would wrap it)."""
+    def put(words, value) -> None:
+        if not -_INT64 <= value < _INT64:
+            raise OverflowError(f"code {value} does not fit int64 (a word of the state buffer)")
+        words[index] = value
+    return put
+
+
+def _flag(index: int, doc: str) -> property:
+    """Word ``index`` of an int64 array as a bool."""
+    def put(words, value) -> None:
+        words[index] = 1 if value else 0
+    return property(lambda words: bool(words[index]), put, doc=doc)
+
+
+def _words(buffer, start: int, count: int):
+    return (ctypes.c_int64 * count).from_buffer(buffer, 8 * start)
+
+
+class _Joint(ctypes.c_int64 * len(control_kernel.JOINT_FIELDS)):
+    """One joint's trajectory state (``control_kernel.JOINT_FIELDS``): words of the buffer (a
+    ctypes array over them; the attributes read its items)."""
+
+    __slots__ = ()
+
+
+for _index, _name in enumerate(control_kernel.JOINT_FIELDS):
+    setattr(_Joint, _name, _flag(_index, f"the segment's {_name}") if _name in ("active", "queued") else
+            property(operator.itemgetter(_index), _checked(_index), doc=f"the segment's {_name}"))
+
+
+def _scalar(name: str, flag: bool = False) -> property:
+    """Header word ``name`` of the buffer (``control_kernel.SCALARS``) through ``self._words``."""
+    index = control_kernel.SCALARS.index(name)
     if flag:
         def get(self):
             return bool(self._words[index])
@@ -62,38 +98,25 @@ def _word_property(index: int, flag: bool, doc: str) -> property:
         def put(self, value) -> None:
             self._words[index] = 1 if value else 0
     else:
+        check = _checked(index)
+
         def get(self):
             return self._words[index]
 
         def put(self, value) -> None:
-            self._words[index] = fits(int(value))
-    return property(get, put, doc=doc)
+            check(self._words, value)
+    return property(get, put, doc=f"{name} (a word of the state buffer)")
 
 
-def _words(buffer, start: int, count: int):
-    return (ctypes.c_int64 * count).from_buffer(buffer, 8 * start)
+_PREV_CONTACT, _PREV_COLLISION, _PREV_FAULT, _REACTION = (
+    control_kernel.SCALARS.index(name) for name in ("prev_contact", "prev_collision", "prev_fault", "reaction"))
 
 
-class _Joint:
-    """One joint's trajectory state (``control_kernel.JOINT_FIELDS``): words of the buffer."""
-
-    __slots__ = ("_words",)
-
-    def __init__(self, words):
-        self._words = words
-
-
-for _index, _name in enumerate(control_kernel.JOINT_FIELDS):
-    setattr(_Joint, _name, _word_property(_index, _name in ("active", "queued"), f"the segment's {_name}"))
-
-
-_PREV_CONTACT, _PREV_COLLISION, _PREV_FAULT = (control_kernel.SCALARS.index(name) for name in
-                                               ("prev_contact", "prev_collision", "prev_fault"))
-
-
-def _scalar(name: str, flag: bool = False) -> property:
-    """Header word ``name`` of the buffer (``control_kernel.SCALARS``)."""
-    return _word_property(control_kernel.SCALARS.index(name), flag, f"{name} (a word of the state buffer)")
+def _store(words, values: list) -> None:
+    """``words[:] = values`` (ctypes int64 array, list of ints of its length), checked at once."""
+    if not (-_INT64 <= min(values) and max(values) < _INT64):
+        raise OverflowError(f"codes {values} do not fit int64 (words of the state buffer)")
+    words[:] = values
 
 
 class BitExactTrajectory:
@@ -120,10 +143,12 @@ class BitExactTrajectory:
         self.update_hz = int(update_hz)
         at = lay.at["joints"]
         width = len(control_kernel.JOINT_FIELDS)
-        self.joints = [_Joint(_words(buffer, at + j * width, width)) for j in range(n)]
+        self.joints = [_Joint.from_buffer(buffer, 8 * (at + j * width)) for j in range(n)]
         self.status = REFUSE_NONE
         self._position = Int64Registers(buffer, lay.at["position"], n)
         self._velocity = Int64Registers(buffer, lay.at["velocity"], n)
+        self._position_words = _words(buffer, lay.at["position"], n)
+        self._velocity_words = _words(buffer, lay.at["velocity"], n)
 
     update_hz = _scalar("update_hz")
     status = _scalar("status")
@@ -196,7 +221,8 @@ class BitExactTrajectory:
                 velocity[j] = ((st.rate * vel >> _HALF) + 1) >> 1
             else:
                 position[j], velocity[j] = st.hold << 16, 0
-        self._position[:], self._velocity[:] = position, velocity
+        _store(self._position_words, position)
+        _store(self._velocity_words, velocity)
         return position, velocity
 
     @property
@@ -236,6 +262,7 @@ class BitExactJointControl:
         self._words = _words(self._buffer, 0, len(control_kernel.SCALARS))
         self.trajectory = BitExactTrajectory(config.limits, config.update_hz, storage)
         self._kp, self._kd, self._kr = (Int64Registers(self._buffer, lay.at[name], n) for name in ("kp", "kd", "kr"))
+        self._gain_words = tuple(_words(self._buffer, lay.at[name], n) for name in ("kp", "kd", "kr"))
         self.kp, self.kd, self.kr = list(config.kp_init), list(config.kd_init), list(config.kr_init)
         self.contact_reaction, self.collision_reaction = config.reaction_init
         self.fault_reaction = config.fault_reaction_init
@@ -281,10 +308,12 @@ class BitExactJointControl:
 
     @_prev.setter
     def _prev(self, flags) -> None:
-        fits = Int64Registers._fits
-        contact, collision, fault = fits(int(flags[0])), fits(int(flags[1])), 1 if flags[2] else 0
+        contact, collision, fault = flags
+        if not (-_INT64 <= contact < _INT64 and -_INT64 <= collision < _INT64):
+            raise OverflowError(f"flag vectors {contact:#x}, {collision:#x} do not fit int64 "
+                                "(words of the state buffer)")
         words = self._words
-        words[_PREV_CONTACT], words[_PREV_COLLISION], words[_PREV_FAULT] = contact, collision, fault
+        words[_PREV_CONTACT], words[_PREV_COLLISION], words[_PREV_FAULT] = contact, collision, 1 if fault else 0
 
     # ----------------------------------------------------------------- host side
     def write_register(self, address: int, code: int) -> bool:
@@ -341,6 +370,10 @@ class BitExactJointControl:
     def drive_enable(self, contact: int, collision: int, fault: bool = False) -> bool:
         """The HDL's ``drive_enable`` for the engine's flags and the fault input now: low in the
         "cut-torque" reaction and as soon as a rise would enter it."""
+        words = self._words
+        if contact == words[_PREV_CONTACT] and collision == words[_PREV_COLLISION] and \
+                bool(fault) == words[_PREV_FAULT]:
+            return words[_REACTION] != REACTION_CUT_TORQUE          # no rise: nothing to enter
         entering = self.entering(contact, collision, fault)
         return self.reaction != REACTION_CUT_TORQUE and (entering is None or entering[0] != REACTION_CUT_TORQUE)
 
@@ -378,7 +411,8 @@ class BitExactJointControl:
             self.reaction, self.reaction_level, abort, self._resume = REACTION_NONE, 0, True, False
         sp_pos, sp_vel = self.trajectory.step(abort, position)
         tmax, elim = TORQUE_NM.max_int, POSITION_ERROR_LIMIT
-        reaction, kp, kd, kr = self.reaction, self.kp[:], self.kd[:], self.kr[:]
+        kp, kd, kr = (words[:] for words in self._gain_words)
+        reaction = self.reaction
         residual_shift, gravity_shift = 16 + cfg.residual_frac - 20, cfg.gravity_frac - 20
         inv_kt, current_limit = cfg.inv_kt, cfg.current_limit
         out = []

@@ -106,7 +106,8 @@ def _defines() -> str:
     lines = [f"#define JG_{name.upper()} {k}" for k, name in enumerate(SCALARS)]
     lines += [f"#define JG_AT_{name.upper()} {len(SCALARS) + k}" for k, (name, _, _) in enumerate(_REGIONS)]
     lines += [f"#define JG_J_{name.upper()} {k}" for k, name in enumerate(JOINT_FIELDS)]
-    lines += [f"#define JG_JOINT_WORDS {len(JOINT_FIELDS)}", f"#define JG_FRAC {_FRAC}", f"#define JG_S_MAX INT64_C({_S_MAX})"]
+    lines += [f"#define JG_JOINT_WORDS {len(JOINT_FIELDS)}", f"#define JG_FRAC {_FRAC}",
+              f"#define JG_S_MAX INT64_C({_S_MAX})"]
     codes = {"REACTION_NONE": REACTION_NONE, "REACTION_ZERO_G": REACTION_ZERO_G, "REACTION_REFLEX": REACTION_REFLEX,
              "REACTION_CUT_TORQUE": REACTION_CUT_TORQUE, "LEVEL_CONTACT": LEVEL_CONTACT,
              "LEVEL_COLLISION": LEVEL_COLLISION, "LEVEL_FAULT": LEVEL_FAULT}
@@ -291,8 +292,8 @@ class ControlKernel:
         self._function, self._address = function, buffer.ctypes.data
         self._pack = struct.Struct(f"<{4 * lay.n + 3}q").pack_into
         self._inputs_at = 8 * lay.at["inputs"]
-        self._unpack = struct.Struct(f"<{lay.n}q").unpack_from
-        self._outputs_at = 8 * lay.at["outputs"]
+        # a ctypes slice is a list of ints: the outputs read back in one step
+        self._outputs = (ctypes.c_int64 * lay.n).from_buffer(buffer, 8 * lay.at["outputs"])
         self.refused = 0
 
     def __call__(self, position, velocity, gravity, residual, contact, collision, fault):
@@ -309,4 +310,4 @@ class ControlKernel:
         if self._function(self._address) < 0:
             self.refused += 1
             return None
-        return list(self._unpack(self.buffer, self._outputs_at))
+        return self._outputs[:]

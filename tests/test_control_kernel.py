@@ -121,7 +121,8 @@ def run_pair(config, count: int, seed: int):
             lim = config.limits[min(joint, n - 1)]
             target = int(rng.integers(lim.position_min - 1000, lim.position_max + 1000)) if rng.random() < 0.2 \
                 else int(np.clip(q[min(joint, n - 1)] + rng.integers(-4000, 4000), -(1 << 31), (1 << 31) - 1))
-            duration = int(rng.choice([0, 1, 2, 3, int(rng.integers(1, 1 << 16)), 1 << 16] + [int(rng.integers(20, 400))] * 6))
+            duration = int(rng.choice([0, 1, 2, 3, int(rng.integers(1, 1 << 16)), 1 << 16]
+                                      + [int(rng.integers(20, 400))] * 6))
             ops.append(("push_segment", joint, target, duration))
         if rng.random() < 0.05:
             address = int(rng.integers(0, config.register_count + 1))
@@ -157,6 +158,10 @@ def run_pair(config, count: int, seed: int):
         residual = [extreme(rng, None, -(1 << 47), (1 << 47) - 1) if rng.random() < 0.95
                     else int(rng.choice([INT64_MIN, INT64_MAX])) for _ in range(n)]
         inputs = (position, velocity, gravity, residual, contact, collision, fault)
+        for flags in ((contact, collision, fault), tuple(fast._prev)):
+            entering = slow.entering(*flags)
+            expected = slow.reaction != REACTION_CUT_TORQUE and (entering is None or entering[0] != REACTION_CUT_TORQUE)
+            assert fast.drive_enable(*flags) == slow.drive_enable(*flags) == expected, (k, flags)
         a, b = outcome(fast.update, *inputs), outcome(slow.update, *inputs)
         assert a == b, (k, inputs)
         assert state(fast) == state(slow), k
