@@ -252,7 +252,7 @@ class BitExactJointControl:
     contact_reaction, collision_reaction, fault_reaction, reaction, reaction_level : codes.
     current_command : the last update's current commands (CURRENT_A codes).
     trajectory : the :class:`BitExactTrajectory` (its state in the same buffer).
-    kernel : the ``control_kernel.ControlKernel`` in use, or None.
+    kernel : the ``control_kernel.ControlKernel`` in use, or None (chosen at construction).
     """
 
     def __init__(self, config: ControlConfig, compiled: bool | None = None):
@@ -280,6 +280,7 @@ class BitExactJointControl:
                 control_kernel.check_config(config)
                 control_kernel.write_config(self._buffer, lay, config)
                 self.kernel = control_kernel.ControlKernel(self._buffer, lay, build=True)
+                self.update = self.kernel.update_function(self)
             except KernelUnavailable:
                 if compiled:
                     raise
@@ -388,13 +389,11 @@ class BitExactJointControl:
                fault: bool = False) -> list[int]:
         """One update from the engine's outputs: positions (counts), velocities (VELOCITY_CPS),
         gravity and residual codes (program formats), latched flag vectors (bit j = joint j),
-        the fault input.  Returns the current commands (CURRENT_A codes)."""
-        kernel = self.kernel
-        if kernel is not None:
-            out = kernel(position, velocity, gravity, residual, contact, collision, fault)
-            if out is not None:
-                self.current_command = out
-                return out
+        the fault input.  Returns the current commands (CURRENT_A codes).
+
+        With a kernel, the model's ``update`` is the compiled one
+        (``ControlKernel.update_function``: this Python code where the C does not take an
+        update); this method is the Python update."""
         return self.update_python(position, velocity, gravity, residual, contact, collision, fault)
 
     def update_python(self, position, velocity, gravity, residual, contact: int, collision: int,

@@ -277,10 +277,14 @@ class ControlKernel:
     buffer, lay : from :func:`allocate` (configuration written by :func:`write_config`).
     build : compile the library if the kernel cache does not hold it.
 
-    Calling it with the update's inputs returns the current commands (a list of ints), or None
-    when the inputs are not n-long sequences of int64 integers or the C refused (nothing
-    changed: the caller runs the Python code).  Raises :class:`KernelUnavailable` where no
-    compiler is found.
+    Attributes
+    ----------
+    source : the C.  library : the loaded library (``observer_kernel._library``).
+    build_s : compile time of this construction (s; 0 when cached).
+    refused : updates left to the Python code (inputs not n int64 integers each, or the C
+        could not give Python's result).
+
+    Raises :class:`KernelUnavailable` where no compiler is found.
     """
 
     def __init__(self, buffer: np.ndarray, lay: Layout, build: bool = True):
@@ -289,25 +293,33 @@ class ControlKernel:
         self.buffer, self.n = buffer, lay.n
         function = self.library.jg_control_update
         function.argtypes, function.restype = (ctypes.c_void_p,), ctypes.c_int64
-        self._function, self._address = function, buffer.ctypes.data
-        self._pack = struct.Struct(f"<{4 * lay.n + 3}q").pack_into
+        self._function = function
         self._inputs_at = 8 * lay.at["inputs"]
-        # a ctypes slice is a list of ints: the outputs read back in one step
+        # struct packs ints (numpy's too) and refuses, not wraps, one beyond int64 or a float;
+        # a ctypes slice reads the outputs back as a list of ints in one step
+        self._pack = struct.Struct(f"<{4 * lay.n + 3}q").pack_into
         self._outputs = (ctypes.c_int64 * lay.n).from_buffer(buffer, 8 * lay.at["outputs"])
         self.refused = 0
 
-    def __call__(self, position, velocity, gravity, residual, contact, collision, fault):
-        n = self.n
-        try:
-            if len(position) != n or len(velocity) != n or len(gravity) != n or len(residual) != n:
-                self.refused += 1
-                return None
-            self._pack(self.buffer, self._inputs_at, *position, *velocity, *gravity, *residual, contact, collision,
-                       1 if fault else 0)
-        except (TypeError, struct.error):
-            self.refused += 1
-            return None
-        if self._function(self._address) < 0:
-            self.refused += 1
-            return None
-        return self._outputs[:]
+    def update_function(self, model):
+        """``model.update`` through the C: a closure over the buffer, the packer and the call
+        (the update's Python overhead is most of its cost).  It stores the commands in
+        ``model.current_command``; where the C does not take an update it counts it in
+        :attr:`refused` and returns ``model.update_python(...)``."""
+        pack, function, outputs, buffer, at, n = (self._pack, self._function, self._outputs, self.buffer,
+                                                  self._inputs_at, self.n)
+        address, python, kernel = buffer.ctypes.data, model.update_python, self
+
+        def update(position, velocity, gravity, residual, contact, collision, fault=False):
+            try:
+                if len(position) == n and len(velocity) == n and len(gravity) == n and len(residual) == n:
+                    pack(buffer, at, *position, *velocity, *gravity, *residual, contact, collision, 1 if fault else 0)
+                    if function(address) >= 0:
+                        out = model.current_command = outputs[:]
+                        return out
+            except (TypeError, struct.error):
+                pass
+            kernel.refused += 1
+            return python(position, velocity, gravity, residual, contact, collision, fault)
+        update.__doc__ = type(model).update.__doc__
+        return update
