@@ -37,9 +37,9 @@ from jointguard.hdl.joint_control import (INV_KT_FORMAT, KD_FORMAT, KP_FORMAT, K
                                           REACTION_CUT_TORQUE, REACTION_NONE, REACTION_REFLEX, REACTION_ZERO_G,
                                           TORQUE_NM, ControlConfig, _rnd)
 from jointguard.protocol.registers import Status
-from jointguard.hdl.trajectory import (ACCEL_PEAK_Q16, REFUSE_ACCELERATION, REFUSE_DURATION, REFUSE_INHIBITED,
-                                       REFUSE_JOINT, REFUSE_NONE, REFUSE_POSITION, REFUSE_QUEUE_FULL,
-                                       REFUSE_VELOCITY)
+from jointguard.hdl.trajectory import (_FRAC, ACCEL_PEAK_Q16, REFUSE_ACCELERATION, REFUSE_DURATION,
+                                       REFUSE_INHIBITED, REFUSE_JOINT, REFUSE_NONE, REFUSE_POSITION,
+                                       REFUSE_QUEUE_FULL, REFUSE_VELOCITY)
 
 from . import control_kernel
 from .bitexact import _codes_property, _compiled_step_wanted
@@ -47,7 +47,6 @@ from .observer_kernel import Int64Registers, KernelUnavailable
 
 __all__ = ["BitExactTrajectory", "BitExactJointControl"]
 
-_FRAC = 32
 _HALF = _FRAC - 1                # _rnd(x, _FRAC)'s first shift
 _ONE = 1 << _FRAC
 
@@ -412,7 +411,7 @@ class BitExactJointControl:
         tmax, elim = TORQUE_NM.max_int, POSITION_ERROR_LIMIT
         kp, kd, kr = (words[:] for words in self._gain_words)
         reaction = self.reaction
-        residual_shift, gravity_shift = 16 + cfg.residual_frac - 20, cfg.gravity_frac - 20
+        residual_shift, gravity_shift = control_kernel.loop_shifts(cfg)
         inv_kt, current_limit = cfg.inv_kt, cfg.current_limit
         out = []
         for j in range(n):

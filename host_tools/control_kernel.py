@@ -10,7 +10,7 @@ so one library serves every configuration.  It must compute exactly what
 ``BitExactJointControl.update``'s Python code computes (that code is the reference;
 ``tests/test_control_kernel.py`` compares them word for word) and holds no format or constant
 of its own: the reaction and level codes come from ``hdl.joint_control``, the trajectory's
-fraction bits from ``host_tools.bitexact_control``.
+fraction bits from ``hdl.trajectory``.
 
 Buffer (int64 words; :class:`Layout` gives the offsets, also written into the buffer's header,
 which the C reads, so the layout is defined here only)::
@@ -46,10 +46,12 @@ import numpy as np
 from jointguard.hdl.joint_control import (LEVEL_COLLISION, LEVEL_CONTACT, LEVEL_FAULT, POSITION_ERROR_LIMIT,
                                           REACTION_CUT_TORQUE, REACTION_NONE, REACTION_REFLEX, REACTION_ZERO_G,
                                           TORQUE_NM)
+from jointguard.hdl.trajectory import _FRAC
 
 from .observer_kernel import _PRELUDE, KernelUnavailable, _library
 
-__all__ = ["ControlKernel", "Layout", "layout", "c_source", "SCALARS", "JOINT_FIELDS"]
+__all__ = ["ControlKernel", "Layout", "layout", "allocate", "c_source", "check_config", "write_config", "loop_shifts",
+           "SCALARS", "JOINT_FIELDS"]
 
 #: Words of a joint's trajectory state (``bitexact_control._Joint``'s attributes, in this order).
 JOINT_FIELDS = ("hold", "start", "delta", "inv", "rate", "length", "k", "active", "queued", "q_target", "q_length")
@@ -102,7 +104,6 @@ def allocate(n: int) -> tuple[np.ndarray, Layout]:
 
 
 def _defines() -> str:
-    from .bitexact_control import _FRAC
     lines = [f"#define JG_{name.upper()} {k}" for k, name in enumerate(SCALARS)]
     lines += [f"#define JG_AT_{name.upper()} {len(SCALARS) + k}" for k, (name, _, _) in enumerate(_REGIONS)]
     lines += [f"#define JG_J_{name.upper()} {k}" for k, name in enumerate(JOINT_FIELDS)]
@@ -258,12 +259,18 @@ def check_config(config) -> None:
                                     f"within ±2^62")
 
 
+def loop_shifts(config) -> tuple[int, int]:
+    """``(residual_shift, gravity_shift)``: the rounding shift of K_R·r (UQ4.16 times the
+    program's residual format) and of g (its gravity format) to the loop's Q.20."""
+    return 16 + config.residual_frac - 20, config.gravity_frac - 20
+
+
 def write_config(buffer: np.ndarray, lay: Layout, config) -> None:
     """The loop's constants into ``buffer`` (the update rate is the trajectory's word)."""
     n, at = lay.n, lay.at
-    for name, value in (("torque_max", TORQUE_NM.max_int),
-                        ("error_limit", POSITION_ERROR_LIMIT), ("residual_shift", 16 + config.residual_frac - 20),
-                        ("gravity_shift", config.gravity_frac - 20)):
+    residual_shift, gravity_shift = loop_shifts(config)
+    for name, value in (("torque_max", TORQUE_NM.max_int), ("error_limit", POSITION_ERROR_LIMIT),
+                        ("residual_shift", residual_shift), ("gravity_shift", gravity_shift)):
         buffer[SCALARS.index(name)] = value
     buffer[at["inv_kt"]:at["inv_kt"] + n] = config.inv_kt
     buffer[at["current_limit"]:at["current_limit"] + n] = config.current_limit

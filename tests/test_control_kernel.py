@@ -274,6 +274,7 @@ def test_no_jit_and_no_compiler_give_the_python_update(paper_config, monkeypatch
 def test_one_library_for_every_configuration(paper_config):
     """The C does not depend on the configuration: one source, so one library."""
     rng = np.random.default_rng(9)
-    models = [BitExactJointControl(paper_config), BitExactJointControl(random_config(rng, 6))]
+    models = [BitExactJointControl(paper_config, compiled=True),
+              BitExactJointControl(random_config(rng, 6), compiled=True)]
     assert models[0].kernel.source == models[1].kernel.source == control_kernel.c_source()
     assert models[0].kernel.library is models[1].kernel.library
