@@ -90,8 +90,9 @@ class BitExactNode:
         # maps are fixed, so is where each value comes from (:meth:`_value_of`)
         self._packers = {pdo.number: self._packer([profile.entry(i, s) for i, s in pdo.entries])
                          for pdo in (*profile.tpdos, profile.event_tpdo)}
-        self._sync_tpdos = tuple((pdo, f"tpdo{pdo.number}_cob_id", f"tpdo{pdo.number}_transmission")
-                                 for pdo in profile.tpdos if pdo.synchronous)
+        # the SYNC's PDOs: (COB-ID, payload, the store's keys of its COB-ID and transmission type)
+        self._sync_tpdos = tuple((pdo.cob_id, self._packers[pdo.number], f"tpdo{pdo.number}_cob_id",
+                                  f"tpdo{pdo.number}_transmission") for pdo in profile.tpdos if pdo.synchronous)
         self.outbox: list = []
         self.cycle = 0
         self._reset()
@@ -277,10 +278,10 @@ class BitExactNode:
             for j in range(self.profile.n_joints):
                 self.top.write(rmap["segment_target", j].address, self.store[f"csp_target{j}"] & 0xFFFFFFFF)
                 self.top.write(rmap["segment_duration", j].address, self.store["sync_period_updates"])
-        store, count = self.store, self.sync_count
-        for pdo, cob_key, divider_key in self._sync_tpdos:
+        store, count, send = self.store, self.sync_count, self.outbox.append
+        for cob_id, payload, cob_key, divider_key in self._sync_tpdos:
             if not store[cob_key] & COB_ID_INVALID and count & (store[divider_key] - 1) == 0:
-                self._send(pdo.cob_id, self._pdo_payload(pdo))
+                send((cob_id, payload()))                  # (:meth:`_send`; the payload is bytes)
 
     def _pdo_payload(self, pdo) -> bytes:
         """The PDO's mapped objects as :meth:`_read` gives them, packed as ``entry.bytes_of``
