@@ -389,6 +389,12 @@ class BitExactObserver:
         out, now = self._step(self._registers, self._params, inputs, self.fresh, self._sincos)
         return self._commit_codes(out, now)
 
+    def commit_kernel_update(self, now: int) -> ObserverOutputs:
+        """The outputs of an update that the kernel ran on its buffer from C, given this model's
+        :attr:`fresh` (``host_tools.top_kernel``), with its flags ``now``: committed as
+        :meth:`update` commits them."""
+        return self._commit(*self.kernel.outputs(), now)
+
     def update_physical(self, current_a, position_counts, velocity_counts_s) -> ObserverOutputs:
         """:meth:`update` from physical values (A, counts, counts/s), rounded to the input formats."""
         codes = self.program.input_codes(current_a, position_counts, velocity_counts_s)

@@ -199,7 +199,19 @@ class BitExactNode:
         top = self.top
         top.fault = self.fault
         before = top.observer.flags
-        out = top.update(current_codes, position_counts, velocity_codes, sensor_flags)
+        return self._updated(top.update(current_codes, position_counts, velocity_codes, sensor_flags), before)
+
+    def update_sample(self, adc_codes, position_counts, velocity_rad_s, front_end) -> TopOutputs:
+        """:meth:`update` of a sensor sample through ``front_end`` (``BitExactTop.update_sample``:
+        ADC codes, encoder counts, joint velocities in rad/s; no sensor flags)."""
+        top = self.top
+        top.fault = self.fault
+        before = top.observer.flags
+        return self._updated(top.update_sample(adc_codes, position_counts, velocity_rad_s, front_end), before)
+
+    def _updated(self, out: TopOutputs, before: int) -> TopOutputs:
+        """The node's reaction to the top's update ``out`` (the engine's flags were ``before``)."""
+        top = self.top
         risen = top.observer.flags & ~before
         if risen:
             flags = before

@@ -7,8 +7,12 @@ the same ``protocol.registers.RegisterMap`` the gateware is generated from, and 
 → :class:`~jointguard.host_tools.bitexact_control.BitExactJointControl` → current commands,
 flags, reaction, drive enable).  The sensor front end is not modelled: its registers are held
 (so that they read back as the gateware's) and each update takes the sample the front end
-produced.  Bus requests are applied between updates.  It must not define a register, a format or
-an arithmetic step of its own (the map, ``hdl``, and the two models do).
+produced (:meth:`BitExactTop.update`), or a sensor sample and the front end's conversions with
+their nominal registers (:meth:`BitExactTop.update_sample`, ``loop_observers.FrontEndCodes``:
+the emulator's; there the whole update is one compiled call where the two models run their
+compiled steps, ``host_tools.top_kernel``).  Bus requests are applied between updates.  It must
+not define a register, a format or an arithmetic step of its own (the map, ``hdl``, and the two
+models do).
 """
 
 from __future__ import annotations
@@ -23,6 +27,8 @@ from jointguard.protocol.registers import RegisterMap, Status
 from .bitexact import BitExactObserver
 from .bitexact_control import BitExactJointControl
 from .compiler import ObserverProgram
+from .observer_kernel import KernelUnavailable
+from .top_kernel import ALL_DONE, NOTHING_DONE, TopKernel
 
 __all__ = ["BitExactTop", "TopOutputs"]
 
@@ -53,15 +59,18 @@ class BitExactTop:
     ----------
     program, control : the compiled observer and the controller's constants (as the top's).
     register_map : the map the top was built from.
+    compiled : the engine's and the control's models' choice of their compiled steps
+        (``BitExactObserver``, ``BitExactJointControl``; default None: where they can be had).
     """
 
-    def __init__(self, program: ObserverProgram, control: ControlConfig, register_map: RegisterMap):
+    def __init__(self, program: ObserverProgram, control: ControlConfig, register_map: RegisterMap,
+                 compiled: bool | None = None):
         if register_map.n_joints != program.n_dof or control.n != program.n_dof:
             raise ValueError(f"joints: program {program.n_dof}, control {control.n}, map {register_map.n_joints}")
         self.program, self.config, self.map = program, control, register_map
         self.n = program.n_dof
-        self.observer = BitExactObserver(program)
-        self.control = BitExactJointControl(control)
+        self.observer = BitExactObserver(program, compiled=compiled)
+        self.control = BitExactJointControl(control, compiled=compiled)
         self.held = {(r.name, r.joint): r.reset_code for r in register_map if r.name in _FRONTEND + _HELD}
         self._params = {(p.name, p.joint): p.address for p in program.params}
         self._shift = telemetry_shift(program.word_width)
@@ -76,6 +85,8 @@ class BitExactTop:
         half = 1 << (POSITION_COUNTS.width - 1)
         self._wrap = (half, (half << 1) - 1)   # POSITION_COUNTS.wrap's (half range, mask)
         self._no_flags = (0,) * n              # the sample's sensor flags when none are given
+        self._fused = None                     # update_sample's TopKernel (built when first wanted)
+        self._fuse_failed = False
         self._cycles = program.cycles_per_update()
 
     # ----------------------------------------------------------------- bus
@@ -199,8 +210,59 @@ class BitExactTop:
         sample["sensor_flags"] = [int(f) for f in sensor_flags] if sensor_flags is not None else self._no_flags
         out = self.observer.update(current, homed, velocity)
         contact, collision = self._masks()
+        commands = self.control.update(homed, velocity, out.gravity_codes, out.residual_codes, contact, collision,
+                                       self.fault)
+        return self._outputs(commands, contact, collision, out)
+
+    def update_sample(self, adc_codes, position_counts, velocity_rad_s, front_end) -> TopOutputs:
+        """:meth:`update` of a sensor sample (ADC codes, encoder counts, joint velocities in rad/s)
+        through ``front_end`` (a ``loop_observers.FrontEndCodes``: the front end's conversions,
+        nominal registers; no sensor flags), in one compiled call where it can be had
+        (``host_tools.top_kernel``: the engine's and the control's kernels and a C compiler),
+        else as ``update(*front_end(...))``: the same outputs and state, bit for bit."""
+        fused = self._fused
+        observer, control = self.observer, self.control
+        if (fused is None or fused.engine is not observer.kernel or fused.control is not control.kernel
+                or fused.front_end is not front_end):
+            fused = self._fused = self._fuse(front_end)
+        if fused is not None:
+            held = self.held
+            done = fused.run(adc_codes, position_counts, velocity_rad_s, [held[key] for key in self._home_keys],
+                             observer.fresh, self.fault, observer.flags)
+            if done != NOTHING_DONE:
+                now, contact, collision, *codes = fused.outputs()
+                n, sample = self.n, self.sample
+                current = sample["current"] = codes[:n]
+                homed = sample["position"] = codes[n:2 * n]
+                velocity = sample["velocity"] = codes[2 * n:]
+                sample["sensor_flags"] = self._no_flags
+                out = observer.commit_kernel_update(now)
+                if done == ALL_DONE:
+                    commands = control.current_command = fused.control.outputs()
+                else:                                  # the control kernel refused: the Python update
+                    fused.control.refused += 1
+                    commands = control.update_python(homed, velocity, out.gravity_codes, out.residual_codes, contact,
+                                                     collision, self.fault)
+                return self._outputs(commands, contact, collision, out)
+        current, velocity = front_end(adc_codes, velocity_rad_s)
+        return self.update(current, position_counts, velocity)
+
+    def _fuse(self, front_end):
+        """The ``TopKernel`` of the engine's and the control's kernels and ``front_end``, or None
+        while either model runs without one (or the glue cannot be had here)."""
+        engine, control = self.observer.kernel, self.control.kernel
+        if engine is None or control is None or self._fuse_failed:
+            return None
+        try:
+            return TopKernel(engine, control, front_end)
+        except (KernelUnavailable, OSError, RuntimeError):
+            self._fuse_failed = True              # the two kernels one by one, as before
+            return None
+
+    def _outputs(self, commands, contact: int, collision: int, out) -> TopOutputs:
+        """The update's :class:`TopOutputs` from the control's commands, the flag masks and the
+        engine's outputs."""
         control = self.control
-        commands = control.update(homed, velocity, out.gravity_codes, out.residual_codes, contact, collision, self.fault)
         self.cycles = self._cycles
         return TopOutputs(tuple(commands), contact, collision, control.reaction, control.reaction_level,
                           control.drive_enable(contact, collision, self.fault), out.residual_codes,

@@ -290,6 +290,7 @@ class ControlKernel:
     build_s : compile time of this construction (s; 0 when cached).
     refused : updates left to the Python code (inputs not n int64 integers each, or the C
         could not give Python's result).
+    inputs_at : word offset of the inputs in the buffer (:func:`layout`'s ``inputs``).
 
     Raises :class:`KernelUnavailable` where no compiler is found.
     """
@@ -302,11 +303,16 @@ class ControlKernel:
         function.argtypes, function.restype = (ctypes.c_void_p,), ctypes.c_int64
         self._function = function
         self._inputs_at = 8 * lay.at["inputs"]
+        self.inputs_at = lay.at["inputs"]
         # struct packs ints (numpy's too) and refuses, not wraps, one beyond int64 or a float;
         # a ctypes slice reads the outputs back as a list of ints in one step
         self._pack = struct.Struct(f"<{4 * lay.n + 3}q").pack_into
         self._outputs = (ctypes.c_int64 * lay.n).from_buffer(buffer, 8 * lay.at["outputs"])
         self.refused = 0
+
+    def outputs(self) -> list:
+        """The last update's current commands (CURRENT_A codes)."""
+        return self._outputs[:]
 
     def update_function(self, model):
         """``model.update`` through the C: a closure over the buffer, the packer and the call

@@ -351,10 +351,17 @@ class Emulator:
         if self._fault_pose is not None:
             self._check_fault_pose()
         codes, counts, velocity = loop.sample()
-        currents, velocities = self._front_end(codes, velocity)
-        node.advance(self.cycles_per_update)           # update k comes at clock (k + 1)·P (module docstring)
         counts_list = counts.tolist() if isinstance(counts, np.ndarray) else [int(c) for c in counts]
-        out = node.update(currents, counts_list, velocities)
+        if self.top is not None:
+            # the models: the front end's conversions in the top's call (one compiled call,
+            # BitExactTop.update_sample); a sample they refuse (a velocity not finite, which the
+            # edge timer does not give) raises there, after the node's clock has moved on
+            node.advance(self.cycles_per_update)       # update k comes at clock (k + 1)·P (module docstring)
+            out = node.update_sample(codes, counts_list, velocity, self._front_end)
+        else:
+            currents, velocities = self._front_end(codes, velocity)
+            node.advance(self.cycles_per_update)
+            out = node.update(currents, counts_list, velocities)
         # the reference recorded is the FPGA's own setpoint of this update (its trajectory's)
         position = node.setpoints() if self.top is None else self.top.control.trajectory.position
         # the codes to SI in one pass over one block (×1 and /1 are exact): current commands (A),

@@ -476,8 +476,14 @@ class ObserverKernel:
         if flags < 0:
             self.refused += 1
             return None
-        out = self._outputs(buffer, self._outputs_at)
-        return out[:n], out[n:2 * n], out[2 * n:3 * n], out[3 * n:], flags
+        return (*self.outputs(), flags)
+
+    def outputs(self) -> tuple:
+        """The last update's ``(residual, gravity, residual_nm, gravity_nm)`` as :meth:`run`
+        gives them (also after an update run on the buffer from C: ``host_tools.top_kernel``)."""
+        n = self.n
+        out = self._outputs(self.buffer, self._outputs_at)
+        return out[:n], out[n:2 * n], out[2 * n:3 * n], out[3 * n:]
 
     def sincos_codes(self, phases) -> np.ndarray:
         """(sin, cos) codes, shape (len(phases), 2), of UQ0.P phase codes by this kernel's
