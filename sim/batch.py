@@ -170,7 +170,7 @@ def run_batch(ticks, q0, start_current, kp, kd, ref_kind, ref_a, ref_b, ref_s, h
         for j in range(n):
             state[0, j] = q0[b, j]
             state[2, j] = start_current[b, j]
-        scratch = np.zeros((5, max(m + n, 3 + 3 * n)))
+        scratch = np.zeros((5, _scratch_width(n)))
         lower = np.zeros((n, n))
         contact = np.zeros(8)
         ckind = contact_kind[b]
@@ -452,7 +452,7 @@ def _module(dynamics: Dynamics, points: list):
               "import math\n\nimport numpy as np\n\nfrom jointguard.sim.kernels import jit\n"
               f"from {dyn_module.__name__} import gravity, mass_matrix, observer_terms, plant_terms\n"
               "from jointguard.sim.friction import _friction_kernel\n"
-              "from jointguard.sim.plant import _joint_friction, _solve_mass\n"
+              "from jointguard.sim.plant import _joint_friction, _scratch_width, _solve_mass\n"
               "from jointguard.sim.sensors import _read_codes_and_counts, _sample_edges, _track_edges\n"
               "from jointguard.sim.trajectory import _harmonics\n\n"
               "_sin, _cos = math.sin, math.cos\n\n\n" + "\n\n".join(parts) + "\n\n" + "\n".join(dispatch)
