@@ -389,11 +389,14 @@ class BitExactObserver:
         out, now = self._step(self._registers, self._params, inputs, self.fresh, self._sincos)
         return self._commit_codes(out, now)
 
-    def commit_kernel_update(self, now: int) -> ObserverOutputs:
-        """The outputs of an update that the kernel ran on its buffer from C, given this model's
-        :attr:`fresh` (``host_tools.top_kernel``), with its flags ``now``: committed as
-        :meth:`update` commits them."""
-        return self._commit(*self.kernel.outputs(), now)
+    def commit_kernel_update(self, now: int) -> tuple:
+        """An update that the kernel ran on its buffer from C, given this model's :attr:`fresh`
+        (``host_tools.top_kernel``), with its flags ``now``: committed as :meth:`update` commits
+        it; returns its ``(residual codes, gravity codes)`` (tuples), not an ``ObserverOutputs``
+        (its caller reads no more)."""
+        residual, gravity, _, _ = self.kernel.outputs()
+        self._latch(residual, gravity, now)
+        return residual, gravity
 
     def update_physical(self, current_a, position_counts, velocity_counts_s) -> ObserverOutputs:
         """:meth:`update` from physical values (A, counts, counts/s), rounded to the input formats."""
@@ -409,13 +412,18 @@ class BitExactObserver:
         return self._commit(residual, gravity, tuple([c * lsb for c in residual]), tuple([c * g_lsb for c in gravity]),
                             now)
 
-    def _commit(self, residual, gravity, residual_nm, gravity_nm, now) -> ObserverOutputs:
-        """The update's outputs (tuples; the kernel's ``run`` gives them so) and flags ``now``
-        latched."""
+    def _latch(self, residual, gravity, now: int) -> int:
+        """The update's export codes and flags ``now`` into the model's state; the latched flags."""
         self.fresh = False
         flags = self.flags = self.flags | now
         self.residual_codes, self.gravity_codes = list(residual), list(gravity)
         self.updates += 1
+        return flags
+
+    def _commit(self, residual, gravity, residual_nm, gravity_nm, now) -> ObserverOutputs:
+        """The update's outputs (tuples; the kernel's ``run`` gives them so) and flags ``now``
+        latched."""
+        flags = self._latch(residual, gravity, now)
         bits = self._outputs_flags.get((now, flags))
         if bits is None:
             bits = self._outputs_flags[now, flags] = self._flag_bits(now)[:2] + self._flag_bits(flags)

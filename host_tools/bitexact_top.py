@@ -212,7 +212,7 @@ class BitExactTop:
         contact, collision = self._masks()
         commands = self.control.update(homed, velocity, out.gravity_codes, out.residual_codes, contact, collision,
                                        self.fault)
-        return self._outputs(commands, contact, collision, out)
+        return self._outputs(commands, contact, collision, out.residual_codes, out.gravity_codes)
 
     def update_sample(self, adc_codes, position_counts, velocity_rad_s, front_end) -> TopOutputs:
         """:meth:`update` of a sensor sample (ADC codes, encoder counts, joint velocities in rad/s)
@@ -236,14 +236,14 @@ class BitExactTop:
                 homed = sample["position"] = codes[n:2 * n]
                 velocity = sample["velocity"] = codes[2 * n:]
                 sample["sensor_flags"] = self._no_flags
-                out = observer.commit_kernel_update(now)
+                residual, gravity = observer.commit_kernel_update(now)
                 if done == ALL_DONE:
                     commands = control.current_command = fused.control.outputs()
                 else:                                  # the control kernel refused: the Python update
                     fused.control.refused += 1
-                    commands = control.update_python(homed, velocity, out.gravity_codes, out.residual_codes, contact,
-                                                     collision, self.fault)
-                return self._outputs(commands, contact, collision, out)
+                    commands = control.update_python(homed, velocity, gravity, residual, contact, collision,
+                                                     self.fault)
+                return self._outputs(commands, contact, collision, residual, gravity)
         current, velocity = front_end(adc_codes, velocity_rad_s)
         return self.update(current, position_counts, velocity)
 
@@ -259,11 +259,10 @@ class BitExactTop:
             self._fuse_failed = True              # the two kernels one by one, as before
             return None
 
-    def _outputs(self, commands, contact: int, collision: int, out) -> TopOutputs:
+    def _outputs(self, commands, contact: int, collision: int, residual, gravity) -> TopOutputs:
         """The update's :class:`TopOutputs` from the control's commands, the flag masks and the
-        engine's outputs."""
+        engine's residual and gravity codes."""
         control = self.control
         self.cycles = self._cycles
         return TopOutputs(tuple(commands), contact, collision, control.reaction, control.reaction_level,
-                          control.drive_enable(contact, collision, self.fault), out.residual_codes,
-                          out.gravity_codes)
+                          control.drive_enable(contact, collision, self.fault), residual, gravity)

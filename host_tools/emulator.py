@@ -318,13 +318,17 @@ class Emulator:
 
     def _send(self, can_id: int, data: bytes) -> bool:
         """One frame out; False when the bus failed (the run stops, :meth:`_bus_failed`)."""
+        message = can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_rx=False)
         try:
-            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+            self.bus.send(message)
         except (can.CanError, OSError) as exc:          # the bus went away: stop cleanly, say why
             self._bus_failed(exc)
             return False
         if self._log_writer is not None:
-            self._log_frame(can_id, data, False)
+            # the sent message itself, at the simulated time (the interfaces read it in send; the
+            # writer's channel is LOG_CHANNEL): what _log_frame writes, without a second Message
+            message.timestamp = self.sim_time_s
+            self._log_writer.on_message_received(message)
         return True
 
     def _send_pending(self) -> None:
