@@ -63,6 +63,32 @@ COLUMNS = {"t_s": (1, float), "q_true_rad": ("n", float), "qd_true_rad_s": ("n",
            "stop": (1, bool)}
 
 
+def _column_starts(dtype) -> dict:
+    """Where each :data:`COLUMNS` column of ``dtype`` starts in a row of its block: ``(c, p)``,
+    the start being c + p·n for n joints (the columns in their order; a per-joint one is n wide,
+    the others their width)."""
+    starts, c, p = {}, 0, 0
+    for name, (width, kind) in COLUMNS.items():
+        if kind is dtype:
+            starts[name] = (c, p)
+            if width == "n":
+                p += 1
+            else:
+                c += width
+    return starts
+
+
+# :func:`_record_tick`'s places in the rows, from COLUMNS (numba reads module tuples as constants)
+_ROW_AT, _FLAG_AT = _column_starts(float), _column_starts(bool)
+(_T_AT, _Q_TRUE_AT, _QD_TRUE_AT, _Q_MEAS_AT, _QD_EST_AT, _Q_REF_AT, _COMMAND_AT, _CURRENT_TRUE_AT, _CURRENT_MEAS_AT,
+ _TAU_EXT_AT, _RESIDUAL_AT, _FRICTION_AT, _FORCE_AT) = (
+    _ROW_AT[name] for name in ("t_s", "q_true_rad", "qd_true_rad_s", "q_meas_rad", "qd_est_rad_s", "q_ref_rad",
+                               "current_cmd_a", "current_true_a", "current_meas_a", "tau_ext_true_nm", "residual_nm",
+                               "friction_model_nm", "contact_force_n"))
+_CONTACT_AT, _COLLISION_AT, _STOP_AT = (_FLAG_AT[name] for name in ("contact_flag", "collision_flag", "stop"))
+assert len(_ROW_AT) + len(_FLAG_AT) == len(COLUMNS) == 16, "_record_tick records every column"
+
+
 @dataclass
 class SimulationSettings:
     """One run.  Build with :meth:`for_robot`, which resolves the observer configuration."""
@@ -196,15 +222,19 @@ class ClosedLoop:
         n = self.robot.n_dof
         widths = {dtype: 0 for dtype in (float, bool)}
         places = {}
-        for name, (width, dtype) in COLUMNS.items():
-            size = n if width == "n" else 1
-            places[name] = (widths[dtype], size, width == "n", dtype)
-            widths[dtype] += size
+        for dtype in widths:
+            for name, (c, p) in _column_starts(dtype).items():
+                width = COLUMNS[name][0]
+                size = n if width == "n" else width
+                places[name] = (c + p * n, size, width == "n", dtype)
+                widths[dtype] = max(widths[dtype], c + p * n + size)
         self._blocks = {dtype: np.zeros((ticks, width), dtype=dtype) for dtype, width in widths.items()}
         self._rows, self._flags = self._blocks[float], self._blocks[bool]
-        self.columns = {name: (self._blocks[dtype][:, start:start + size] if per_joint
-                               else self._blocks[dtype][:, start])
-                        for name, (start, size, per_joint, dtype) in places.items()}
+        self.columns = {}
+        for name in COLUMNS:                     # in COLUMNS' order
+            start, size, per_joint, dtype = places[name]
+            block = self._blocks[dtype]
+            self.columns[name] = block[:, start:start + size] if per_joint else block[:, start]
 
     def _grow(self) -> None:
         """Double the columns' length (an open-ended run)."""
@@ -458,26 +488,33 @@ def _record_tick(rows, flags, k, t, state, q_meas, qd_est, q_ref, command, codes
             if not math.isfinite(q_ref[j]):
                 return False
     row = rows[k]
-    if not _decode_codes(codes, max_code, amps_per_code, zero_code, offset_a, row[1 + 7 * n: 1 + 8 * n]):
+    current_meas = _CURRENT_MEAS_AT[0] + _CURRENT_MEAS_AT[1] * n
+    if not _decode_codes(codes, max_code, amps_per_code, zero_code, offset_a, row[current_meas:current_meas + n]):
         return False
-    row[0] = t
+    row[_T_AT[0] + _T_AT[1] * n] = t
+    q_true, qd_true = _Q_TRUE_AT[0] + _Q_TRUE_AT[1] * n, _QD_TRUE_AT[0] + _QD_TRUE_AT[1] * n
+    q_meas_at, qd_est_at = _Q_MEAS_AT[0] + _Q_MEAS_AT[1] * n, _QD_EST_AT[0] + _QD_EST_AT[1] * n
+    q_ref_at, command_at = _Q_REF_AT[0] + _Q_REF_AT[1] * n, _COMMAND_AT[0] + _COMMAND_AT[1] * n
+    current_true, tau_ext_at = _CURRENT_TRUE_AT[0] + _CURRENT_TRUE_AT[1] * n, _TAU_EXT_AT[0] + _TAU_EXT_AT[1] * n
+    residual_at, friction_at = _RESIDUAL_AT[0] + _RESIDUAL_AT[1] * n, _FRICTION_AT[0] + _FRICTION_AT[1] * n
     for j in range(n):
-        row[1 + j] = state[0, j]
-        row[1 + n + j] = state[1, j]
-        row[1 + 2 * n + j] = q_meas[j]
-        row[1 + 3 * n + j] = qd_est[j]
-        row[1 + 4 * n + j] = q_ref[j]
-        row[1 + 5 * n + j] = command[j]
-        row[1 + 6 * n + j] = state[2, j]
-        row[1 + 8 * n + j] = tau_ext[j]
-        row[1 + 9 * n + j] = residual[j]
-        row[1 + 10 * n + j] = friction[j]
-    row[1 + 11 * n] = contact_force
+        row[q_true + j] = state[0, j]
+        row[qd_true + j] = state[1, j]
+        row[q_meas_at + j] = q_meas[j]
+        row[qd_est_at + j] = qd_est[j]
+        row[q_ref_at + j] = q_ref[j]
+        row[command_at + j] = command[j]
+        row[current_true + j] = state[2, j]
+        row[tau_ext_at + j] = tau_ext[j]
+        row[residual_at + j] = residual[j]
+        row[friction_at + j] = friction[j]
+    row[_FORCE_AT[0] + _FORCE_AT[1] * n] = contact_force
     flag = flags[k]
+    contact_at, collision_at = _CONTACT_AT[0] + _CONTACT_AT[1] * n, _COLLISION_AT[0] + _COLLISION_AT[1] * n
     for j in range(n):
-        flag[j] = contact[j]
-        flag[n + j] = collision[j]
-    flag[2 * n] = stop
+        flag[contact_at + j] = contact[j]
+        flag[collision_at + j] = collision[j]
+    flag[_STOP_AT[0] + _STOP_AT[1] * n] = stop
     return True
 
 
