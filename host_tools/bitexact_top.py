@@ -17,6 +17,7 @@ models do).
 
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 from jointguard.hdl.joint_control import ControlConfig
@@ -255,9 +256,13 @@ class BitExactTop:
             return None
         try:
             return TopKernel(engine, control, front_end)
-        except (KernelUnavailable, OSError, RuntimeError):
-            self._fuse_failed = True              # the two kernels one by one, as before
-            return None
+        except KernelUnavailable:
+            pass
+        except (OSError, RuntimeError) as error:  # a build that failed: said, as the models say theirs
+            warnings.warn(f"compiled top update unavailable, running the engine and the control one by one: {error}",
+                          RuntimeWarning, stacklevel=3)
+        self._fuse_failed = True                  # the two kernels one by one, as before
+        return None
 
     def _outputs(self, commands, contact: int, collision: int, residual, gravity) -> TopOutputs:
         """The update's :class:`TopOutputs` from the control's commands, the flag masks and the

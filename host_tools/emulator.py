@@ -309,12 +309,11 @@ class Emulator:
             return int(self.node.sync_period_updates)
         return int(self.node.store["sync_period_updates"])
 
-    def _log_frame(self, can_id: int, data: bytes, received: bool) -> None:
-        """``frames.log``: the frame at the simulated time, R received, T sent."""
-        if self._log_writer is not None:
-            self._log_writer.on_message_received(can.Message(timestamp=self.sim_time_s, arbitration_id=can_id,
-                                                             data=data, is_extended_id=False, is_rx=received,
-                                                             channel=LOG_CHANNEL))
+    def _log(self, message: can.Message) -> None:
+        """``frames.log`` (with one being written): ``message`` at the simulated time (its
+        ``is_rx``: R received, T sent; the writer's channel, LOG_CHANNEL)."""
+        message.timestamp = self.sim_time_s
+        self._log_writer.on_message_received(message)
 
     def _send(self, can_id: int, data: bytes) -> bool:
         """One frame out; False when the bus failed (the run stops, :meth:`_bus_failed`)."""
@@ -325,10 +324,7 @@ class Emulator:
             self._bus_failed(exc)
             return False
         if self._log_writer is not None:
-            # the sent message itself, at the simulated time (the interfaces read it in send; the
-            # writer's channel is LOG_CHANNEL): what _log_frame writes, without a second Message
-            message.timestamp = self.sim_time_s
-            self._log_writer.on_message_received(message)
+            self._log(message)          # the sent message itself (the interfaces read it in send)
         return True
 
     def _send_pending(self) -> None:
@@ -341,7 +337,7 @@ class Emulator:
     def _receive(self, can_id: int, data: bytes) -> None:
         self.stats["frames_in"] += 1
         if self._log_writer is not None:
-            self._log_frame(can_id, data, True)
+            self._log(can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_rx=True))
         if can_id == SYNC_COB_ID:
             self.stats["syncs"] += 1
         self.node.receive(can_id, data)

@@ -62,10 +62,7 @@ class FrontEndCodes:
             codes = [int(c) for c in current_codes]
         currents = [convert(code) for convert, code in zip(self._current_code, codes)]
         # counts/s = counts/rad · rad/s, one float product per joint (numpy's float64 product, bit for bit)
-        if type(velocity_rad_s) is np.ndarray and velocity_rad_s.dtype == np.float64 and velocity_rad_s.ndim == 1:
-            velocity = velocity_rad_s.tolist()             # the loop's sample (what asarray gives)
-        else:
-            velocity = np.asarray(velocity_rad_s, dtype=float).reshape(-1).tolist()
+        velocity = np.asarray(velocity_rad_s, dtype=float).reshape(-1).tolist()
         if len(velocity) != len(self._counts_per_rad) or len(codes) != len(self._counts_per_rad):
             raise ValueError(f"{len(codes)} current codes and {len(velocity)} velocities; expected "
                              f"{len(self._counts_per_rad)} of each (one per joint)")
